@@ -1,0 +1,1 @@
+//! Benchmarks and side-by-side solver comparisons on the reference instances.

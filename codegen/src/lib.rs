@@ -1,0 +1,1 @@
+//! Code generator (in progress).

@@ -1,0 +1,2 @@
+//! The trolley-collection NMPC problems, compiled at build time (placeholder until build.rs lands).
+#![no_std]

@@ -1,0 +1,1 @@
+//! Symbolic core (in progress).

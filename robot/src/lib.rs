@@ -1,0 +1,1 @@
+//! The trolley-collection robot program (perception, fork control, mission, simulator).

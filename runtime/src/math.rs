@@ -1,0 +1,6 @@
+//! Elementary functions for generated code, routed through `libm` so they work without `std`.
+//!
+//! Generated kernels call `runtime::math::sin(..)` and friends; nothing else in them needs a
+//! dependency.
+
+pub use libm::{atan2, cos, exp, log, pow, sin, sqrt, tan, tanh};

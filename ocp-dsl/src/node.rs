@@ -7,6 +7,11 @@
 pub struct Id(pub(crate) u32);
 
 impl Id {
+    /// The id of the node at position `index` of an arena.
+    pub fn from_index(index: usize) -> Id {
+        Id(index as u32)
+    }
+
     /// Position of the node in the arena.
     pub fn index(self) -> usize {
         self.0 as usize

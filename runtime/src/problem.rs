@@ -195,9 +195,9 @@ pub trait OcpProblem {
         x: &[f64],
         u: &[f64],
         p: &[f64],
-        sigma: f64,
         lam_dynamics: &[f64],
         lam_constraints: &[f64],
+        sigma: f64,
         out: &mut [f64],
     ) -> Result<(), KernelError>;
     /// Non-zeros (lower triangle) of the Hessian of `sigma * l_N + lam_constraints' g_N`
@@ -205,8 +205,8 @@ pub trait OcpProblem {
     fn terminal_hessian_lagrangian(
         x: &[f64],
         p: &[f64],
-        sigma: f64,
         lam_constraints: &[f64],
+        sigma: f64,
         out: &mut [f64],
     ) -> Result<(), KernelError>;
 }

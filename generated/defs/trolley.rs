@@ -1,0 +1,121 @@
+//! The trolley-collection NMPC problems of `shared/bench/reference_problem.md`, written once.
+//!
+//! This file is the single problem definition: `generated/build.rs` compiles it, and the
+//! `ocpc` command and the tests include it with `#[path]`. It depends on `ocp_dsl` only.
+
+use ocp_dsl::{Expr, Integrator, Ocp, OcpBuilder, OcpError, Softness, cbf};
+
+/// Number of obstacle slots (unused ones are parked far away).
+pub const OBSTACLES: usize = 8;
+/// Decay rate of the obstacle CBFs.
+pub const OBSTACLE_RATE: f64 = 0.3;
+/// Decay rate of the field-of-view CBF.
+pub const FOV_RATE: f64 = 0.3;
+/// Half-angle of the LiDAR's field of view.
+pub const FOV_HALF_ANGLE: f64 = 35.0 * std::f64::consts::PI / 180.0;
+/// Smoothing of the distance to the trolley point.
+pub const FOV_EPS: f64 = 1e-3;
+/// Penalty weight of the field-of-view slack.
+pub const FOV_SLACK_WEIGHT: f64 = 1000.0;
+/// Terminal weights on `(px, py, th)`.
+pub const TERMINAL_WEIGHTS: [f64; 3] = [100.0, 100.0, 50.0];
+/// Control-effort weights on `(v, w)`.
+pub const CONTROL_WEIGHTS: [f64; 2] = [1.0, 1.0];
+/// Sampling time in seconds.
+pub const DT: f64 = 0.1;
+
+/// Which stage of the mission a problem plans.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Stage {
+    /// Drive to the pose behind the trolley, camera-based.
+    Approach,
+    /// Drive to the catch pose, LiDAR-based, keeping the trolley in view.
+    Dock,
+}
+
+impl Stage {
+    /// Bounds of the forward speed `v` in m/s.
+    pub fn speed_bounds(self) -> (f64, f64) {
+        match self {
+            Stage::Approach => (-0.3, 1.0),
+            Stage::Dock => (-0.2, 0.4),
+        }
+    }
+
+    /// Name of the stage's problem for a horizon of `n` stages (`dock`, `dock_n20`).
+    pub fn problem_name(self, n: usize) -> String {
+        let stage = match self {
+            Stage::Approach => "approach",
+            Stage::Dock => "dock",
+        };
+        if n == 40 {
+            stage.to_owned()
+        } else {
+            format!("{stage}_n{n}")
+        }
+    }
+}
+
+/// The problem of `stage` with horizon `n`.
+///
+/// Parameters, in order: the goal `(xg, yg, thg)`, the obstacles `(xo_i, yo_i, r_i)` for
+/// `i < 8`, and for docking the trolley point `(xt, yt)`. The initial state is not a
+/// parameter: the solver fixes `x_0`.
+pub fn problem(stage: Stage, n: usize) -> Result<Ocp, OcpError> {
+    let mut b = Ocp::builder(&stage.problem_name(n));
+    let [px, py, th] = b.states(["px", "py", "th"])?;
+    let [v, w] = b.controls(["v", "w"])?;
+    let goal = b.parameters(["xg", "yg", "thg"])?;
+    b.horizon(n)?.dt(DT)?;
+    b.continuous_dynamics(
+        &[&v * th.cos(), &v * th.sin(), w.clone()],
+        Integrator::Rk4 { substeps: 1 },
+    )?;
+    let [qv, qw] = CONTROL_WEIGHTS;
+    b.stage_cost(&(0.5 * (qv * v.powi(2) + qw * w.powi(2))))?;
+    let [wx, wy, wth] = TERMINAL_WEIGHTS;
+    let [xg, yg, thg] = &goal;
+    b.terminal_cost(
+        &(0.5 * (wx * (&px - xg).powi(2) + wy * (&py - yg).powi(2) + wth * (&th - thg).powi(2))),
+    )?;
+    let (v_lb, v_ub) = stage.speed_bounds();
+    b.bounds("v", v_lb, v_ub)?.bounds("w", -1.0, 1.0)?;
+    for i in 0..OBSTACLES {
+        obstacle(&mut b, i, &px, &py)?;
+    }
+    if stage == Stage::Dock {
+        let [xt, yt] = b.parameters(["xt", "yt"])?;
+        let h = cbf::field_of_view(&px, &py, &th, &xt, &yt, FOV_HALF_ANGLE, FOV_EPS);
+        b.cbf(
+            "fov",
+            &h,
+            FOV_RATE,
+            Softness::Soft {
+                weight: FOV_SLACK_WEIGHT,
+            },
+        )?;
+    }
+    b.build()
+}
+
+fn obstacle(b: &mut OcpBuilder, i: usize, px: &Expr, py: &Expr) -> Result<(), OcpError> {
+    let [xo, yo, r] = b.parameters([
+        format!("xo_{i}").as_str(),
+        format!("yo_{i}").as_str(),
+        format!("r_{i}").as_str(),
+    ])?;
+    let h = cbf::obstacle_disc(px, py, &xo, &yo, &r);
+    b.cbf(&format!("obstacle_{i}"), &h, OBSTACLE_RATE, Softness::Hard)?;
+    Ok(())
+}
+
+/// Every problem the robot uses: approach and dock for N = 40 and N = 20.
+pub fn all() -> Result<Vec<Ocp>, OcpError> {
+    let mut problems = Vec::new();
+    for n in [40, 20] {
+        for stage in [Stage::Approach, Stage::Dock] {
+            problems.push(problem(stage, n)?);
+        }
+    }
+    Ok(problems)
+}

@@ -808,3 +808,29 @@ impl Ocp {
         &self.graph
     }
 }
+
+impl std::fmt::Debug for OcpBuilder {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("OcpBuilder")
+            .field("name", &self.name())
+            .field("states", &self.states.len())
+            .field("controls", &self.controls.len())
+            .field("parameters", &self.parameters.len())
+            .field("horizon", &self.horizon)
+            .field("dt", &self.dt)
+            .finish_non_exhaustive()
+    }
+}
+
+impl std::fmt::Debug for Ocp {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Ocp")
+            .field("name", &self.name)
+            .field("nx", &self.states.len())
+            .field("nu", &self.inputs.len())
+            .field("np", &self.parameters.len())
+            .field("n", &self.horizon)
+            .field("ng", &self.constraints.len())
+            .finish_non_exhaustive()
+    }
+}

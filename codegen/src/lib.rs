@@ -23,6 +23,8 @@
 //! assert!(source.contains("pub fn dynamics("));
 //! ```
 
+#![cfg_attr(not(test), deny(clippy::unwrap_used, clippy::panic))]
+
 mod emit;
 pub mod export;
 pub mod lower;

@@ -92,6 +92,6 @@ fn content_hash_is_reproducible_and_sensitive() {
     let mut builder = Ocp::builder("unicycle");
     let [x] = builder.states(["px"]).unwrap();
     builder.horizon(2).unwrap().dt(0.1).unwrap();
-    builder.discrete_dynamics(&[x.clone()]).unwrap();
+    builder.discrete_dynamics(std::slice::from_ref(&x)).unwrap();
     assert_ne!(builder.build().unwrap().content_hash(), a);
 }

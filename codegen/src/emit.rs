@@ -154,17 +154,29 @@ impl Emitter<'_> {
             };
             params.push(quote!(#n: f64));
         }
-        let body = lowered.assignments.iter().enumerate().map(|(i, &op)| {
-            let t = format_ident!("t{}", i);
-            let rhs = self.op(op);
-            quote!(let #t = #rhs;)
-        });
+        // A scalar result computed by the last assignment is returned as that expression.
+        let last = lowered.assignments.len().checked_sub(1);
+        let tail = match (&kernel.output, lowered.outputs.first()) {
+            (KernelOutput::Scalar(_), Some(&Operand::Temp(t))) if Some(t) == last => Some(t),
+            _ => None,
+        };
+        let body = lowered
+            .assignments
+            .iter()
+            .enumerate()
+            .filter(|&(i, _)| Some(i) != tail)
+            .map(|(i, &op)| {
+                let t = format_ident!("t{}", i);
+                let rhs = self.op(op);
+                quote!(let #t = #rhs;)
+            });
         match &kernel.output {
             KernelOutput::Scalar(_) => {
-                let result = lowered
-                    .outputs
-                    .first()
-                    .map_or_else(|| float(0.0), |&o| self.operand(o));
+                let result = match (tail, lowered.outputs.first()) {
+                    (Some(t), _) => self.op(lowered.assignments[t]),
+                    (None, Some(&o)) => self.operand(o),
+                    (None, None) => float(0.0),
+                };
                 quote! {
                     #[doc = #doc]
                     #[inline]

@@ -281,6 +281,15 @@ impl ExprGraph {
                 if let (Some(na), Some(nb)) = (neg_inner(self, a), neg_inner(self, b)) {
                     return self.binary(BinaryOp::Mul, na, nb);
                 }
+                // c1 * (c2 * y) = (c1 c2) * y, so chains of constant factors fold.
+                for (c, other) in [(a, b), (b, a)] {
+                    if let (Some(c1), Some((c2, y))) =
+                        (self.as_const(c), self.constant_factor(other))
+                    {
+                        let k = self.constant(c1 * c2);
+                        return self.mul(k, y);
+                    }
+                }
             }
             BinaryOp::Div => {
                 if self.is_const(b, 1.0) {
@@ -301,6 +310,18 @@ impl ExprGraph {
             (a, b)
         };
         self.intern(Node::Binary(op, a, b))
+    }
+
+    /// `(c, y)` if `id` is the product `c * y` of a constant and another expression.
+    fn constant_factor(&self, id: Id) -> Option<(f64, Id)> {
+        match self.node(id) {
+            Node::Binary(BinaryOp::Mul, p, q) => match (self.as_const(p), self.as_const(q)) {
+                (Some(c), None) => Some((c, q)),
+                (None, Some(c)) => Some((c, p)),
+                _ => None,
+            },
+            _ => None,
+        }
     }
 
     /// `a^n` for an integer `n`, simplified.

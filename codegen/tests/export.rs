@@ -1,0 +1,58 @@
+//! `ocpc export` writes a standalone crate that builds with no dependency on `ocp-dsl` or
+//! `codegen`: once on `libm` alone and once implementing the runtime's `OcpProblem`.
+
+#[path = "../../generated/defs/trolley.rs"]
+#[allow(dead_code)]
+mod trolley;
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+fn build(dir: &Path) {
+    let target = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("export-target");
+    let output = Command::new(env!("CARGO"))
+        .args(["build", "--offline", "--quiet"])
+        .arg("--manifest-path")
+        .arg(dir.join("Cargo.toml"))
+        .env("CARGO_TARGET_DIR", &target)
+        .output()
+        .unwrap();
+    assert!(
+        output.status.success(),
+        "building the exported crate in {} failed:\n{}",
+        dir.display(),
+        String::from_utf8_lossy(&output.stderr)
+    );
+}
+
+fn dock() -> ocp_dsl::Ocp {
+    trolley::problem(trolley::Stage::Dock, 20).unwrap()
+}
+
+#[test]
+fn exported_crate_builds_on_libm_alone() {
+    let dir = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("export-libm");
+    codegen::export::export(&dock(), &dir, "dock-ocp", None).unwrap();
+    let manifest = std::fs::read_to_string(dir.join("Cargo.toml")).unwrap();
+    assert!(
+        manifest.contains("libm") && !manifest.contains("ocp-dsl") && !manifest.contains("codegen")
+    );
+    assert!(!manifest.contains("runtime"));
+    assert!(
+        std::fs::read_to_string(dir.join("README.md"))
+            .unwrap()
+            .contains("dock_n20")
+    );
+    build(&dir);
+}
+
+#[test]
+fn exported_crate_with_runtime_implements_the_solver_boundary() {
+    let dir = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("export-runtime");
+    let runtime = Path::new(env!("CARGO_MANIFEST_DIR")).join("../runtime");
+    let runtime = runtime.to_str().unwrap();
+    codegen::export::export(&dock(), &dir, "dock-ocp-rt", Some(runtime)).unwrap();
+    let lib = std::fs::read_to_string(dir.join("src/dock_n20.rs")).unwrap();
+    assert!(lib.contains("impl runtime::OcpProblem for DockN20"));
+    build(&dir);
+}

@@ -87,10 +87,7 @@ fn check(case: &str, ocp: &Ocp) {
             .lines()
             .zip(actual.lines())
             .position(|(a, b)| a != b)
-            .map_or_else(
-                || expected.lines().count().min(actual.lines().count()),
-                |l| l,
-            );
+            .unwrap_or_else(|| expected.lines().count().min(actual.lines().count()));
         panic!(
             "generated code for `{case}` differs from {} at line {}:\n  expected: {:?}\n  actual:   {:?}\n\
              if the change is intended, run `UPDATE_GOLDEN=1 cargo test -p codegen --test golden` and commit",

@@ -9,7 +9,11 @@
 #[cfg(feature = "std")]
 extern crate std;
 
+pub mod linalg;
 pub mod math;
 mod problem;
+pub mod qp;
+#[cfg(feature = "std")]
+pub mod reference;
 
 pub use problem::{KernelError, OcpProblem, as_array, as_array_mut};

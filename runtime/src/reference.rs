@@ -1,0 +1,325 @@
+//! Reference solve of an [`OcpQp`] with Clarabel (feature `std`): the oracle of the tests and
+//! the comparison point of the benchmarks. Never on the embedded path.
+//!
+//! The QP is written as one sparse problem in `z = [u_0, x_1, u_1, x_2, ..., u_{N-1}, x_N]`
+//! (`x_0` is data): `min 1/2 z' P z + c' z` with the dynamics and every `lower == upper` bound as
+//! equalities (`ZeroCone`) and each present side of the other bounds as one row of a
+//! `NonnegativeCone`. Absent (infinite) sides produce no row.
+#![allow(non_snake_case)]
+#![allow(clippy::needless_range_loop)]
+
+use std::vec::Vec;
+
+use clarabel::algebra::CscMatrix;
+use clarabel::solver::{DefaultSettings, DefaultSolver, IPSolver, SolverStatus, SupportedConeT};
+
+use crate::qp::{OcpQp, QpStatus};
+
+/// Result of [`solve_reference`].
+#[derive(Clone, Debug)]
+pub struct ReferenceSolution<const N: usize, const NX: usize, const NU: usize> {
+    /// Clarabel's status mapped onto [`QpStatus`] (`AlmostSolved` counts as `Solved`, see
+    /// [`ReferenceSolution::clarabel_status`]).
+    pub status: QpStatus,
+    /// Clarabel's own status.
+    pub clarabel_status: SolverStatus,
+    /// States `x_0..x_{N-1}` (`x[0] = x0`).
+    pub x: [[f64; NX]; N],
+    /// Terminal state.
+    pub x_n: [f64; NX],
+    /// Inputs.
+    pub u: [[f64; NU]; N],
+    /// Dynamics multipliers in the sign convention of [`crate::qp::QpIterate::pi`].
+    pub pi: [[f64; NX]; N],
+    /// Objective of the OCP-QP at the solution (including the constant terms in `x_0`).
+    pub objective: f64,
+    /// Clarabel iterations.
+    pub iterations: u32,
+    /// Clarabel's solve time in seconds.
+    pub solve_time: f64,
+}
+
+/// Tolerances passed to Clarabel by [`solve_reference`] (gap and feasibility, absolute and
+/// relative).
+pub const REFERENCE_TOL: f64 = 1e-10;
+
+/// One linear row `sum v_j z_j + offset` with its bounds.
+struct Row {
+    entries: Vec<(usize, f64)>,
+    offset: f64,
+    lb: f64,
+    ub: f64,
+}
+
+/// Solves `qp` with Clarabel (tolerances [`REFERENCE_TOL`], at most 500 iterations).
+///
+/// Non-finite data gives [`QpStatus::NonFiniteData`] and an empty bound pair
+/// [`QpStatus::PrimalInfeasible`] without calling Clarabel; a Clarabel setup error gives
+/// [`QpStatus::NumericalError`].
+#[must_use]
+pub fn solve_reference<
+    const N: usize,
+    const NX: usize,
+    const NU: usize,
+    const NG: usize,
+    const NGN: usize,
+>(
+    qp: &OcpQp<N, NX, NU, NG, NGN>,
+) -> ReferenceSolution<N, NX, NU> {
+    let mut out = ReferenceSolution {
+        status: QpStatus::Unsolved,
+        clarabel_status: SolverStatus::Unsolved,
+        x: [[0.0; NX]; N],
+        x_n: [0.0; NX],
+        u: [[0.0; NU]; N],
+        pi: [[0.0; NX]; N],
+        objective: f64::NAN,
+        iterations: 0,
+        solve_time: 0.0,
+    };
+    if let Some(x0) = out.x.first_mut() {
+        *x0 = qp.x0;
+    }
+    if let Err(status) = qp.check_finite() {
+        out.status = status;
+        return out;
+    }
+    let block = NU + NX;
+    let n = N * block;
+    let iu = |k: usize| k * block;
+    // x_k for k >= 1 sits after u_{k-1}.
+    let ix = |k: usize| (k - 1) * block + NU;
+
+    // Objective: upper triangle of P, and c.
+    let (mut pi_, mut pj, mut pv) = (Vec::new(), Vec::new(), Vec::new());
+    let mut push_p = |i: usize, j: usize, v: f64| {
+        if v != 0.0 && i <= j {
+            pi_.push(i);
+            pj.push(j);
+            pv.push(v);
+        }
+    };
+    let mut c = std::vec![0.0; n];
+    for k in 0..N {
+        let st = &qp.stages[k];
+        for a in 0..NU {
+            for b in 0..NU {
+                push_p(iu(k) + a, iu(k) + b, st.R[a][b]);
+            }
+            c[iu(k) + a] += st.r[a];
+        }
+        if k == 0 {
+            for a in 0..NU {
+                for b in 0..NX {
+                    c[iu(0) + a] += st.S[a][b] * qp.x0[b];
+                }
+            }
+        } else {
+            for a in 0..NX {
+                for b in 0..NX {
+                    push_p(ix(k) + a, ix(k) + b, st.Q[a][b]);
+                }
+                c[ix(k) + a] += st.q[a];
+            }
+            for a in 0..NU {
+                for b in 0..NX {
+                    push_p(ix(k) + b, iu(k) + a, st.S[a][b]);
+                }
+            }
+        }
+    }
+    for a in 0..NX {
+        for b in 0..NX {
+            push_p(ix(N) + a, ix(N) + b, qp.terminal.Q[a][b]);
+        }
+        c[ix(N) + a] += qp.terminal.q[a];
+    }
+    let P = CscMatrix::new_from_triplets(n, n, pi_, pj, pv);
+
+    // Constraint rows.
+    let mut eq: Vec<Row> = Vec::new();
+    let mut ineq: Vec<Row> = Vec::new();
+    for k in 0..N {
+        let st = &qp.stages[k];
+        // x_{k+1} - A x_k - B u_k = b_k (+ A_0 x_0 for k = 0).
+        for i in 0..NX {
+            let mut entries = std::vec![(ix(k + 1) + i, 1.0)];
+            let mut rhs = st.b[i];
+            for j in 0..NX {
+                if k == 0 {
+                    rhs += st.A[i][j] * qp.x0[j];
+                } else {
+                    entries.push((ix(k) + j, -st.A[i][j]));
+                }
+            }
+            for j in 0..NU {
+                entries.push((iu(k) + j, -st.B[i][j]));
+            }
+            eq.push(Row {
+                entries,
+                offset: 0.0,
+                lb: rhs,
+                ub: rhs,
+            });
+        }
+    }
+    let mut bounded: Vec<Row> = Vec::new();
+    for k in 0..N {
+        let st = &qp.stages[k];
+        for i in 0..NU {
+            bounded.push(Row {
+                entries: std::vec![(iu(k) + i, 1.0)],
+                offset: 0.0,
+                lb: st.u_lb[i],
+                ub: st.u_ub[i],
+            });
+        }
+        if k > 0 {
+            for i in 0..NX {
+                bounded.push(Row {
+                    entries: std::vec![(ix(k) + i, 1.0)],
+                    offset: 0.0,
+                    lb: st.x_lb[i],
+                    ub: st.x_ub[i],
+                });
+            }
+        }
+        for i in 0..NG {
+            let mut entries = Vec::new();
+            let mut offset = 0.0;
+            for j in 0..NX {
+                if k == 0 {
+                    offset += st.C[i][j] * qp.x0[j];
+                } else {
+                    entries.push((ix(k) + j, st.C[i][j]));
+                }
+            }
+            for j in 0..NU {
+                entries.push((iu(k) + j, st.D[i][j]));
+            }
+            bounded.push(Row {
+                entries,
+                offset,
+                lb: st.g_lb[i],
+                ub: st.g_ub[i],
+            });
+        }
+    }
+    let t = &qp.terminal;
+    for i in 0..NX {
+        bounded.push(Row {
+            entries: std::vec![(ix(N) + i, 1.0)],
+            offset: 0.0,
+            lb: t.x_lb[i],
+            ub: t.x_ub[i],
+        });
+    }
+    for i in 0..NGN {
+        bounded.push(Row {
+            entries: (0..NX).map(|j| (ix(N) + j, t.C[i][j])).collect(),
+            offset: 0.0,
+            lb: t.g_lb[i],
+            ub: t.g_ub[i],
+        });
+    }
+    for row in bounded {
+        if row.lb > row.ub || row.lb == f64::INFINITY || row.ub == f64::NEG_INFINITY {
+            out.status = QpStatus::PrimalInfeasible;
+            return out;
+        }
+        if row.lb == row.ub {
+            eq.push(row);
+        } else {
+            ineq.push(row);
+        }
+    }
+
+    // A z + s = b: equalities (s = 0), then upper sides (row z + s = ub - offset) and lower
+    // sides (-row z + s = offset - lb).
+    let (mut ai, mut aj, mut av, mut rhs) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let mut m = 0;
+    for row in &eq {
+        for &(j, v) in &row.entries {
+            ai.push(m);
+            aj.push(j);
+            av.push(v);
+        }
+        rhs.push(row.lb - row.offset);
+        m += 1;
+    }
+    let n_eq = m;
+    for row in &ineq {
+        if row.ub < f64::INFINITY {
+            for &(j, v) in &row.entries {
+                ai.push(m);
+                aj.push(j);
+                av.push(v);
+            }
+            rhs.push(row.ub - row.offset);
+            m += 1;
+        }
+        if row.lb > f64::NEG_INFINITY {
+            for &(j, v) in &row.entries {
+                ai.push(m);
+                aj.push(j);
+                av.push(-v);
+            }
+            rhs.push(row.offset - row.lb);
+            m += 1;
+        }
+    }
+    let A = CscMatrix::new_from_triplets(m, n, ai, aj, av);
+    let mut cones = Vec::new();
+    if n_eq > 0 {
+        cones.push(SupportedConeT::ZeroConeT(n_eq));
+    }
+    if m > n_eq {
+        cones.push(SupportedConeT::NonnegativeConeT(m - n_eq));
+    }
+    let settings = DefaultSettings::<f64> {
+        verbose: false,
+        max_iter: 500,
+        tol_gap_abs: REFERENCE_TOL,
+        tol_gap_rel: REFERENCE_TOL,
+        tol_feas: REFERENCE_TOL,
+        tol_ktratio: 1e-8,
+        ..DefaultSettings::default()
+    };
+    let Ok(mut solver) = DefaultSolver::new(&P, &c, &A, &rhs, &cones, settings) else {
+        out.status = QpStatus::NumericalError;
+        return out;
+    };
+    solver.solve();
+    let sol = &solver.solution;
+    out.clarabel_status = sol.status;
+    out.iterations = sol.iterations;
+    out.solve_time = sol.solve_time;
+    out.status = match sol.status {
+        SolverStatus::Solved | SolverStatus::AlmostSolved => QpStatus::Solved,
+        SolverStatus::PrimalInfeasible | SolverStatus::AlmostPrimalInfeasible => {
+            QpStatus::PrimalInfeasible
+        }
+        SolverStatus::DualInfeasible | SolverStatus::AlmostDualInfeasible => {
+            QpStatus::DualInfeasible
+        }
+        SolverStatus::MaxIterations | SolverStatus::MaxTime => QpStatus::MaxIterations,
+        _ => QpStatus::NumericalError,
+    };
+    for k in 0..N {
+        for a in 0..NU {
+            out.u[k][a] = sol.x[iu(k) + a];
+        }
+        for a in 0..NX {
+            let v = sol.x[ix(k + 1) + a];
+            if k + 1 < N {
+                out.x[k + 1][a] = v;
+            } else {
+                out.x_n[a] = v;
+            }
+            // Dynamics row k * NX + a: Clarabel's dual z enters as + A' z, ours as - E' pi.
+            out.pi[k][a] = -sol.z[k * NX + a];
+        }
+    }
+    out.objective = qp.objective(&out.x, &out.x_n, &out.u);
+    out
+}

@@ -1,0 +1,375 @@
+//! The Riccati IPM against the Clarabel reference on random OCP-QPs of assorted sizes
+//! (feature `std`): objective within 1e-6 relative, primal trajectory within 1e-5, on feasible
+//! problems of every [`Shape`] (including duplicated rows, `lower == upper` rows and constraints
+//! active at the solution with a zero multiplier); random infeasible problems reported as
+//! `PrimalInfeasible` by both.
+#![allow(non_snake_case, clippy::needless_range_loop)]
+
+mod common;
+
+use common::{Shape, random_qp};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use runtime::qp::{OcpQp, QpSettings, QpSolver, QpStatus, WarmStart};
+use runtime::reference::solve_reference;
+
+/// Settings for the comparisons: default, but complementarity `1e-11`. On degenerate QPs (an
+/// equality row written as two bounds, weakly active rows) the primal error decays only like
+/// `sqrt(mu)`, so matching Clarabel to 1e-5 needs `mu` below the default `1e-10`.
+fn accurate() -> QpSettings {
+    QpSettings::default().with_tol_comp(1e-11)
+}
+
+/// Largest absolute difference between the two primal trajectories, relative to `1 + |ref|`.
+fn primal_gap<
+    const N: usize,
+    const NX: usize,
+    const NU: usize,
+    const NG: usize,
+    const NGN: usize,
+>(
+    s: &QpSolver<N, NX, NU, NG, NGN>,
+    r: &runtime::reference::ReferenceSolution<N, NX, NU>,
+) -> f64 {
+    let it = s.iterate();
+    let mut gap: f64 = 0.0;
+    let mut cmp = |a: f64, b: f64| gap = gap.max((a - b).abs() / (1.0 + b.abs()));
+    for k in 0..N {
+        for i in 0..NX {
+            cmp(it.x[k][i], r.x[k][i]);
+        }
+        for i in 0..NU {
+            cmp(it.u[k][i], r.u[k][i]);
+        }
+    }
+    for i in 0..NX {
+        cmp(it.x_n[i], r.x_n[i]);
+    }
+    gap
+}
+
+/// Pins some inactive constraints of `qp` at the reference solution `r` (relaxed by 1e-9 so
+/// that Clarabel's own 1e-12 violations of other bounds cannot make the QP infeasible): they
+/// become active with a zero multiplier and the solution does not change.
+fn pin_weakly_active<
+    R: Rng,
+    const N: usize,
+    const NX: usize,
+    const NU: usize,
+    const NG: usize,
+    const NGN: usize,
+>(
+    rng: &mut R,
+    qp: &mut OcpQp<N, NX, NU, NG, NGN>,
+    r: &runtime::reference::ReferenceSolution<N, NX, NU>,
+) {
+    for k in 0..N {
+        let st = &mut qp.stages[k];
+        for i in 0..NU {
+            let v = r.u[k][i];
+            if rng.random_bool(0.3) && v < st.u_ub[i] - 1e-3 && v > st.u_lb[i] + 1e-3 {
+                st.u_ub[i] = v + 1e-9;
+            }
+        }
+        for i in 0..NG {
+            let mut v = 0.0;
+            for j in 0..NX {
+                v += st.C[i][j] * r.x[k][j];
+            }
+            for j in 0..NU {
+                v += st.D[i][j] * r.u[k][j];
+            }
+            if rng.random_bool(0.3) && v > st.g_lb[i] + 1e-3 && v < st.g_ub[i] - 1e-3 {
+                st.g_lb[i] = v - 1e-9;
+            }
+        }
+    }
+}
+
+/// Solves `count` random feasible QPs of each shape and asserts agreement with Clarabel; then a
+/// primal-dual warm start from the solution must converge in at most 3 iterations.
+fn check_feasible<
+    const N: usize,
+    const NX: usize,
+    const NU: usize,
+    const NG: usize,
+    const NGN: usize,
+>(
+    seed: u64,
+    count: usize,
+) -> usize {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let mut solver = QpSolver::<N, NX, NU, NG, NGN>::new(accurate()).expect("valid");
+    let shapes = [
+        Shape::Plain,
+        Shape::ManyActive,
+        Shape::Degenerate,
+        Shape::OneSided,
+    ];
+    let mut solved = 0;
+    for case in 0..count {
+        let shape = shapes[case % shapes.len()];
+        let mut qp: OcpQp<N, NX, NU, NG, NGN> = random_qp(&mut rng, shape);
+        let mut reference = solve_reference(&qp);
+        assert_eq!(
+            reference.status,
+            QpStatus::Solved,
+            "Clarabel on case {case} ({shape:?}): {:?}",
+            reference.clarabel_status
+        );
+        let weak = case % 8 == 5;
+        if weak {
+            pin_weakly_active(&mut rng, &mut qp, &reference);
+            reference = solve_reference(&qp);
+            assert_eq!(reference.status, QpStatus::Solved);
+        }
+        let status = solver.solve(&qp, WarmStart::Cold);
+        let info = *solver.info();
+        assert_eq!(
+            status,
+            QpStatus::Solved,
+            "case {case} ({shape:?}, weak {weak}) N={N} NX={NX} NU={NU} NG={NG} NGN={NGN}: {info:?}"
+        );
+        let obj_err =
+            (info.objective - reference.objective).abs() / reference.objective.abs().max(1.0);
+        assert!(
+            obj_err <= 1e-6,
+            "case {case} ({shape:?}): objective {} vs Clarabel {} (rel {obj_err:e})",
+            info.objective,
+            reference.objective
+        );
+        let gap = primal_gap(&solver, &reference);
+        assert!(gap <= 1e-5, "case {case} ({shape:?}): primal gap {gap:e}");
+        let cold_iters = info.iterations;
+        assert_eq!(solver.solve(&qp, WarmStart::PrimalDual), QpStatus::Solved);
+        assert!(
+            solver.info().iterations <= 3,
+            "case {case} ({shape:?}): warm start took {} iterations (cold {cold_iters})",
+            solver.info().iterations
+        );
+        solved += 1;
+    }
+    solved
+}
+
+/// Makes a feasible random QP infeasible in one of three ways and checks both solvers say so.
+fn check_infeasible<
+    const N: usize,
+    const NX: usize,
+    const NU: usize,
+    const NG: usize,
+    const NGN: usize,
+>(
+    seed: u64,
+    count: usize,
+) {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let mut solver = QpSolver::<N, NX, NU, NG, NGN>::new(QpSettings::default()).expect("valid");
+    for case in 0..count {
+        let mut qp: OcpQp<N, NX, NU, NG, NGN> = random_qp(&mut rng, Shape::Plain);
+        let how = case % 3;
+        match how {
+            0 => {
+                // x_1 component 0 above everything |u_0| <= 1 can reach.
+                let st = &mut qp.stages[0];
+                st.u_lb = [-1.0; NU];
+                st.u_ub = [1.0; NU];
+                let mut reach = st.b[0];
+                for j in 0..NX {
+                    reach += st.A[0][j] * qp.x0[j];
+                }
+                for j in 0..NU {
+                    reach += st.B[0][j].abs();
+                }
+                if N > 1 {
+                    qp.stages[1].x_lb[0] = reach + 0.5;
+                    qp.stages[1].x_ub[0] = f64::INFINITY;
+                } else {
+                    qp.terminal.x_lb[0] = reach + 0.5;
+                    qp.terminal.x_ub[0] = f64::INFINITY;
+                }
+            }
+            1 if NG >= 1 => {
+                // A general row u_0 >= u_ub + 0.5 at a random stage.
+                let k = rng.random_range(0..N);
+                let st = &mut qp.stages[k];
+                st.u_ub[0] = 0.5;
+                st.C[0] = [0.0; NX];
+                st.D[0] = [0.0; NU];
+                st.D[0][0] = 1.0;
+                st.g_lb[0] = 1.0;
+                st.g_ub[0] = f64::INFINITY;
+            }
+            _ => {
+                // Terminal: x_N component 0 in [1, 2] and (as a box of stage N-1 reached
+                // through the dynamics) pinned by an impossible pair of terminal bounds.
+                qp.terminal.x_lb[0] = 1.0;
+                qp.terminal.x_ub[0] = 2.0;
+                if NGN >= 1 {
+                    qp.terminal.C[0] = [0.0; NX];
+                    qp.terminal.C[0][0] = 1.0;
+                    qp.terminal.g_lb[0] = f64::NEG_INFINITY;
+                    qp.terminal.g_ub[0] = 0.0;
+                } else {
+                    // Without terminal rows: u_{N-1} drives nothing, so contradict a box
+                    // through a state bound of the last stage instead.
+                    qp.terminal.x_lb[0] = 3.0;
+                    qp.terminal.x_ub[0] = 4.0;
+                    let st = &mut qp.stages[N - 1];
+                    st.u_lb = [-0.01; NU];
+                    st.u_ub = [0.01; NU];
+                    for j in 0..NX {
+                        st.A[0][j] = 0.0;
+                    }
+                    st.b[0] = 0.0;
+                }
+            }
+        }
+        let reference = solve_reference(&qp);
+        assert_eq!(
+            reference.status,
+            QpStatus::PrimalInfeasible,
+            "Clarabel on infeasible case {case} (kind {how}): {:?}",
+            reference.clarabel_status
+        );
+        let status = solver.solve(&qp, WarmStart::Cold);
+        assert_eq!(
+            status,
+            QpStatus::PrimalInfeasible,
+            "infeasible case {case} (kind {how}) N={N} NX={NX} NU={NU} NG={NG}: {:?}",
+            solver.info()
+        );
+    }
+}
+
+macro_rules! suite {
+    ($name:ident, $seed:literal, N = $n:literal, NX = $nx:literal, NU = $nu:literal,
+     NG = $ng:literal, NGN = $ngn:literal, feasible = $count:literal, infeasible = $inf:literal) => {
+        mod $name {
+            #[test]
+            fn matches_clarabel_on_random_feasible_qps() {
+                let solved = super::check_feasible::<$n, $nx, $nu, $ng, $ngn>($seed, $count);
+                assert_eq!(solved, $count);
+            }
+
+            #[test]
+            fn reports_random_infeasible_qps() {
+                super::check_infeasible::<$n, $nx, $nu, $ng, $ngn>($seed + 1000, $inf);
+            }
+        }
+    };
+}
+
+// 8 sizes x 30 feasible QPs = 240 comparisons, 48 infeasible QPs.
+suite!(
+    n1_nx1_nu1,
+    1,
+    N = 1,
+    NX = 1,
+    NU = 1,
+    NG = 0,
+    NGN = 0,
+    feasible = 30,
+    infeasible = 6
+);
+suite!(
+    n3_nx2_nu1,
+    2,
+    N = 3,
+    NX = 2,
+    NU = 1,
+    NG = 1,
+    NGN = 0,
+    feasible = 30,
+    infeasible = 6
+);
+suite!(
+    n5_nx2_nu2,
+    3,
+    N = 5,
+    NX = 2,
+    NU = 2,
+    NG = 2,
+    NGN = 1,
+    feasible = 30,
+    infeasible = 6
+);
+suite!(
+    n10_nx3_nu2,
+    4,
+    N = 10,
+    NX = 3,
+    NU = 2,
+    NG = 3,
+    NGN = 1,
+    feasible = 30,
+    infeasible = 6
+);
+suite!(
+    n20_nx4_nu2,
+    5,
+    N = 20,
+    NX = 4,
+    NU = 2,
+    NG = 4,
+    NGN = 2,
+    feasible = 30,
+    infeasible = 6
+);
+suite!(
+    n8_nx3_nu3,
+    6,
+    N = 8,
+    NX = 3,
+    NU = 3,
+    NG = 9,
+    NGN = 0,
+    feasible = 30,
+    infeasible = 6
+);
+suite!(
+    n15_nx1_nu2,
+    7,
+    N = 15,
+    NX = 1,
+    NU = 2,
+    NG = 0,
+    NGN = 1,
+    feasible = 30,
+    infeasible = 6
+);
+suite!(
+    n40_nx3_nu3,
+    8,
+    N = 40,
+    NX = 3,
+    NU = 3,
+    NG = 9,
+    NGN = 0,
+    feasible = 30,
+    infeasible = 6
+);
+
+#[test]
+fn dock_shaped_qps_match_clarabel() {
+    let mut rng = ChaCha8Rng::seed_from_u64(77);
+    let mut solver = QpSolver::<40, 3, 3, 9, 0>::new(QpSettings::default()).expect("valid");
+    for case in 0..10 {
+        let qp = common::dock_qp(&mut rng);
+        let reference = solve_reference(&qp);
+        assert_eq!(reference.status, QpStatus::Solved);
+        assert_eq!(
+            solver.solve(&qp, WarmStart::Cold),
+            QpStatus::Solved,
+            "dock case {case}: {:?}",
+            solver.info()
+        );
+        let obj_err = (solver.info().objective - reference.objective).abs()
+            / reference.objective.abs().max(1.0);
+        assert!(
+            obj_err <= 1e-6,
+            "dock case {case}: objective rel {obj_err:e}"
+        );
+        assert!(primal_gap(&solver, &reference) <= 1e-5);
+    }
+}

@@ -110,12 +110,17 @@ fn obstacle(b: &mut OcpBuilder, i: usize, px: &Expr, py: &Expr) -> Result<(), Oc
 }
 
 /// Every problem the robot uses: approach and dock for N = 40 and N = 20.
+pub const VARIANTS: [(Stage, usize); 4] = [
+    (Stage::Approach, 40),
+    (Stage::Dock, 40),
+    (Stage::Approach, 20),
+    (Stage::Dock, 20),
+];
+
+/// The problems of [`VARIANTS`], in order.
 pub fn all() -> Result<Vec<Ocp>, OcpError> {
-    let mut problems = Vec::new();
-    for n in [40, 20] {
-        for stage in [Stage::Approach, Stage::Dock] {
-            problems.push(problem(stage, n)?);
-        }
-    }
-    Ok(problems)
+    VARIANTS
+        .iter()
+        .map(|&(stage, n)| problem(stage, n))
+        .collect()
 }

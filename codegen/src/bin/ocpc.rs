@@ -65,24 +65,27 @@ fn main() -> ExitCode {
     }
 }
 
+/// The named problems (all when `names` is empty), each with the time its definition and
+/// derivation (AD, sparsity) took in milliseconds.
 fn select(names: &[String]) -> Result<Vec<(Ocp, f64)>, String> {
-    let start = Instant::now();
-    let all = trolley::all().map_err(|e| format!("trolley problem definition: {e}"))?;
-    let build_ms = start.elapsed().as_secs_f64() * 1e3 / all.len() as f64;
-    if names.is_empty() {
-        return Ok(all.into_iter().map(|p| (p, build_ms)).collect());
+    let known: Vec<String> = trolley::VARIANTS
+        .iter()
+        .map(|&(stage, n)| stage.problem_name(n))
+        .collect();
+    if let Some(unknown) = names.iter().find(|n| !known.contains(n)) {
+        return Err(format!(
+            "unknown problem `{unknown}` (known: {})",
+            known.join(", ")
+        ));
     }
-    let known: Vec<String> = all.iter().map(|p| p.name().to_owned()).collect();
     let mut chosen = Vec::new();
-    let mut all: Vec<Option<Ocp>> = all.into_iter().map(Some).collect();
-    for name in names {
-        let slot = known
-            .iter()
-            .position(|k| k == name)
-            .ok_or_else(|| format!("unknown problem `{name}` (known: {})", known.join(", ")))?;
-        if let Some(p) = all[slot].take() {
-            chosen.push((p, build_ms));
+    for (&(stage, n), name) in trolley::VARIANTS.iter().zip(&known) {
+        if !names.is_empty() && !names.contains(name) {
+            continue;
         }
+        let start = Instant::now();
+        let ocp = trolley::problem(stage, n).map_err(|e| format!("problem `{name}`: {e}"))?;
+        chosen.push((ocp, start.elapsed().as_secs_f64() * 1e3));
     }
     Ok(chosen)
 }
@@ -111,11 +114,12 @@ fn run(cli: Cli) -> Result<(), String> {
             if let Some(dir) = &out {
                 std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
             }
+            let selected = select(&problems)?;
             println!(
                 "{:<14} {:>12} {:>10} {:>7} {:>12} {:>12}",
                 "problem", "nodes(tree)", "nodes(CSE)", "lines", "derive ms", "codegen ms"
             );
-            for (ocp, derive_ms) in select(&problems)? {
+            for (ocp, derive_ms) in selected {
                 let (source, stats) = Config::default()
                     .generate_with_stats(&ocp)
                     .map_err(|e| e.to_string())?;

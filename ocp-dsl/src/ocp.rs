@@ -457,14 +457,8 @@ impl OcpBuilder {
         lb: f64,
         ub: f64,
     ) -> Result<&mut Self, OcpError> {
-        self.check_constraint_name(name)?;
-        let expr = self.check_expr(g, &format!("constraint `{name}`"), Scope::Stage)?;
-        let bounds = check_bounds(name, lb, ub)?;
-        self.constraints.push(Constraint {
-            name: name.to_owned(),
-            expr,
-            bounds,
-        });
+        let c = self.checked_constraint(name, g, lb, ub, Scope::Stage)?;
+        self.constraints.push(c);
         Ok(self)
     }
 
@@ -476,19 +470,31 @@ impl OcpBuilder {
         lb: f64,
         ub: f64,
     ) -> Result<&mut Self, OcpError> {
+        let c = self.checked_constraint(name, g, lb, ub, Scope::StateOnly)?;
+        self.terminal_constraints.push(c);
+        Ok(self)
+    }
+
+    fn checked_constraint(
+        &self,
+        name: &str,
+        g: &Expr,
+        lb: f64,
+        ub: f64,
+        scope: Scope,
+    ) -> Result<Constraint, OcpError> {
         self.check_constraint_name(name)?;
-        let expr = self.check_expr(
-            g,
-            &format!("terminal constraint `{name}`"),
-            Scope::StateOnly,
-        )?;
+        let context = match scope {
+            Scope::Stage => format!("constraint `{name}`"),
+            Scope::StateOnly => format!("terminal constraint `{name}`"),
+        };
+        let expr = self.check_expr(g, &context, scope)?;
         let bounds = check_bounds(name, lb, ub)?;
-        self.terminal_constraints.push(Constraint {
+        Ok(Constraint {
             name: name.to_owned(),
             expr,
             bounds,
-        });
-        Ok(self)
+        })
     }
 
     /// The discrete-time control-barrier-function constraint

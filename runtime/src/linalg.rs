@@ -218,6 +218,73 @@ pub fn cholesky_solve<const M: usize>(l: &Mat<M, M>, inv_diag: &[f64; M], b: &mu
     }
 }
 
+/// Square-root-free factorisation `A = L D L'` in place: the strict lower triangle of `a` is
+/// overwritten by the unit lower-triangular `L` (diagonal and upper triangle are not meaningful
+/// afterwards), and `inv_diag[i] = 1 / D_ii`.
+///
+/// A pivot `d` is accepted when `d > pivot_min * (1 + |A_ii|)`, so this also tests positive
+/// definiteness.
+///
+/// # Errors
+/// As [`cholesky`].
+pub fn ldlt<const M: usize>(
+    a: &mut Mat<M, M>,
+    inv_diag: &mut [f64; M],
+    pivot_min: f64,
+) -> Result<(), CholeskyError> {
+    for j in 0..M {
+        // Row j left of the diagonal holds L_jl D_l (unscaled); scale it to L_jl.
+        let ajj = a[j][j];
+        let mut d = ajj;
+        for l in 0..j {
+            let ljl_d = a[j][l];
+            let ljl = ljl_d * inv_diag[l];
+            a[j][l] = ljl;
+            d -= ljl * ljl_d;
+        }
+        if !d.is_finite() {
+            return Err(CholeskyError::NonFinite);
+        }
+        if d <= pivot_min * (1.0 + ajj.abs()) {
+            return Err(CholeskyError::NotPositiveDefinite(d));
+        }
+        inv_diag[j] = 1.0 / d;
+        a[j][j] = d;
+        // Unscaled column j below the diagonal, L_ij D_j = A_ij - sum_l (L_il D_l) L_jl; rows
+        // below j still hold their unscaled entries L_il D_l.
+        for i in (j + 1)..M {
+            let mut v = a[i][j];
+            for l in 0..j {
+                v -= a[i][l] * a[j][l];
+            }
+            a[i][j] = v;
+        }
+    }
+    Ok(())
+}
+
+/// Solves `L D L' x = b` in place with the factor from [`ldlt`].
+#[inline]
+pub fn ldlt_solve<const M: usize>(l: &Mat<M, M>, inv_diag: &[f64; M], b: &mut [f64; M]) {
+    for i in 0..M {
+        let mut v = b[i];
+        for j in 0..i {
+            v -= l[i][j] * b[j];
+        }
+        b[i] = v;
+    }
+    for i in 0..M {
+        b[i] *= inv_diag[i];
+    }
+    for i in (0..M).rev() {
+        let mut v = b[i];
+        for j in (i + 1)..M {
+            v -= l[j][i] * b[j];
+        }
+        b[i] = v;
+    }
+}
+
 /// Makes `a` symmetric by averaging it with its transpose.
 #[inline]
 pub fn symmetrize<const M: usize>(a: &mut Mat<M, M>) {
@@ -245,6 +312,24 @@ mod tests {
         for (v, r) in b.iter().zip([1.0, -1.0, 2.0]) {
             assert!((v - r).abs() < 1e-14);
         }
+    }
+
+    #[test]
+    fn ldlt_solves_spd_system_and_rejects_indefinite() {
+        let mut a = [[4.0, 2.0, 0.0], [2.0, 5.0, 1.0], [0.0, 1.0, 3.0]];
+        let mut inv = [0.0; 3];
+        assert!(ldlt(&mut a, &mut inv, 1e-14).is_ok());
+        let mut b = [2.0, -1.0, 5.0];
+        ldlt_solve(&a, &inv, &mut b);
+        for (v, r) in b.iter().zip([1.0, -1.0, 2.0]) {
+            assert!((v - r).abs() < 1e-14);
+        }
+        let mut a = [[1.0, 2.0], [2.0, 1.0]];
+        let mut inv = [0.0; 2];
+        assert!(matches!(
+            ldlt(&mut a, &mut inv, 1e-14),
+            Err(CholeskyError::NotPositiveDefinite(_))
+        ));
     }
 
     #[test]

@@ -66,6 +66,22 @@ pub fn solve_reference<
 >(
     qp: &OcpQp<N, NX, NU, NG, NGN>,
 ) -> ReferenceSolution<N, NX, NU> {
+    solve_reference_with_tol(qp, REFERENCE_TOL)
+}
+
+/// [`solve_reference`] with Clarabel's gap and feasibility tolerances set to `tol` (for timing
+/// comparisons at the tolerance of the embedded solver).
+#[must_use]
+pub fn solve_reference_with_tol<
+    const N: usize,
+    const NX: usize,
+    const NU: usize,
+    const NG: usize,
+    const NGN: usize,
+>(
+    qp: &OcpQp<N, NX, NU, NG, NGN>,
+    tol: f64,
+) -> ReferenceSolution<N, NX, NU> {
     let mut out = ReferenceSolution {
         status: QpStatus::Unsolved,
         clarabel_status: SolverStatus::Unsolved,
@@ -279,9 +295,9 @@ pub fn solve_reference<
     let settings = DefaultSettings::<f64> {
         verbose: false,
         max_iter: 500,
-        tol_gap_abs: REFERENCE_TOL,
-        tol_gap_rel: REFERENCE_TOL,
-        tol_feas: REFERENCE_TOL,
+        tol_gap_abs: tol,
+        tol_gap_rel: tol,
+        tol_feas: tol,
         tol_ktratio: 1e-8,
         ..DefaultSettings::default()
     };

@@ -4,6 +4,8 @@
 //! An absent side (infinite bound) has mask 0, slack 1 and multiplier 0, which makes every
 //! formula below branch-free: its residual, weight, step and complementarity are all zero.
 
+use super::riccati::StepStats;
+
 /// Multipliers and slacks of a block of `M` inequalities `lb <= v <= ub`.
 ///
 /// `lam_l` belongs to `v >= lb`, `lam_u` to `v <= ub`; both are `>= 0`, and `lam_u - lam_l` is the
@@ -43,6 +45,8 @@ impl<const M: usize> Default for IneqDuals<M> {
 /// Working data of one block: masks, finite bounds, residuals and the Newton step.
 #[derive(Clone, Copy, Debug)]
 pub(crate) struct IneqWork<const M: usize> {
+    /// Whether any side of the block is present; an empty block is skipped by every pass.
+    pub any: bool,
     /// 1 where the lower bound is present, else 0.
     pub on_l: [f64; M],
     /// 1 where the upper bound is present, else 0.
@@ -69,8 +73,27 @@ pub(crate) struct IneqWork<const M: usize> {
     pub dlam_u: [f64; M],
     /// Newton weights `lam_l / s_l + lam_u / s_u`.
     pub w: [f64; M],
-    /// Newton gradient terms (see [`IneqWork::newton_rhs`]).
-    pub gm: [f64; M],
+    /// `1 / s_l` of the current iterate.
+    pub inv_s_l: [f64; M],
+    /// `1 / s_u` of the current iterate.
+    pub inv_s_u: [f64; M],
+    /// `1 / lam_l` of the current iterate (`inf` for an absent side).
+    pub inv_lam_l: [f64; M],
+    /// `1 / lam_u` of the current iterate (`inf` for an absent side).
+    pub inv_lam_u: [f64; M],
+}
+
+/// What [`IneqWork::residuals`] reports about a block.
+#[derive(Clone, Copy, Debug, Default)]
+pub(crate) struct BlockStats {
+    /// Largest absolute residual.
+    pub r_max: f64,
+    /// `sum s lam`.
+    pub comp: f64,
+    /// Largest multiplier.
+    pub lam_max: f64,
+    /// Largest weight `lam / s`.
+    pub w_max: f64,
 }
 
 /// `lower > upper`, `lower = +inf` or `upper = -inf`: the block has no feasible point.
@@ -79,6 +102,7 @@ pub(crate) struct EmptyBox;
 impl<const M: usize> IneqWork<M> {
     pub(crate) const fn new() -> Self {
         Self {
+            any: false,
             on_l: [0.0; M],
             on_u: [0.0; M],
             lb: [0.0; M],
@@ -92,7 +116,10 @@ impl<const M: usize> IneqWork<M> {
             dlam_l: [0.0; M],
             dlam_u: [0.0; M],
             w: [0.0; M],
-            gm: [0.0; M],
+            inv_s_l: [1.0; M],
+            inv_s_u: [1.0; M],
+            inv_lam_l: [f64::INFINITY; M],
+            inv_lam_u: [f64::INFINITY; M],
         }
     }
 
@@ -117,6 +144,11 @@ impl<const M: usize> IneqWork<M> {
             self.lb[i] = if has_l { l } else { 0.0 };
             self.ub[i] = if has_u { u } else { 0.0 };
             count += usize::from(has_l) + usize::from(has_u);
+        }
+        // An empty block is never touched again in this solve: clear what the passes read.
+        self.any = count > 0;
+        if !self.any {
+            *self = Self::new();
         }
         Ok(count)
     }
@@ -146,96 +178,118 @@ impl<const M: usize> IneqWork<M> {
         }
     }
 
-    /// Residuals at the values `v`. Returns `(max |r|, sum s lam, max lam)`.
-    pub(crate) fn residuals(&mut self, d: &IneqDuals<M>, v: &[f64; M]) -> (f64, f64, f64) {
-        let mut rmax: f64 = 0.0;
-        let mut comp = 0.0;
-        let mut lmax: f64 = 0.0;
-        for i in 0..M {
-            self.r_l[i] = self.on_l[i] * (v[i] - self.lb[i] - d.s_l[i]);
-            self.r_u[i] = self.on_u[i] * (self.ub[i] - v[i] - d.s_u[i]);
-            rmax = rmax.max(self.r_l[i].abs()).max(self.r_u[i].abs());
-            comp += d.s_l[i] * d.lam_l[i] + d.s_u[i] * d.lam_u[i];
-            lmax = lmax.max(d.lam_l[i]).max(d.lam_u[i]);
+    /// Residuals at the values `v` and the Newton weights `lam / s` of both sides.
+    pub(crate) fn residuals(&mut self, d: &IneqDuals<M>, v: &[f64; M]) -> BlockStats {
+        let mut st = BlockStats::default();
+        if !self.any {
+            return st;
         }
-        (rmax, comp, lmax)
-    }
-
-    /// Newton weights `lam / s` of both sides.
-    pub(crate) fn weights(&mut self, d: &IneqDuals<M>) {
-        for i in 0..M {
-            self.w[i] = d.lam_l[i] / d.s_l[i] + d.lam_u[i] / d.s_u[i];
-        }
-    }
-
-    /// Complementarity right-hand side of the affine (predictor) step: `rc = s lam`.
-    pub(crate) fn rc_predictor(&mut self, d: &IneqDuals<M>) {
-        for i in 0..M {
-            self.rc_l[i] = d.s_l[i] * d.lam_l[i];
-            self.rc_u[i] = d.s_u[i] * d.lam_u[i];
-        }
-    }
-
-    /// Complementarity right-hand side of the corrector: `rc = s lam + ds_aff dlam_aff - sigma mu`,
-    /// with the affine step still stored in `ds`, `dlam`.
-    pub(crate) fn rc_corrector(&mut self, d: &IneqDuals<M>, sigma_mu: f64) {
-        for i in 0..M {
-            self.rc_l[i] =
-                d.s_l[i] * d.lam_l[i] + self.ds_l[i] * self.dlam_l[i] - self.on_l[i] * sigma_mu;
-            self.rc_u[i] =
-                d.s_u[i] * d.lam_u[i] + self.ds_u[i] * self.dlam_u[i] - self.on_u[i] * sigma_mu;
-        }
-    }
-
-    /// Gradient terms of the reduced Newton system:
-    /// `gm = (rc_l + lam_l r_l) / s_l - (rc_u + lam_u r_u) / s_u`.
-    pub(crate) fn newton_rhs(&mut self, d: &IneqDuals<M>) {
-        for i in 0..M {
-            self.gm[i] = (self.rc_l[i] + d.lam_l[i] * self.r_l[i]) / d.s_l[i]
-                - (self.rc_u[i] + d.lam_u[i] * self.r_u[i]) / d.s_u[i];
-        }
-    }
-
-    /// Slack and multiplier steps from the step `dv` of the constraint values.
-    pub(crate) fn recover(&mut self, d: &IneqDuals<M>, dv: &[f64; M]) {
-        for i in 0..M {
-            self.ds_l[i] = self.on_l[i] * dv[i] + self.r_l[i];
-            self.ds_u[i] = self.r_u[i] - self.on_u[i] * dv[i];
-            self.dlam_l[i] = -(self.rc_l[i] + d.lam_l[i] * self.ds_l[i]) / d.s_l[i];
-            self.dlam_u[i] = -(self.rc_u[i] + d.lam_u[i] * self.ds_u[i]) / d.s_u[i];
-        }
-    }
-
-    /// Largest `alpha <= alpha_max` keeping slacks and multipliers non-negative.
-    pub(crate) fn max_step(&self, d: &IneqDuals<M>, mut alpha: f64) -> f64 {
-        let limit = |alpha: f64, v: f64, dv: f64| {
-            if dv < 0.0 && -v > alpha * dv {
-                -v / dv
-            } else {
-                alpha
+        // `if b > a` maxima (a NaN never wins them; `comp` still carries it).
+        let up = |acc: &mut f64, b: f64| {
+            if b > *acc {
+                *acc = b;
             }
         };
         for i in 0..M {
-            alpha = limit(alpha, d.s_l[i], self.ds_l[i]);
-            alpha = limit(alpha, d.s_u[i], self.ds_u[i]);
-            alpha = limit(alpha, d.lam_l[i], self.dlam_l[i]);
-            alpha = limit(alpha, d.lam_u[i], self.dlam_u[i]);
+            let r_l = self.on_l[i] * (v[i] - self.lb[i] - d.s_l[i]);
+            let r_u = self.on_u[i] * (self.ub[i] - v[i] - d.s_u[i]);
+            self.r_l[i] = r_l;
+            self.r_u[i] = r_u;
+            up(&mut st.r_max, r_l.abs());
+            up(&mut st.r_max, r_u.abs());
+            st.comp += d.s_l[i] * d.lam_l[i] + d.s_u[i] * d.lam_u[i] + (r_l + r_u) * 0.0;
+            up(&mut st.lam_max, d.lam_l[i]);
+            up(&mut st.lam_max, d.lam_u[i]);
+            let (inv_l, inv_u) = (1.0 / d.s_l[i], 1.0 / d.s_u[i]);
+            self.inv_s_l[i] = inv_l;
+            self.inv_s_u[i] = inv_u;
+            self.inv_lam_l[i] = 1.0 / d.lam_l[i];
+            self.inv_lam_u[i] = 1.0 / d.lam_u[i];
+            let w = d.lam_l[i] * inv_l + d.lam_u[i] * inv_u;
+            self.w[i] = w;
+            up(&mut st.w_max, w);
         }
-        alpha
+        st
     }
 
-    /// `sum (s + alpha ds)(lam + alpha dlam)` over present sides.
-    pub(crate) fn comp_after(&self, d: &IneqDuals<M>, alpha: f64) -> f64 {
-        let mut acc = 0.0;
-        for i in 0..M {
-            acc += (d.s_l[i] + alpha * self.ds_l[i]) * (d.lam_l[i] + alpha * self.dlam_l[i]);
-            acc += (d.s_u[i] + alpha * self.ds_u[i]) * (d.lam_u[i] + alpha * self.dlam_u[i]);
+    /// Complementarity right-hand sides and the gradient terms `gm` of the reduced Newton
+    /// system, `gm = (rc_l + lam_l r_l) / s_l - (rc_u + lam_u r_u) / s_u`.
+    ///
+    /// Predictor (`sigma_mu = None`): `rc = s lam`. Corrector: `rc = s lam + ds_aff dlam_aff -
+    /// sigma mu`, with the affine step still stored in `ds`, `dlam`.
+    pub(crate) fn newton_rhs(
+        &mut self,
+        d: &IneqDuals<M>,
+        sigma_mu: Option<f64>,
+        gm: &mut [f64; M],
+    ) {
+        if !self.any {
+            return;
         }
-        acc
+        for i in 0..M {
+            let (mut rc_l, mut rc_u) = (d.s_l[i] * d.lam_l[i], d.s_u[i] * d.lam_u[i]);
+            if let Some(sm) = sigma_mu {
+                rc_l += self.ds_l[i] * self.dlam_l[i] - self.on_l[i] * sm;
+                rc_u += self.ds_u[i] * self.dlam_u[i] - self.on_u[i] * sm;
+            }
+            self.rc_l[i] = rc_l;
+            self.rc_u[i] = rc_u;
+            gm[i] = (rc_l + d.lam_l[i] * self.r_l[i]) * self.inv_s_l[i]
+                - (rc_u + d.lam_u[i] * self.r_u[i]) * self.inv_s_u[i];
+        }
+    }
+
+    /// Slack and multiplier steps from the step `dv` of the constraint values. Lowers
+    /// `stats.alpha_max` to the largest step keeping slacks and multipliers non-negative and
+    /// accumulates the complementarity polynomial `sum (s + a ds)(lam + a dlam)`.
+    pub(crate) fn recover(&mut self, d: &IneqDuals<M>, dv: &[f64; M], stats: &mut StepStats) {
+        if !self.any {
+            return;
+        }
+        // The step to the boundary is `1 / max rate` with `rate = -dv / v` (positive for a
+        // decreasing entry): multiplications by the stored inverses, and four independent
+        // maxima. An absent side has rate `-0 * inf = NaN`, which never wins `rate > acc`.
+        let mut rate = [0.0_f64; 4];
+        let (mut c0, mut c1, mut c2) = (0.0, 0.0, 0.0);
+        let up = |acc: &mut f64, r: f64| {
+            if r > *acc {
+                *acc = r;
+            }
+        };
+        for i in 0..M {
+            let ds_l = self.on_l[i] * dv[i] + self.r_l[i];
+            let ds_u = self.r_u[i] - self.on_u[i] * dv[i];
+            let dlam_l = -(self.rc_l[i] + d.lam_l[i] * ds_l) * self.inv_s_l[i];
+            let dlam_u = -(self.rc_u[i] + d.lam_u[i] * ds_u) * self.inv_s_u[i];
+            self.ds_l[i] = ds_l;
+            self.ds_u[i] = ds_u;
+            self.dlam_l[i] = dlam_l;
+            self.dlam_u[i] = dlam_u;
+            up(&mut rate[0], -ds_l * self.inv_s_l[i]);
+            up(&mut rate[1], -ds_u * self.inv_s_u[i]);
+            up(&mut rate[2], -dlam_l * self.inv_lam_l[i]);
+            up(&mut rate[3], -dlam_u * self.inv_lam_u[i]);
+            c0 += d.s_l[i] * d.lam_l[i] + d.s_u[i] * d.lam_u[i];
+            c1 += d.s_l[i] * dlam_l + d.lam_l[i] * ds_l + d.s_u[i] * dlam_u + d.lam_u[i] * ds_u;
+            c2 += ds_l * dlam_l + ds_u * dlam_u;
+        }
+        let r = rate[0].max(rate[1]).max(rate[2].max(rate[3]));
+        let alpha = if r * stats.alpha_max > 1.0 {
+            1.0 / r
+        } else {
+            stats.alpha_max
+        };
+        stats.alpha_max = alpha;
+        stats.c0 += c0;
+        stats.c1 += c1;
+        stats.c2 += c2;
     }
 
     /// Takes the step.
     pub(crate) fn update(&self, d: &mut IneqDuals<M>, alpha: f64) {
+        if !self.any {
+            return;
+        }
         for i in 0..M {
             d.s_l[i] += alpha * self.ds_l[i];
             d.s_u[i] += alpha * self.ds_u[i];

@@ -2,13 +2,18 @@
 #![allow(non_snake_case)]
 #![allow(clippy::needless_range_loop)]
 
-use super::ineq::{IneqDuals, IneqWork};
-use super::riccati;
+use super::ineq::{BlockStats, IneqDuals, IneqWork};
+use super::riccati::{self, Rhs};
 use super::{OcpQp, QpInfo, QpResiduals, QpSettings, QpSettingsError, QpStatus, WarmStart};
 use crate::linalg::{CholeskyError, Mat, all_finite, dot, gemv_add, gemv_t_add, norm_inf, zeros};
 
+/// Smallest primal step (infinity norm) examined as a direction of dual infeasibility.
+const DUAL_INFEASIBLE_MIN_STEP: f64 = 1e3;
+
 /// Refinement passes per iteration at most.
 const REFINE_STEPS: usize = 2;
+/// Refinement is considered only once some weight `lam / s` exceeds this.
+const REFINE_W_MIN: f64 = 1e8;
 /// Newton-system residual (relative to the tolerances) below which no refinement is done.
 const REFINE_FRACTION: f64 = 0.1;
 
@@ -107,7 +112,7 @@ pub(crate) struct StageWork<const NX: usize, const NU: usize, const NG: usize> {
     /// Newton gradients.
     pub gx: [f64; NX],
     pub gu: [f64; NU],
-    /// Cholesky factor of `Rk` and its inverse diagonal.
+    /// `L D L'` factor of `Rk` and the inverse of `D`.
     pub l: Mat<NU, NU>,
     pub inv_diag: [f64; NU],
     /// Feedback gain `K_k` and feedforward `kff`.
@@ -189,11 +194,22 @@ struct Summary {
     y_norm: f64,
     /// `e' pi + lb' lam_l - ub' lam_u`: value of a Farkas certificate.
     farkas: f64,
+    /// Largest Newton weight `lam / s`.
+    w_max: f64,
+}
+
+impl Summary {
+    fn absorb(&mut self, b: BlockStats) {
+        self.ineq = self.ineq.max(b.r_max);
+        self.comp += b.comp;
+        self.y_norm = self.y_norm.max(b.lam_max);
+        self.w_max = self.w_max.max(b.w_max);
+    }
 }
 
 /// Riccati-based primal-dual interior-point solver for [`OcpQp`], with all storage inline.
 ///
-/// `size_of::<QpSolver<40, 3, 3, 9, 0>>()` (the dock QP) is 113 008 bytes (measured by the
+/// `size_of::<QpSolver<40, 3, 3, 9, 0>>()` (the dock QP) is 128 456 bytes (measured by the
 /// test `workspace_sizes_are_documented`), of which [`QpIterate`] is 22 200.
 #[derive(Clone, Copy, Debug)]
 pub struct QpSolver<
@@ -334,7 +350,6 @@ impl<const N: usize, const NX: usize, const NU: usize, const NG: usize, const NG
             if iter >= set.max_iter {
                 return QpStatus::MaxIterations;
             }
-            self.weights();
             // Regularisation decays between iterations.
             reg = if reg > 100.0 * set.reg_min {
                 reg * 0.01
@@ -355,35 +370,56 @@ impl<const N: usize, const NX: usize, const NU: usize, const NG: usize, const NG
             }
             self.info.regularisation = reg;
             // Predictor (affine scaling) step.
-            self.rhs(qp, None);
-            riccati::solve(qp, &mut self.work, false);
-            self.recover(qp);
-            let alpha = if m > 0 {
-                let alpha_aff = self.max_step(1.0);
-                let mu_aff = self.comp_after(alpha_aff) * inv_m;
+            let aff = riccati::solve(
+                qp,
+                &self.iterate,
+                &mut self.work,
+                Rhs::Predictor,
+                false,
+                1.0,
+            );
+            let (alpha, d_norm) = if m > 0 {
+                let mu_aff = aff.comp_at(aff.alpha_max) * inv_m;
                 let ratio = if mu > 0.0 { mu_aff / mu } else { 0.0 };
                 let sigma = (ratio * ratio * ratio).clamp(0.0, 1.0);
                 // Corrector with centring.
-                self.rhs(qp, Some(sigma * mu));
-                riccati::solve(qp, &mut self.work, false);
-                self.recover(qp);
+                let alpha_start = 1.0 / set.step_fraction;
+                let mut step = riccati::solve(
+                    qp,
+                    &self.iterate,
+                    &mut self.work,
+                    Rhs::Corrector(sigma * mu),
+                    false,
+                    alpha_start,
+                );
                 // Iterative refinement of the Newton step when the large weights near the
                 // solution have cost accuracy (same factorisation, residual as right-hand side).
-                for _ in 0..REFINE_STEPS {
+                let refine_steps = if sum.w_max > REFINE_W_MIN {
+                    REFINE_STEPS
+                } else {
+                    0
+                };
+                for _ in 0..refine_steps {
                     let (rho_stat, rho_eq) = self.newton_residual(qp);
                     if rho_stat <= REFINE_FRACTION * set.tol_stat
                         && rho_eq <= REFINE_FRACTION * set.tol_eq
                     {
                         break;
                     }
-                    riccati::solve(qp, &mut self.work, true);
-                    self.recover(qp);
+                    step = riccati::solve(
+                        qp,
+                        &self.iterate,
+                        &mut self.work,
+                        Rhs::Stored,
+                        true,
+                        alpha_start,
+                    );
                 }
-                (set.step_fraction * self.max_step(1.0 / set.step_fraction)).min(1.0)
+                ((set.step_fraction * step.alpha_max).min(1.0), step.d_norm)
             } else {
-                1.0
+                (1.0, aff.d_norm)
             };
-            if sum.stat > set.tol_stat && self.dual_infeasible(qp, set.tol_infeas) {
+            if sum.stat > tol_stat && self.dual_infeasible(qp, set.tol_infeas, d_norm) {
                 return QpStatus::DualInfeasible;
             }
             self.update(alpha);
@@ -499,10 +535,8 @@ impl<const N: usize, const NX: usize, const NU: usize, const NG: usize, const NG
                 w.xb.residuals(&it.x_bounds[k], x),
                 w.g.residuals(&it.g[k], &vg),
             ];
-            for (r, c, l) in blocks {
-                s.ineq = s.ineq.max(r);
-                s.comp += c;
-                s.y_norm = s.y_norm.max(l);
+            for b in blocks {
+                s.absorb(b);
             }
             s.y_norm = s.y_norm.max(norm_inf(pi));
             // Signed multipliers (lam_l - lam_u) of each block.
@@ -575,13 +609,11 @@ impl<const N: usize, const NX: usize, const NU: usize, const NG: usize, const NG
         let mut vg = [0.0; NGN];
         gemv_add(&t.C, x, &mut vg);
         w.vg = vg;
-        for (r, c, l) in [
+        for b in [
             w.xb.residuals(&it.x_n_bounds, x),
             w.g.residuals(&it.g_n, &vg),
         ] {
-            s.ineq = s.ineq.max(r);
-            s.comp += c;
-            s.y_norm = s.y_norm.max(l);
+            s.absorb(b);
         }
         let lam_x = signed(&it.x_n_bounds);
         let lam_g = signed(&it.g_n);
@@ -604,103 +636,6 @@ impl<const N: usize, const NX: usize, const NU: usize, const NG: usize, const NG
         s.farkas +=
             w.xb.farkas_value(&it.x_n_bounds, &[0.0; NX]) + w.g.farkas_value(&it.g_n, &[0.0; NGN]);
         s
-    }
-
-    fn weights(&mut self) {
-        let it = &self.iterate;
-        for k in 0..N {
-            let w = &mut self.work.stages[k];
-            w.ub.weights(&it.u_bounds[k]);
-            w.xb.weights(&it.x_bounds[k]);
-            w.g.weights(&it.g[k]);
-        }
-        let w = &mut self.work.term;
-        w.xb.weights(&it.x_n_bounds);
-        w.g.weights(&it.g_n);
-    }
-
-    /// Right-hand side of the reduced Newton system: predictor (`None`) or corrector with
-    /// centring term `sigma mu`.
-    fn rhs(&mut self, qp: &OcpQp<N, NX, NU, NG, NGN>, sigma_mu: Option<f64>) {
-        let it = &self.iterate;
-        for k in 0..N {
-            let st = &qp.stages[k];
-            let w = &mut self.work.stages[k];
-            let (du, dx, dg) = (&it.u_bounds[k], &it.x_bounds[k], &it.g[k]);
-            match sigma_mu {
-                None => {
-                    w.ub.rc_predictor(du);
-                    w.xb.rc_predictor(dx);
-                    w.g.rc_predictor(dg);
-                }
-                Some(sm) => {
-                    w.ub.rc_corrector(du, sm);
-                    w.xb.rc_corrector(dx, sm);
-                    w.g.rc_corrector(dg, sm);
-                }
-            }
-            w.ub.newton_rhs(du);
-            w.xb.newton_rhs(dx);
-            w.g.newton_rhs(dg);
-            w.e = w.r_dyn;
-            let mut gu = w.r_u;
-            gemv_t_add(&st.D, &w.g.gm, &mut gu);
-            for i in 0..NU {
-                gu[i] += w.ub.gm[i];
-            }
-            w.gu = gu;
-            if k > 0 {
-                let mut gx = w.r_x;
-                gemv_t_add(&st.C, &w.g.gm, &mut gx);
-                for i in 0..NX {
-                    gx[i] += w.xb.gm[i];
-                }
-                w.gx = gx;
-            }
-        }
-        let t = &qp.terminal;
-        let w = &mut self.work.term;
-        match sigma_mu {
-            None => {
-                w.xb.rc_predictor(&it.x_n_bounds);
-                w.g.rc_predictor(&it.g_n);
-            }
-            Some(sm) => {
-                w.xb.rc_corrector(&it.x_n_bounds, sm);
-                w.g.rc_corrector(&it.g_n, sm);
-            }
-        }
-        w.xb.newton_rhs(&it.x_n_bounds);
-        w.g.newton_rhs(&it.g_n);
-        let mut gx = w.r_x;
-        gemv_t_add(&t.C, &w.g.gm, &mut gx);
-        for i in 0..NX {
-            gx[i] += w.xb.gm[i];
-        }
-        w.gx = gx;
-    }
-
-    /// Slack and multiplier steps from the primal step.
-    fn recover(&mut self, qp: &OcpQp<N, NX, NU, NG, NGN>) {
-        let it = &self.iterate;
-        for k in 0..N {
-            let st = &qp.stages[k];
-            let w = &mut self.work.stages[k];
-            let mut dv = [0.0; NG];
-            gemv_add(&st.C, &w.dx, &mut dv);
-            gemv_add(&st.D, &w.du, &mut dv);
-            let (dx, du) = (w.dx, w.du);
-            w.ub.recover(&it.u_bounds[k], &du);
-            w.xb.recover(&it.x_bounds[k], &dx);
-            w.g.recover(&it.g[k], &dv);
-        }
-        let t = &qp.terminal;
-        let w = &mut self.work.term;
-        let mut dv = [0.0; NGN];
-        gemv_add(&t.C, &w.dx, &mut dv);
-        let dx = w.dx;
-        w.xb.recover(&it.x_n_bounds, &dx);
-        w.g.recover(&it.g_n, &dv);
     }
 
     /// Residual of the (unreduced) Newton system at the current step, written as the right-hand
@@ -778,33 +713,6 @@ impl<const N: usize, const NX: usize, const NU: usize, const NG: usize, const NG
         (rho_stat, rho_eq)
     }
 
-    fn max_step(&self, alpha_max: f64) -> f64 {
-        let it = &self.iterate;
-        let mut alpha = alpha_max;
-        for k in 0..N {
-            let w = &self.work.stages[k];
-            alpha = w.ub.max_step(&it.u_bounds[k], alpha);
-            alpha = w.xb.max_step(&it.x_bounds[k], alpha);
-            alpha = w.g.max_step(&it.g[k], alpha);
-        }
-        let w = &self.work.term;
-        alpha = w.xb.max_step(&it.x_n_bounds, alpha);
-        w.g.max_step(&it.g_n, alpha)
-    }
-
-    fn comp_after(&self, alpha: f64) -> f64 {
-        let it = &self.iterate;
-        let mut acc = 0.0;
-        for k in 0..N {
-            let w = &self.work.stages[k];
-            acc += w.ub.comp_after(&it.u_bounds[k], alpha)
-                + w.xb.comp_after(&it.x_bounds[k], alpha)
-                + w.g.comp_after(&it.g[k], alpha);
-        }
-        let w = &self.work.term;
-        acc + w.xb.comp_after(&it.x_n_bounds, alpha) + w.g.comp_after(&it.g_n, alpha)
-    }
-
     fn update(&mut self, alpha: f64) {
         let it = &mut self.iterate;
         for k in 0..N {
@@ -835,14 +743,18 @@ impl<const N: usize, const NX: usize, const NU: usize, const NG: usize, const NG
     /// Whether the current primal step is (numerically) a recession direction along which the
     /// objective decreases: `H d = 0`, `g' d < 0`, homogeneous dynamics, and `d` stays inside
     /// every present bound, all within `tol * (-g' d)` for `||d||_inf = 1`.
-    fn dual_infeasible(&self, qp: &OcpQp<N, NX, NU, NG, NGN>, tol: f64) -> bool {
-        let mut d_norm: f64 = 0.0;
-        for k in 0..N {
-            let w = &self.work.stages[k];
-            d_norm = d_norm.max(norm_inf(&w.dx)).max(norm_inf(&w.du));
+    fn dual_infeasible(&self, qp: &OcpQp<N, NX, NU, NG, NGN>, tol: f64, d_norm: f64) -> bool {
+        // Only a step that is large and at least half the iterate (a diverging iterate) is
+        // examined; this keeps the check off the normal path.
+        if !(d_norm > DUAL_INFEASIBLE_MIN_STEP && d_norm.is_finite()) {
+            return false;
         }
-        d_norm = d_norm.max(norm_inf(&self.work.term.dx));
-        if !(d_norm > 0.0 && d_norm.is_finite()) {
+        let it = &self.iterate;
+        let mut z_norm = norm_inf(&it.x_n);
+        for k in 0..N {
+            z_norm = z_norm.max(norm_inf(&it.x[k])).max(norm_inf(&it.u[k]));
+        }
+        if d_norm < 0.5 * z_norm {
             return false;
         }
         let inv = 1.0 / d_norm;

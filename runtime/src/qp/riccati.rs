@@ -20,10 +20,10 @@
 #![allow(clippy::needless_range_loop)]
 
 use super::OcpQp;
-use super::ipm::Work;
+use super::ipm::{QpIterate, Work};
 use crate::linalg::{
-    CholeskyError, Mat, cholesky, cholesky_solve, gemm_nn, gemm_tdn_add, gemm_tn_add, gemv_add,
-    gemv_t_add, symmetrize, zeros,
+    CholeskyError, Mat, gemm_nn, gemm_tdn_add, gemm_tn_add, gemv_add, gemv_t_add, ldlt, ldlt_solve,
+    norm_inf, symmetrize, zeros,
 };
 
 /// Smallest accepted Cholesky pivot, relative to `1 + |diagonal|`.
@@ -63,7 +63,7 @@ pub(crate) fn factor<
             rk[i][i] += sw.ub.w[i];
             rk[i][i] += reg * (1.0 + rk[i][i].abs());
         }
-        cholesky(&mut rk, &mut sw.inv_diag, PIVOT_MIN)?;
+        ldlt(&mut rk, &mut sw.inv_diag, PIVOT_MIN)?;
         sw.l = rk;
         if k == 0 {
             break;
@@ -80,7 +80,7 @@ pub(crate) fn factor<
             for i in 0..NU {
                 col[i] = sk[i][j];
             }
-            cholesky_solve(&sw.l, &sw.inv_diag, &mut col);
+            ldlt_solve(&sw.l, &sw.inv_diag, &mut col);
             for i in 0..NU {
                 sw.k[i][j] = -col[i];
             }
@@ -99,9 +99,46 @@ pub(crate) fn factor<
     Ok(())
 }
 
-/// Vector part: with the gradients `gx`, `gu`, `gx_N` and the offsets `e_k` in `work`,
-/// computes `dx`, `du`, `dpi` of every stage and `dx_N`; with `accumulate` the solution is added
-/// to the step already there (iterative refinement).
+/// Where the right-hand side of a vector solve comes from.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub(crate) enum Rhs {
+    /// Affine-scaling (predictor) step: complementarity target 0.
+    Predictor,
+    /// Mehrotra corrector with centring term `sigma mu`.
+    Corrector(f64),
+    /// The Newton-system residual stored in `gx`, `gu`, `e` (iterative refinement; the
+    /// inequality rows contribute nothing).
+    Stored,
+}
+
+/// What the forward sweep learns about the step it produced.
+#[derive(Clone, Copy, Debug, Default)]
+pub(crate) struct StepStats {
+    /// Largest step length keeping slacks and multipliers non-negative.
+    pub alpha_max: f64,
+    /// `sum (s + a ds)(lam + a dlam) = c0 + a c1 + a^2 c2`.
+    pub c0: f64,
+    /// See `c0`.
+    pub c1: f64,
+    /// See `c0`.
+    pub c2: f64,
+    /// `||(dx, du)||_inf`.
+    pub d_norm: f64,
+}
+
+impl StepStats {
+    /// `sum (s + alpha ds)(lam + alpha dlam)`.
+    pub(crate) fn comp_at(&self, alpha: f64) -> f64 {
+        self.c0 + alpha * (self.c1 + alpha * self.c2)
+    }
+}
+
+/// Vector part of the recursion, fused with the inequality algebra: the backward sweep forms
+/// the gradients of the reduced system from the residuals (`rhs`), the forward sweep produces
+/// `dx`, `du`, `dpi` and `dx_N` and recovers the slack and multiplier steps, starting the step
+/// length from `alpha_max`. With `accumulate` the solution is added to the step already there
+/// (iterative refinement).
+#[allow(clippy::too_many_lines)]
 pub(crate) fn solve<
     const N: usize,
     const NX: usize,
@@ -110,22 +147,73 @@ pub(crate) fn solve<
     const NGN: usize,
 >(
     qp: &OcpQp<N, NX, NU, NG, NGN>,
+    it: &QpIterate<N, NX, NU, NG, NGN>,
     work: &mut Work<N, NX, NU, NG, NGN>,
+    rhs: Rhs,
     accumulate: bool,
-) {
-    let mut p_vec = work.term.gx;
+    alpha_max: f64,
+) -> StepStats {
+    let sigma_mu = match rhs {
+        Rhs::Predictor => Some(None),
+        Rhs::Corrector(sm) => Some(Some(sm)),
+        Rhs::Stored => None,
+    };
+    // Terminal gradient.
+    let t = &qp.terminal;
+    let tw = &mut work.term;
+    let mut p_vec = match sigma_mu {
+        Some(sm) => {
+            let mut gm_x = [0.0; NX];
+            let mut gm_g = [0.0; NGN];
+            tw.xb.newton_rhs(&it.x_n_bounds, sm, &mut gm_x);
+            tw.g.newton_rhs(&it.g_n, sm, &mut gm_g);
+            let mut gx = tw.r_x;
+            gemv_t_add(&t.C, &gm_g, &mut gx);
+            for i in 0..NX {
+                gx[i] += gm_x[i];
+            }
+            gx
+        }
+        None => tw.gx,
+    };
     for k in (0..N).rev() {
         let st = &qp.stages[k];
         let sw = &mut work.stages[k];
+        // Stage gradients of the reduced system.
+        let (gu, gx) = match sigma_mu {
+            Some(sm) => {
+                let mut gm_u = [0.0; NU];
+                let mut gm_g = [0.0; NG];
+                sw.ub.newton_rhs(&it.u_bounds[k], sm, &mut gm_u);
+                sw.g.newton_rhs(&it.g[k], sm, &mut gm_g);
+                sw.e = sw.r_dyn;
+                let mut gu = sw.r_u;
+                gemv_t_add(&st.D, &gm_g, &mut gu);
+                for i in 0..NU {
+                    gu[i] += gm_u[i];
+                }
+                let mut gx = sw.r_x;
+                if k > 0 {
+                    let mut gm_x = [0.0; NX];
+                    sw.xb.newton_rhs(&it.x_bounds[k], sm, &mut gm_x);
+                    gemv_t_add(&st.C, &gm_g, &mut gx);
+                    for i in 0..NX {
+                        gx[i] += gm_x[i];
+                    }
+                }
+                (gu, gx)
+            }
+            None => (sw.gu, sw.gx),
+        };
         sw.p_vec_next = p_vec;
         // v = P e + p
         let mut v = p_vec;
         gemv_add(&sw.p_next, &sw.e, &mut v);
         // su = gu + B' v
-        let mut su = sw.gu;
+        let mut su = gu;
         gemv_t_add(&st.B, &v, &mut su);
         let mut kff = su;
-        cholesky_solve(&sw.l, &sw.inv_diag, &mut kff);
+        ldlt_solve(&sw.l, &sw.inv_diag, &mut kff);
         for i in 0..NU {
             sw.kff[i] = -kff[i];
         }
@@ -133,11 +221,15 @@ pub(crate) fn solve<
             break;
         }
         // p_k = gx + A' v + K' su
-        let mut p = sw.gx;
+        let mut p = gx;
         gemv_t_add(&st.A, &v, &mut p);
         gemv_t_add(&sw.k, &su, &mut p);
         p_vec = p;
     }
+    let mut stats = StepStats {
+        alpha_max,
+        ..StepStats::default()
+    };
     let mut dx = [0.0; NX];
     for k in 0..N {
         let st = &qp.stages[k];
@@ -164,13 +256,32 @@ pub(crate) fn solve<
             sw.du = du;
             sw.dpi = dpi;
         }
+        // Slack and multiplier steps of this stage.
+        let (tdx, tdu) = (sw.dx, sw.du);
+        let mut dv = [0.0; NG];
+        gemv_add(&st.C, &tdx, &mut dv);
+        gemv_add(&st.D, &tdu, &mut dv);
+        sw.ub.recover(&it.u_bounds[k], &tdu, &mut stats);
+        if k > 0 {
+            sw.xb.recover(&it.x_bounds[k], &tdx, &mut stats);
+        }
+        sw.g.recover(&it.g[k], &dv, &mut stats);
+        stats.d_norm = stats.d_norm.max(norm_inf(&tdx)).max(norm_inf(&tdu));
         dx = dxn;
     }
+    let tw = &mut work.term;
     if accumulate {
         for i in 0..NX {
-            work.term.dx[i] += dx[i];
+            tw.dx[i] += dx[i];
         }
     } else {
-        work.term.dx = dx;
+        tw.dx = dx;
     }
+    let tdx = tw.dx;
+    let mut dv = [0.0; NGN];
+    gemv_add(&t.C, &tdx, &mut dv);
+    tw.xb.recover(&it.x_n_bounds, &tdx, &mut stats);
+    tw.g.recover(&it.g_n, &dv, &mut stats);
+    stats.d_norm = stats.d_norm.max(norm_inf(&tdx));
+    stats
 }

@@ -1,1 +1,14 @@
 //! The trolley-collection robot program (perception, fork control, mission, simulator).
+//!
+//! - [`perception`]: the progressive perception chain of the paper: monocular keypoints → EPnP +
+//!   Levenberg-Marquardt → planar trolley pose (3-8 m); solid-state LiDAR → RANSAC back plane →
+//!   pose (0.3-2 m); the static-trolley filter and the camera/LiDAR hand-over.
+//! - [`control`]: the fork controller (draw-wire encoder feedback, grasp / block / fault
+//!   detection) and a simulated fork to test it against.
+//! - [`eval`]: the evaluations behind `trolley eval-perception` and `trolley eval-fork`.
+
+pub mod control;
+pub mod eval;
+pub mod perception;
+
+mod noise;

@@ -147,6 +147,55 @@ pub fn gemm_tdn_add<const K: usize, const R: usize, const C: usize>(
     }
 }
 
+/// Lower triangle (`j <= i`) of `out += A' B`, for a product known to be symmetric; the
+/// strict upper triangle of `out` is not touched.
+#[inline]
+pub fn gemm_tn_add_lower<const K: usize, const R: usize>(
+    a: &Mat<K, R>,
+    b: &Mat<K, R>,
+    out: &mut Mat<R, R>,
+) {
+    for l in 0..K {
+        for i in 0..R {
+            let ali = a[l][i];
+            for j in 0..=i {
+                out[i][j] += ali * b[l][j];
+            }
+        }
+    }
+}
+
+/// Lower triangle (`j <= i`) of `out += A' diag(w) A`.
+#[inline]
+pub fn gemm_tda_add_lower<const K: usize, const R: usize>(
+    a: &Mat<K, R>,
+    w: &[f64; K],
+    out: &mut Mat<R, R>,
+) {
+    for l in 0..K {
+        let wl = w[l];
+        if wl == 0.0 {
+            continue;
+        }
+        for i in 0..R {
+            let ali = a[l][i] * wl;
+            for j in 0..=i {
+                out[i][j] += ali * a[l][j];
+            }
+        }
+    }
+}
+
+/// Copies the strict lower triangle of `a` onto its upper triangle.
+#[inline]
+pub fn mirror_lower<const M: usize>(a: &mut Mat<M, M>) {
+    for i in 0..M {
+        for j in 0..i {
+            a[j][i] = a[i][j];
+        }
+    }
+}
+
 /// Why a Cholesky factorisation stopped.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub enum CholeskyError {

@@ -57,6 +57,7 @@ fn qp_box_active_bound_solved() {
     assert_close(it.x_n[0], 0.75, 1e-7);
     assert_close(it.u_bounds[0].lam_l[0], 0.5, 1e-7);
     assert_close(it.u_bounds[0].lam_u[0], 0.0, 0.0);
+    assert_close(it.u_bounds[0].signed()[0], -0.5, 1e-7);
     assert_close(s.info().objective, 5.0 / 16.0, 1e-7);
     let r = s.info().residuals;
     assert!(r.stat <= 1e-8 && r.eq <= 1e-8 && r.ineq <= 1e-8 && r.comp <= 1e-8);

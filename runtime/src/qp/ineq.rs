@@ -36,6 +36,19 @@ impl<const M: usize> IneqDuals<M> {
     }
 }
 
+impl<const M: usize> IneqDuals<M> {
+    /// `lam_u - lam_l`: the signed multiplier of each row, as it enters the Lagrangian
+    /// `f + (lam_u - lam_l)' v + ...` (positive when the upper bound is active).
+    #[must_use]
+    pub fn signed(&self) -> [f64; M] {
+        let mut out = [0.0; M];
+        for i in 0..M {
+            out[i] = self.lam_u[i] - self.lam_l[i];
+        }
+        out
+    }
+}
+
 impl<const M: usize> Default for IneqDuals<M> {
     fn default() -> Self {
         Self::new()
@@ -241,7 +254,7 @@ impl<const M: usize> IneqWork<M> {
 
     /// Slack and multiplier steps from the step `dv` of the constraint values. Lowers
     /// `stats.alpha_max` to the largest step keeping slacks and multipliers non-negative and
-    /// accumulates the complementarity polynomial `sum (s + a ds)(lam + a dlam)`.
+    /// accumulates the change of complementarity `sum (s + a ds)(lam + a dlam) - sum s lam`.
     pub(crate) fn recover(&mut self, d: &IneqDuals<M>, dv: &[f64; M], stats: &mut StepStats) {
         if !self.any {
             return;
@@ -250,7 +263,7 @@ impl<const M: usize> IneqWork<M> {
         // decreasing entry): multiplications by the stored inverses, and four independent
         // maxima. An absent side has rate `-0 * inf = NaN`, which never wins `rate > acc`.
         let mut rate = [0.0_f64; 4];
-        let (mut c0, mut c1, mut c2) = (0.0, 0.0, 0.0);
+        let (mut c1, mut c2) = (0.0, 0.0);
         let up = |acc: &mut f64, r: f64| {
             if r > *acc {
                 *acc = r;
@@ -269,7 +282,6 @@ impl<const M: usize> IneqWork<M> {
             up(&mut rate[1], -ds_u * self.inv_s_u[i]);
             up(&mut rate[2], -dlam_l * self.inv_lam_l[i]);
             up(&mut rate[3], -dlam_u * self.inv_lam_u[i]);
-            c0 += d.s_l[i] * d.lam_l[i] + d.s_u[i] * d.lam_u[i];
             c1 += d.s_l[i] * dlam_l + d.lam_l[i] * ds_l + d.s_u[i] * dlam_u + d.lam_u[i] * ds_u;
             c2 += ds_l * dlam_l + ds_u * dlam_u;
         }
@@ -280,7 +292,6 @@ impl<const M: usize> IneqWork<M> {
             stats.alpha_max
         };
         stats.alpha_max = alpha;
-        stats.c0 += c0;
         stats.c1 += c1;
         stats.c2 += c2;
     }

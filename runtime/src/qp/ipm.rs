@@ -192,8 +192,6 @@ struct Summary {
     mult_stat: f64,
     /// `||(pi, lam)||_inf`.
     y_norm: f64,
-    /// `e' pi + lb' lam_l - ub' lam_u`: value of a Farkas certificate.
-    farkas: f64,
     /// Largest Newton weight `lam / s`.
     w_max: f64,
 }
@@ -335,7 +333,7 @@ impl<const N: usize, const NX: usize, const NU: usize, const NG: usize, const NG
             if primal_ok && sum.stat <= tol_stat && mu <= set.tol_comp {
                 return QpStatus::Solved;
             }
-            if !primal_ok && sum.farkas > 0.0 && sum.mult_stat <= set.tol_infeas * sum.farkas {
+            if !primal_ok && self.farkas_certificate(qp, sum.mult_stat, set.tol_infeas) {
                 return QpStatus::PrimalInfeasible;
             }
             // Residuals (not complementarity, which grows on infeasible problems) that grow far
@@ -379,7 +377,7 @@ impl<const N: usize, const NX: usize, const NU: usize, const NG: usize, const NG
                 1.0,
             );
             let (alpha, d_norm) = if m > 0 {
-                let mu_aff = aff.comp_at(aff.alpha_max) * inv_m;
+                let mu_aff = (sum.comp + aff.comp_change(aff.alpha_max)) * inv_m;
                 let ratio = if mu > 0.0 { mu_aff / mu } else { 0.0 };
                 let sigma = (ratio * ratio * ratio).clamp(0.0, 1.0);
                 // Corrector with centring.
@@ -518,6 +516,32 @@ impl<const N: usize, const NX: usize, const NU: usize, const NG: usize, const NG
     }
 
     /// All residuals of the current iterate, stored in the work stages, and their norms.
+    /// Whether the multipliers certify primal infeasibility (Farkas): with
+    /// `mult_stat = ||E' pi + D' (lam_l - lam_u)||` from [`Self::residuals`], the value
+    /// `e' pi + lb' lam_l - ub' lam_u` must be positive and `mult_stat <= tol * value`.
+    fn farkas_certificate(&self, qp: &OcpQp<N, NX, NU, NG, NGN>, mult_stat: f64, tol: f64) -> bool {
+        let it = &self.iterate;
+        let mut value = 0.0;
+        for k in 0..N {
+            let st = &qp.stages[k];
+            let w = &self.work.stages[k];
+            let mut e = st.b;
+            let mut offset = [0.0; NG];
+            if k == 0 {
+                gemv_add(&st.A, &qp.x0, &mut e);
+                gemv_add(&st.C, &qp.x0, &mut offset);
+            }
+            value += dot(&it.pi[k], &e)
+                + w.ub.farkas_value(&it.u_bounds[k], &[0.0; NU])
+                + w.xb.farkas_value(&it.x_bounds[k], &[0.0; NX])
+                + w.g.farkas_value(&it.g[k], &offset);
+        }
+        let w = &self.work.term;
+        value +=
+            w.xb.farkas_value(&it.x_n_bounds, &[0.0; NX]) + w.g.farkas_value(&it.g_n, &[0.0; NGN]);
+        value > 0.0 && mult_stat <= tol * value
+    }
+
     fn residuals(&mut self, qp: &OcpQp<N, NX, NU, NG, NGN>) -> Summary {
         let it = &self.iterate;
         let mut s = Summary::default();
@@ -583,7 +607,6 @@ impl<const N: usize, const NX: usize, const NU: usize, const NG: usize, const NG
             }
             // Dynamics A x + B u + b - x_next, and the certificate value.
             let x_next = it.x.get(k + 1).unwrap_or(&it.x_n);
-            let mut e = st.b;
             let mut rd = st.b;
             gemv_add(&st.A, x, &mut rd);
             gemv_add(&st.B, u, &mut rd);
@@ -592,15 +615,6 @@ impl<const N: usize, const NX: usize, const NU: usize, const NG: usize, const NG
             }
             s.eq = s.eq.max(norm_inf(&rd));
             w.r_dyn = rd;
-            let mut offset = [0.0; NG];
-            if k == 0 {
-                gemv_add(&st.A, x, &mut e);
-                gemv_add(&st.C, x, &mut offset);
-            }
-            s.farkas += dot(pi, &e)
-                + w.ub.farkas_value(&it.u_bounds[k], &[0.0; NU])
-                + w.xb.farkas_value(&it.x_bounds[k], &[0.0; NX])
-                + w.g.farkas_value(&it.g[k], &offset);
             pi_prev = *pi;
         }
         let t = &qp.terminal;
@@ -633,8 +647,6 @@ impl<const N: usize, const NX: usize, const NU: usize, const NG: usize, const NG
         s.stat_scale = s.stat_scale.max(s.mult_stat);
         s.stat = s.stat.max(norm_inf(&rx));
         w.r_x = rx;
-        s.farkas +=
-            w.xb.farkas_value(&it.x_n_bounds, &[0.0; NX]) + w.g.farkas_value(&it.g_n, &[0.0; NGN]);
         s
     }
 

@@ -22,8 +22,8 @@
 use super::OcpQp;
 use super::ipm::{QpIterate, Work};
 use crate::linalg::{
-    CholeskyError, Mat, gemm_nn, gemm_tdn_add, gemm_tn_add, gemv_add, gemv_t_add, ldlt, ldlt_solve,
-    norm_inf, symmetrize, zeros,
+    CholeskyError, Mat, gemm_nn, gemm_tda_add_lower, gemm_tdn_add, gemm_tn_add,
+    gemm_tn_add_lower, gemv_add, gemv_t_add, ldlt, ldlt_solve, mirror_lower, norm_inf, zeros,
 };
 
 /// Smallest accepted Cholesky pivot, relative to `1 + |diagonal|`.
@@ -45,10 +45,11 @@ pub(crate) fn factor<
     let t = &qp.terminal;
     let tw = &mut work.term;
     let mut p_next = t.Q;
-    gemm_tdn_add(&t.C, &tw.g.w, &t.C, &mut p_next);
+    gemm_tda_add_lower(&t.C, &tw.g.w, &mut p_next);
     for i in 0..NX {
         p_next[i][i] += tw.xb.w[i];
     }
+    mirror_lower(&mut p_next);
     for k in (0..N).rev() {
         let st = &qp.stages[k];
         let sw = &mut work.stages[k];
@@ -56,9 +57,10 @@ pub(crate) fn factor<
         let mut pb: Mat<NX, NU> = zeros();
         gemm_nn(&p_next, &st.B, &mut pb);
         // Rk = R + B' P B + D' W D + diag(w_u), then + reg (1 + |Rk_ii|) on the diagonal.
+        // Only the lower triangle is formed: the factorisation reads nothing else.
         let mut rk = st.R;
-        gemm_tn_add(&st.B, &pb, &mut rk);
-        gemm_tdn_add(&st.D, &sw.g.w, &st.D, &mut rk);
+        gemm_tn_add_lower(&st.B, &pb, &mut rk);
+        gemm_tda_add_lower(&st.D, &sw.g.w, &mut rk);
         for i in 0..NU {
             rk[i][i] += sw.ub.w[i];
             rk[i][i] += reg * (1.0 + rk[i][i].abs());
@@ -86,14 +88,15 @@ pub(crate) fn factor<
             }
         }
         // P_k = Q + A' P A + C' W C + diag(w_x) + Sk' K
+        // Lower triangle of the symmetric sum, then mirrored.
         let mut p = st.Q;
-        gemm_tn_add(&st.A, &pa, &mut p);
-        gemm_tdn_add(&st.C, &sw.g.w, &st.C, &mut p);
+        gemm_tn_add_lower(&st.A, &pa, &mut p);
+        gemm_tda_add_lower(&st.C, &sw.g.w, &mut p);
         for i in 0..NX {
             p[i][i] += sw.xb.w[i];
         }
-        gemm_tn_add(&sk, &sw.k, &mut p);
-        symmetrize(&mut p);
+        gemm_tn_add_lower(&sk, &sw.k, &mut p);
+        mirror_lower(&mut p);
         p_next = p;
     }
     Ok(())
@@ -116,20 +119,18 @@ pub(crate) enum Rhs {
 pub(crate) struct StepStats {
     /// Largest step length keeping slacks and multipliers non-negative.
     pub alpha_max: f64,
-    /// `sum (s + a ds)(lam + a dlam) = c0 + a c1 + a^2 c2`.
-    pub c0: f64,
-    /// See `c0`.
+    /// `sum (s + a ds)(lam + a dlam) - sum s lam = a c1 + a^2 c2`.
     pub c1: f64,
-    /// See `c0`.
+    /// See `c1`.
     pub c2: f64,
     /// `||(dx, du)||_inf`.
     pub d_norm: f64,
 }
 
 impl StepStats {
-    /// `sum (s + alpha ds)(lam + alpha dlam)`.
-    pub(crate) fn comp_at(&self, alpha: f64) -> f64 {
-        self.c0 + alpha * (self.c1 + alpha * self.c2)
+    /// `sum (s + alpha ds)(lam + alpha dlam) - sum s lam`.
+    pub(crate) fn comp_change(&self, alpha: f64) -> f64 {
+        alpha * (self.c1 + alpha * self.c2)
     }
 }
 

@@ -58,8 +58,10 @@ impl<const M: usize> Default for IneqDuals<M> {
 /// Working data of one block: masks, finite bounds, residuals and the Newton step.
 #[derive(Clone, Copy, Debug)]
 pub(crate) struct IneqWork<const M: usize> {
-    /// Whether any side of the block is present; an empty block is skipped by every pass.
-    pub any: bool,
+    /// Whether a lower side is present in some row; if not, every pass skips the lower sides.
+    pub any_l: bool,
+    /// Whether an upper side is present in some row.
+    pub any_u: bool,
     /// 1 where the lower bound is present, else 0.
     pub on_l: [f64; M],
     /// 1 where the upper bound is present, else 0.
@@ -115,7 +117,8 @@ pub(crate) struct EmptyBox;
 impl<const M: usize> IneqWork<M> {
     pub(crate) const fn new() -> Self {
         Self {
-            any: false,
+            any_l: false,
+            any_u: false,
             on_l: [0.0; M],
             on_u: [0.0; M],
             lb: [0.0; M],
@@ -158,11 +161,26 @@ impl<const M: usize> IneqWork<M> {
             self.ub[i] = if has_u { u } else { 0.0 };
             count += usize::from(has_l) + usize::from(has_u);
         }
-        // An empty block is never touched again in this solve: clear what the passes read.
-        self.any = count > 0;
-        if !self.any {
-            *self = Self::new();
+        // Sides absent in every row are never touched again in this solve: give their arrays
+        // the neutral values (residual, steps 0, inverse slack 1, inverse multiplier inf).
+        let any_l = self.on_l.iter().any(|&o| o > 0.0);
+        let any_u = self.on_u.iter().any(|&o| o > 0.0);
+        let fresh = Self::new();
+        if !any_l {
+            (self.r_l, self.rc_l, self.ds_l, self.dlam_l) =
+                (fresh.r_l, fresh.rc_l, fresh.ds_l, fresh.dlam_l);
+            (self.inv_s_l, self.inv_lam_l) = (fresh.inv_s_l, fresh.inv_lam_l);
         }
+        if !any_u {
+            (self.r_u, self.rc_u, self.ds_u, self.dlam_u) =
+                (fresh.r_u, fresh.rc_u, fresh.ds_u, fresh.dlam_u);
+            (self.inv_s_u, self.inv_lam_u) = (fresh.inv_s_u, fresh.inv_lam_u);
+        }
+        if !(any_l || any_u) {
+            self.w = fresh.w;
+        }
+        self.any_l = any_l;
+        self.any_u = any_u;
         Ok(count)
     }
 
@@ -193,10 +211,23 @@ impl<const M: usize> IneqWork<M> {
 
     /// Residuals at the values `v` and the Newton weights `lam / s` of both sides.
     pub(crate) fn residuals(&mut self, d: &IneqDuals<M>, v: &[f64; M]) -> BlockStats {
-        let mut st = BlockStats::default();
-        if !self.any {
-            return st;
+        match (self.any_l, self.any_u) {
+            (true, true) => self.residuals_sides::<true, true>(d, v),
+            (true, false) => self.residuals_sides::<true, false>(d, v),
+            (false, true) => self.residuals_sides::<false, true>(d, v),
+            (false, false) => BlockStats::default(),
         }
+    }
+
+    /// [`IneqWork::residuals`] for a block whose lower (`L`) / upper (`U`) sides are present
+    /// in at least one row; the other side's arrays keep their neutral values.
+    #[inline(always)]
+    fn residuals_sides<const L: bool, const U: bool>(
+        &mut self,
+        d: &IneqDuals<M>,
+        v: &[f64; M],
+    ) -> BlockStats {
+        let mut st = BlockStats::default();
         // `if b > a` maxima (a NaN never wins them; `comp` still carries it).
         let up = |acc: &mut f64, b: f64| {
             if b > *acc {
@@ -204,21 +235,29 @@ impl<const M: usize> IneqWork<M> {
             }
         };
         for i in 0..M {
-            let r_l = self.on_l[i] * (v[i] - self.lb[i] - d.s_l[i]);
-            let r_u = self.on_u[i] * (self.ub[i] - v[i] - d.s_u[i]);
-            self.r_l[i] = r_l;
-            self.r_u[i] = r_u;
-            up(&mut st.r_max, r_l.abs());
-            up(&mut st.r_max, r_u.abs());
-            st.comp += d.s_l[i] * d.lam_l[i] + d.s_u[i] * d.lam_u[i] + (r_l + r_u) * 0.0;
-            up(&mut st.lam_max, d.lam_l[i]);
-            up(&mut st.lam_max, d.lam_u[i]);
-            let (inv_l, inv_u) = (1.0 / d.s_l[i], 1.0 / d.s_u[i]);
-            self.inv_s_l[i] = inv_l;
-            self.inv_s_u[i] = inv_u;
-            self.inv_lam_l[i] = 1.0 / d.lam_l[i];
-            self.inv_lam_u[i] = 1.0 / d.lam_u[i];
-            let w = d.lam_l[i] * inv_l + d.lam_u[i] * inv_u;
+            let mut w = 0.0;
+            if L {
+                let r_l = self.on_l[i] * (v[i] - self.lb[i] - d.s_l[i]);
+                self.r_l[i] = r_l;
+                up(&mut st.r_max, r_l.abs());
+                st.comp += d.s_l[i] * d.lam_l[i] + r_l * 0.0;
+                up(&mut st.lam_max, d.lam_l[i]);
+                let inv = 1.0 / d.s_l[i];
+                self.inv_s_l[i] = inv;
+                self.inv_lam_l[i] = 1.0 / d.lam_l[i];
+                w += d.lam_l[i] * inv;
+            }
+            if U {
+                let r_u = self.on_u[i] * (self.ub[i] - v[i] - d.s_u[i]);
+                self.r_u[i] = r_u;
+                up(&mut st.r_max, r_u.abs());
+                st.comp += d.s_u[i] * d.lam_u[i] + r_u * 0.0;
+                up(&mut st.lam_max, d.lam_u[i]);
+                let inv = 1.0 / d.s_u[i];
+                self.inv_s_u[i] = inv;
+                self.inv_lam_u[i] = 1.0 / d.lam_u[i];
+                w += d.lam_u[i] * inv;
+            }
             self.w[i] = w;
             up(&mut st.w_max, w);
         }
@@ -236,19 +275,43 @@ impl<const M: usize> IneqWork<M> {
         sigma_mu: Option<f64>,
         gm: &mut [f64; M],
     ) {
-        if !self.any {
-            return;
+        let (corr, sm) = match sigma_mu {
+            Some(sm) => (true, sm),
+            None => (false, 0.0),
+        };
+        match (self.any_l, self.any_u) {
+            (true, true) => self.newton_rhs_sides::<true, true>(d, corr, sm, gm),
+            (true, false) => self.newton_rhs_sides::<true, false>(d, corr, sm, gm),
+            (false, true) => self.newton_rhs_sides::<false, true>(d, corr, sm, gm),
+            (false, false) => {}
         }
+    }
+
+    #[inline(always)]
+    fn newton_rhs_sides<const L: bool, const U: bool>(
+        &mut self,
+        d: &IneqDuals<M>,
+        corrector: bool,
+        sigma_mu: f64,
+        gm: &mut [f64; M],
+    ) {
+        // The corrector terms are multiplied in rather than branched on.
+        let c = if corrector { 1.0 } else { 0.0 };
         for i in 0..M {
-            let (mut rc_l, mut rc_u) = (d.s_l[i] * d.lam_l[i], d.s_u[i] * d.lam_u[i]);
-            if let Some(sm) = sigma_mu {
-                rc_l += self.ds_l[i] * self.dlam_l[i] - self.on_l[i] * sm;
-                rc_u += self.ds_u[i] * self.dlam_u[i] - self.on_u[i] * sm;
+            let mut g = 0.0;
+            if L {
+                let rc = d.s_l[i] * d.lam_l[i]
+                    + c * (self.ds_l[i] * self.dlam_l[i] - self.on_l[i] * sigma_mu);
+                self.rc_l[i] = rc;
+                g += (rc + d.lam_l[i] * self.r_l[i]) * self.inv_s_l[i];
             }
-            self.rc_l[i] = rc_l;
-            self.rc_u[i] = rc_u;
-            gm[i] = (rc_l + d.lam_l[i] * self.r_l[i]) * self.inv_s_l[i]
-                - (rc_u + d.lam_u[i] * self.r_u[i]) * self.inv_s_u[i];
+            if U {
+                let rc = d.s_u[i] * d.lam_u[i]
+                    + c * (self.ds_u[i] * self.dlam_u[i] - self.on_u[i] * sigma_mu);
+                self.rc_u[i] = rc;
+                g -= (rc + d.lam_u[i] * self.r_u[i]) * self.inv_s_u[i];
+            }
+            gm[i] = g;
         }
     }
 
@@ -256,12 +319,25 @@ impl<const M: usize> IneqWork<M> {
     /// `stats.alpha_max` to the largest step keeping slacks and multipliers non-negative and
     /// accumulates the change of complementarity `sum (s + a ds)(lam + a dlam) - sum s lam`.
     pub(crate) fn recover(&mut self, d: &IneqDuals<M>, dv: &[f64; M], stats: &mut StepStats) {
-        if !self.any {
-            return;
+        match (self.any_l, self.any_u) {
+            (true, true) => self.recover_sides::<true, true>(d, dv, stats),
+            (true, false) => self.recover_sides::<true, false>(d, dv, stats),
+            (false, true) => self.recover_sides::<false, true>(d, dv, stats),
+            (false, false) => {}
         }
+    }
+
+    #[inline(always)]
+    fn recover_sides<const L: bool, const U: bool>(
+        &mut self,
+        d: &IneqDuals<M>,
+        dv: &[f64; M],
+        stats: &mut StepStats,
+    ) {
         // The step to the boundary is `1 / max rate` with `rate = -dv / v` (positive for a
-        // decreasing entry): multiplications by the stored inverses, and four independent
-        // maxima. An absent side has rate `-0 * inf = NaN`, which never wins `rate > acc`.
+        // decreasing entry): multiplications by the stored inverses, and independent maxima.
+        // An absent side in a present block has rate `-0 * inf = NaN`, which never wins
+        // `rate > acc`.
         let mut rate = [0.0_f64; 4];
         let (mut c1, mut c2) = (0.0, 0.0);
         let up = |acc: &mut f64, r: f64| {
@@ -270,42 +346,48 @@ impl<const M: usize> IneqWork<M> {
             }
         };
         for i in 0..M {
-            let ds_l = self.on_l[i] * dv[i] + self.r_l[i];
-            let ds_u = self.r_u[i] - self.on_u[i] * dv[i];
-            let dlam_l = -(self.rc_l[i] + d.lam_l[i] * ds_l) * self.inv_s_l[i];
-            let dlam_u = -(self.rc_u[i] + d.lam_u[i] * ds_u) * self.inv_s_u[i];
-            self.ds_l[i] = ds_l;
-            self.ds_u[i] = ds_u;
-            self.dlam_l[i] = dlam_l;
-            self.dlam_u[i] = dlam_u;
-            up(&mut rate[0], -ds_l * self.inv_s_l[i]);
-            up(&mut rate[1], -ds_u * self.inv_s_u[i]);
-            up(&mut rate[2], -dlam_l * self.inv_lam_l[i]);
-            up(&mut rate[3], -dlam_u * self.inv_lam_u[i]);
-            c1 += d.s_l[i] * dlam_l + d.lam_l[i] * ds_l + d.s_u[i] * dlam_u + d.lam_u[i] * ds_u;
-            c2 += ds_l * dlam_l + ds_u * dlam_u;
+            if L {
+                let ds = self.on_l[i] * dv[i] + self.r_l[i];
+                let dlam = -(self.rc_l[i] + d.lam_l[i] * ds) * self.inv_s_l[i];
+                self.ds_l[i] = ds;
+                self.dlam_l[i] = dlam;
+                up(&mut rate[0], -ds * self.inv_s_l[i]);
+                up(&mut rate[2], -dlam * self.inv_lam_l[i]);
+                c1 += d.s_l[i] * dlam + d.lam_l[i] * ds;
+                c2 += ds * dlam;
+            }
+            if U {
+                let ds = self.r_u[i] - self.on_u[i] * dv[i];
+                let dlam = -(self.rc_u[i] + d.lam_u[i] * ds) * self.inv_s_u[i];
+                self.ds_u[i] = ds;
+                self.dlam_u[i] = dlam;
+                up(&mut rate[1], -ds * self.inv_s_u[i]);
+                up(&mut rate[3], -dlam * self.inv_lam_u[i]);
+                c1 += d.s_u[i] * dlam + d.lam_u[i] * ds;
+                c2 += ds * dlam;
+            }
         }
         let r = rate[0].max(rate[1]).max(rate[2].max(rate[3]));
-        let alpha = if r * stats.alpha_max > 1.0 {
-            1.0 / r
-        } else {
-            stats.alpha_max
-        };
-        stats.alpha_max = alpha;
+        if r * stats.alpha_max > 1.0 {
+            stats.alpha_max = 1.0 / r;
+        }
         stats.c1 += c1;
         stats.c2 += c2;
     }
 
     /// Takes the step.
     pub(crate) fn update(&self, d: &mut IneqDuals<M>, alpha: f64) {
-        if !self.any {
-            return;
+        if self.any_l {
+            for i in 0..M {
+                d.s_l[i] += alpha * self.ds_l[i];
+                d.lam_l[i] += alpha * self.dlam_l[i];
+            }
         }
-        for i in 0..M {
-            d.s_l[i] += alpha * self.ds_l[i];
-            d.s_u[i] += alpha * self.ds_u[i];
-            d.lam_l[i] += alpha * self.dlam_l[i];
-            d.lam_u[i] += alpha * self.dlam_u[i];
+        if self.any_u {
+            for i in 0..M {
+                d.s_u[i] += alpha * self.ds_u[i];
+                d.lam_u[i] += alpha * self.dlam_u[i];
+            }
         }
     }
 

@@ -22,8 +22,8 @@
 use super::OcpQp;
 use super::ipm::{QpIterate, Work};
 use crate::linalg::{
-    CholeskyError, Mat, gemm_nn, gemm_tda_add_lower, gemm_tdn_add, gemm_tn_add,
-    gemm_tn_add_lower, gemv_add, gemv_t_add, ldlt, ldlt_solve, mirror_lower, norm_inf, zeros,
+    CholeskyError, Mat, gemm_nn, gemm_tda_add_lower, gemm_tdn_add, gemm_tn_add, gemm_tn_add_lower,
+    gemv_add, gemv_t_add, ldlt, ldlt_solve, mirror_lower, norm_inf, zeros,
 };
 
 /// Smallest accepted Cholesky pivot, relative to `1 + |diagonal|`.

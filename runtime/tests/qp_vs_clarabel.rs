@@ -1,8 +1,10 @@
 //! The Riccati IPM against the Clarabel reference on random OCP-QPs of assorted sizes
 //! (feature `std`): objective within 1e-6 relative, primal trajectory within 1e-5, on feasible
 //! problems of every [`Shape`] (including duplicated rows, `lower == upper` rows and constraints
-//! active at the solution with a zero multiplier); random infeasible problems reported as
-//! `PrimalInfeasible` by both.
+//! active at the solution with a zero multiplier), costates compared on the nondegenerate
+//! ones; random infeasible problems reported as `PrimalInfeasible` and random unbounded ones as
+//! `DualInfeasible` by both; a primal-dual warm start from each solution converges in at most 3
+//! iterations.
 #![allow(non_snake_case, clippy::needless_range_loop)]
 
 mod common;
@@ -140,6 +142,18 @@ fn check_feasible<
         );
         let gap = primal_gap(&solver, &reference);
         assert!(gap <= 1e-5, "case {case} ({shape:?}): primal gap {gap:e}");
+        if shape == Shape::Plain && !weak {
+            // Nondegenerate problems have unique costates: they must agree too (this pins the
+            // sign convention of `pi` that an SQP relies on).
+            let mut dual_gap: f64 = 0.0;
+            for k in 0..N {
+                for i in 0..NX {
+                    let (a, b) = (solver.iterate().pi[k][i], reference.pi[k][i]);
+                    dual_gap = dual_gap.max((a - b).abs() / (1.0 + b.abs()));
+                }
+            }
+            assert!(dual_gap <= 1e-4, "case {case}: costate gap {dual_gap:e}");
+        }
         let cold_iters = info.iterations;
         assert_eq!(solver.solve(&qp, WarmStart::PrimalDual), QpStatus::Solved);
         assert!(
@@ -242,6 +256,54 @@ fn check_infeasible<
     }
 }
 
+/// Makes input 0 of a random stage free, uncosted in its square and decoupled from everything
+/// else, with a linear cost pulling it to -inf: the objective is unbounded below.
+fn check_unbounded<
+    const N: usize,
+    const NX: usize,
+    const NU: usize,
+    const NG: usize,
+    const NGN: usize,
+>(
+    seed: u64,
+    count: usize,
+) {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let mut solver = QpSolver::<N, NX, NU, NG, NGN>::new(QpSettings::default()).expect("valid");
+    for case in 0..count {
+        let mut qp: OcpQp<N, NX, NU, NG, NGN> = random_qp(&mut rng, Shape::Plain);
+        let k = rng.random_range(0..N);
+        let st = &mut qp.stages[k];
+        for j in 0..NU {
+            st.R[0][j] = 0.0;
+            st.R[j][0] = 0.0;
+        }
+        st.S[0] = [0.0; NX];
+        for i in 0..NX {
+            st.B[i][0] = 0.0;
+        }
+        for i in 0..NG {
+            st.D[i][0] = 0.0;
+        }
+        st.u_lb[0] = f64::NEG_INFINITY;
+        st.u_ub[0] = f64::INFINITY;
+        st.r[0] = 1.0;
+        let reference = solve_reference(&qp);
+        assert_eq!(
+            reference.status,
+            QpStatus::DualInfeasible,
+            "Clarabel, case {case}"
+        );
+        let status = solver.solve(&qp, WarmStart::Cold);
+        assert_eq!(
+            status,
+            QpStatus::DualInfeasible,
+            "unbounded case {case} N={N}: {:?}",
+            solver.info()
+        );
+    }
+}
+
 macro_rules! suite {
     ($name:ident, $seed:literal, N = $n:literal, NX = $nx:literal, NU = $nu:literal,
      NG = $ng:literal, NGN = $ngn:literal, feasible = $count:literal, infeasible = $inf:literal) => {
@@ -256,11 +318,16 @@ macro_rules! suite {
             fn reports_random_infeasible_qps() {
                 super::check_infeasible::<$n, $nx, $nu, $ng, $ngn>($seed + 1000, $inf);
             }
+
+            #[test]
+            fn reports_random_unbounded_qps() {
+                super::check_unbounded::<$n, $nx, $nu, $ng, $ngn>($seed + 2000, 3);
+            }
         }
     };
 }
 
-// 8 sizes x 30 feasible QPs = 240 comparisons, 48 infeasible QPs.
+// 8 sizes x 30 feasible QPs = 240 comparisons, 48 infeasible and 24 unbounded QPs.
 suite!(
     n1_nx1_nu1,
     1,

@@ -35,7 +35,7 @@ fn main() {
     let settings = QpSettings::default().with_tol(TOL);
     let mut solver = Box::new(QpSolver::<40, 3, 3, 9, 0>::new(settings).expect("valid settings"));
     let (mut t_ipm, mut t_warm, mut t_cl, mut t_cl_solve) = (vec![], vec![], vec![], vec![]);
-    let (mut it_ipm, mut it_cl, mut worst_obj) = (vec![], vec![], 0.0_f64);
+    let (mut it_ipm, mut it_warm, mut it_cl, mut worst_obj) = (vec![], vec![], vec![], 0.0_f64);
     for _ in 0..INSTANCES {
         let qp = common::dock_qp(&mut rng);
         // Riccati IPM, cold: best of REPEATS runs (the solve is deterministic).
@@ -64,6 +64,7 @@ fn main() {
             best = best.min(t0.elapsed().as_secs_f64());
         }
         t_warm.push(best);
+        it_warm.push(f64::from(solver.info().iterations));
         if ipm_only {
             continue;
         }
@@ -103,8 +104,10 @@ fn main() {
         median(&mut it_ipm)
     );
     println!(
-        "Riccati IPM warm (1%)   median {:8.1} us  (primal-dual start from the unperturbed solution)",
-        warm * 1e6
+        "Riccati IPM warm (1%)   median {:8.1} us  ({} iterations median; primal-dual start from \
+         the solution before a 1% change of r)",
+        warm * 1e6,
+        median(&mut it_warm)
     );
     println!(
         "Clarabel setup + solve  median {:8.1} us  ({} iterations median)",

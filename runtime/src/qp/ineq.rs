@@ -105,8 +105,6 @@ pub(crate) struct BlockStats {
     pub r_max: f64,
     /// `sum s lam`.
     pub comp: f64,
-    /// Largest multiplier.
-    pub lam_max: f64,
     /// Largest weight `lam / s`.
     pub w_max: f64,
 }
@@ -241,7 +239,6 @@ impl<const M: usize> IneqWork<M> {
                 self.r_l[i] = r_l;
                 up(&mut st.r_max, r_l.abs());
                 st.comp += d.s_l[i] * d.lam_l[i] + r_l * 0.0;
-                up(&mut st.lam_max, d.lam_l[i]);
                 let inv = 1.0 / d.s_l[i];
                 self.inv_s_l[i] = inv;
                 self.inv_lam_l[i] = 1.0 / d.lam_l[i];
@@ -252,7 +249,6 @@ impl<const M: usize> IneqWork<M> {
                 self.r_u[i] = r_u;
                 up(&mut st.r_max, r_u.abs());
                 st.comp += d.s_u[i] * d.lam_u[i] + r_u * 0.0;
-                up(&mut st.lam_max, d.lam_u[i]);
                 let inv = 1.0 / d.s_u[i];
                 self.inv_s_u[i] = inv;
                 self.inv_lam_u[i] = 1.0 / d.lam_u[i];

@@ -190,8 +190,6 @@ struct Summary {
     comp: f64,
     /// `||E' pi + D' (lam_l - lam_u)||`: stationarity without the objective.
     mult_stat: f64,
-    /// `||(pi, lam)||_inf`.
-    y_norm: f64,
     /// Largest Newton weight `lam / s`.
     w_max: f64,
 }
@@ -200,7 +198,6 @@ impl Summary {
     fn absorb(&mut self, b: BlockStats) {
         self.ineq = self.ineq.max(b.r_max);
         self.comp += b.comp;
-        self.y_norm = self.y_norm.max(b.lam_max);
         self.w_max = self.w_max.max(b.w_max);
     }
 }
@@ -208,7 +205,12 @@ impl Summary {
 /// Riccati-based primal-dual interior-point solver for [`OcpQp`], with all storage inline.
 ///
 /// `size_of::<QpSolver<40, 3, 3, 9, 0>>()` (the dock QP) is 128 456 bytes (measured by the
-/// test `workspace_sizes_are_documented`), of which [`QpIterate`] is 22 200.
+/// test `workspace_sizes_are_documented`), of which [`QpIterate`] is 22 200. [`QpSolver::new`]
+/// returns it by value: on a small stack, build it once into a `static` or a long-lived frame.
+///
+/// Typical use per QP: write the data into an [`OcpQp`] in place, optionally write a starting
+/// point into [`QpSolver::iterate_mut`], call [`QpSolver::solve`], read [`QpSolver::iterate`]
+/// and [`QpSolver::info`].
 #[derive(Clone, Copy, Debug)]
 pub struct QpSolver<
     const N: usize,
@@ -562,7 +564,6 @@ impl<const N: usize, const NX: usize, const NU: usize, const NG: usize, const NG
             for b in blocks {
                 s.absorb(b);
             }
-            s.y_norm = s.y_norm.max(norm_inf(pi));
             // Signed multipliers (lam_l - lam_u) of each block.
             let lam_u = signed(&it.u_bounds[k]);
             let lam_x = signed(&it.x_bounds[k]);

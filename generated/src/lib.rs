@@ -39,3 +39,39 @@ pub use approach::Approach;
 pub use approach_n20::ApproachN20;
 pub use dock::Dock;
 pub use dock_n20::DockN20;
+
+/// Number of obstacle slots of every trolley problem (unused slots are parked far away).
+pub const OBSTACLES: usize = 8;
+
+// The packing below must follow `defs/trolley.rs`; a changed definition stops the build here.
+const _: () = assert!(approach::NP == 3 + 3 * OBSTACLES && dock::NP == approach::NP + 2);
+
+/// An obstacle slot that no real obstacle uses: far away and tiny.
+pub const PARKED_OBSTACLE: [f64; 3] = [1e3, 1e3, 0.1];
+
+/// The parameter vector of the approach problems: the goal `(xg, yg, thg)`, then each
+/// obstacle `(xo, yo, r)`, in the order of `approach::PARAMETER_NAMES`.
+pub fn approach_parameters(
+    goal: [f64; 3],
+    obstacles: &[[f64; 3]; OBSTACLES],
+) -> [f64; approach::NP] {
+    let mut p = [0.0; approach::NP];
+    p[..3].copy_from_slice(&goal);
+    for (slot, o) in p[3..].chunks_exact_mut(3).zip(obstacles) {
+        slot.copy_from_slice(o);
+    }
+    p
+}
+
+/// The parameter vector of the dock problems: as [`approach_parameters`], then the trolley
+/// point `(xt, yt)` the field of view is kept on, in the order of `dock::PARAMETER_NAMES`.
+pub fn dock_parameters(
+    goal: [f64; 3],
+    obstacles: &[[f64; 3]; OBSTACLES],
+    target: [f64; 2],
+) -> [f64; dock::NP] {
+    let mut p = [0.0; dock::NP];
+    p[..approach::NP].copy_from_slice(&approach_parameters(goal, obstacles));
+    p[approach::NP..].copy_from_slice(&target);
+    p
+}

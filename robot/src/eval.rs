@@ -26,10 +26,19 @@ use crate::perception::model::{
 use crate::perception::mono::{MonoConfig, MonoEstimator};
 use crate::perception::plane::{BackPlaneConfig, EdgeState, Roi, fit_back_plane};
 
-/// Errors above either limit count as gross failures.
+/// A position error above this (m), or above [`GROSS_POSITION_SHARE`] of the range, is a gross
+/// failure.
 pub const GROSS_POSITION: f64 = 0.25;
-/// Errors above either limit count as gross failures (rad).
+/// See [`GROSS_POSITION`]: at 8 m the depth noise alone has a standard deviation of about 0.1 m.
+pub const GROSS_POSITION_SHARE: f64 = 0.05;
+/// A yaw error above this (rad) is a gross failure.
 pub const GROSS_YAW: f64 = 0.25;
+
+/// Whether a position / yaw error at `range` is a gross failure.
+#[must_use]
+pub fn is_gross(range: f64, pos: f64, yaw: f64) -> bool {
+    pos > GROSS_POSITION.max(GROSS_POSITION_SHARE * range) || yaw > GROSS_YAW
+}
 
 /// Settings of the perception evaluation.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize)]
@@ -76,24 +85,24 @@ impl BinStats {
         range: [f64; 2],
         trials: usize,
         failures: usize,
-        pos: &[f64],
-        yaw: &[f64],
+        samples: &[(f64, f64, f64)],
     ) -> Self {
+        let pos: Vec<f64> = samples.iter().map(|s| s.1).collect();
+        let yaw: Vec<f64> = samples.iter().map(|s| s.2).collect();
         let n = pos.len().max(1) as f64;
         let mean_pos = pos.iter().sum::<f64>() / n;
         let mean_yaw = yaw.iter().sum::<f64>() / n;
         let var_pos = pos.iter().map(|e| (e - mean_pos).powi(2)).sum::<f64>() / n;
         let var_yaw = yaw.iter().map(|e| (e - mean_yaw).powi(2)).sum::<f64>() / n;
-        let mut sorted = pos.to_vec();
+        let mut sorted = pos.clone();
         sorted.sort_by(f64::total_cmp);
         let p95_pos = sorted
             .get(((sorted.len() as f64 * 0.95) as usize).min(sorted.len().saturating_sub(1)))
             .copied()
             .unwrap_or(0.0);
-        let gross = pos
+        let gross = samples
             .iter()
-            .zip(yaw)
-            .filter(|(p, y)| **p > GROSS_POSITION || **y > GROSS_YAW)
+            .filter(|(r, p, y)| is_gross(*r, *p, *y))
             .count();
         Self {
             range,
@@ -121,12 +130,16 @@ pub struct EstimatorStats {
     pub bins: Vec<BinStats>,
     /// Mean wall time per estimate (microseconds).
     pub mean_time_us: f64,
+    /// Mean CPU time of the thread per estimate (microseconds; 0 where not measured): on a
+    /// shared machine the wall time also counts the time other processes had the core.
+    pub mean_cpu_us: f64,
 }
 
 #[derive(Default)]
 struct Collector {
     samples: Vec<(f64, Option<(f64, f64)>)>,
     time_s: f64,
+    cpu_s: f64,
     calls: usize,
 }
 
@@ -139,14 +152,18 @@ impl Collector {
                 .filter(|(r, _)| *r >= lo && (*r < hi || hi == edges[edges.len() - 1] && *r <= hi))
                 .collect();
             let failures = inside.iter().filter(|(_, e)| e.is_none()).count();
-            let (pos, yaw): (Vec<f64>, Vec<f64>) = inside.iter().filter_map(|(_, e)| *e).unzip();
-            BinStats::from_samples([lo, hi], inside.len(), failures, &pos, &yaw)
+            let samples: Vec<(f64, f64, f64)> = inside
+                .iter()
+                .filter_map(|(r, e)| e.map(|(p, y)| (*r, p, y)))
+                .collect();
+            BinStats::from_samples([lo, hi], inside.len(), failures, &samples)
         };
         EstimatorStats {
             name: name.to_string(),
             overall: stats(edges[0], edges[edges.len() - 1]),
             bins: edges.windows(2).map(|w| stats(w[0], w[1])).collect(),
             mean_time_us: 1e6 * self.time_s / self.calls.max(1) as f64,
+            mean_cpu_us: 1e6 * self.cpu_s / self.calls.max(1) as f64,
         }
     }
 }
@@ -179,6 +196,20 @@ pub struct LidarScenario {
     pub mean_points: [f64; 2],
 }
 
+/// The docking-sequence scenario: the robot drives from 2 m to the catch pose (0.3 m) while the
+/// LiDAR estimate is tracked by the [`PoseFilter`] with odometry between frames.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct DockingScenario {
+    /// Sequences run.
+    pub sequences: usize,
+    /// Frames per sequence.
+    pub frames: usize,
+    /// Error of the tracked estimate (sensor frame) per frame, by range.
+    pub tracked: EstimatorStats,
+    /// Error of the tracked estimate at the catch pose (last frame).
+    pub at_catch: BinStats,
+}
+
 /// The whole perception report.
 #[derive(Clone, Debug, PartialEq, Serialize)]
 pub struct PerceptionReport {
@@ -186,8 +217,10 @@ pub struct PerceptionReport {
     pub options: PerceptionEvalOptions,
     /// No outliers; with outliers.
     pub mono: Vec<MonoScenario>,
-    /// LiDAR docking range.
+    /// LiDAR docking range, single frames.
     pub lidar: LidarScenario,
+    /// LiDAR docking sequences with tracking.
+    pub docking: DockingScenario,
 }
 
 /// A mono case for the `--dump` file.
@@ -229,6 +262,36 @@ fn random_trolley(rng: &mut ChaCha8Rng, mount: &SensorMount) -> (PlanarPose, f64
         PlanarPose::new(mount.x + range * c, mount.y + range * s, yaw),
         range,
     )
+}
+
+/// CPU time of the calling thread (ns) from `/proc/thread-self/schedstat`, when available.
+fn thread_cpu_ns() -> Option<u64> {
+    let text = std::fs::read_to_string("/proc/thread-self/schedstat").ok()?;
+    text.split_whitespace().next()?.parse().ok()
+}
+
+/// Wall and CPU time of a batch of calls.
+struct BatchTimer {
+    wall: Instant,
+    cpu: Option<u64>,
+}
+
+impl BatchTimer {
+    fn start() -> Self {
+        let cpu = thread_cpu_ns();
+        Self {
+            wall: Instant::now(),
+            cpu,
+        }
+    }
+
+    fn stop(self, c: &mut Collector, calls: usize) {
+        c.time_s += self.wall.elapsed().as_secs_f64();
+        if let (Some(a), Some(b)) = (self.cpu, thread_cpu_ns()) {
+            c.cpu_s += b.saturating_sub(a) as f64 * 1e-9;
+        }
+        c.calls += calls;
+    }
 }
 
 fn timed<T>(c: &mut Collector, f: impl FnOnce() -> T) -> T {
@@ -286,6 +349,14 @@ fn mono_scenario(
     } else {
         format!("sigma {} px, no outliers", opts.sigma_px)
     };
+    struct Case {
+        range: f64,
+        truth: Isometry3<f64>,
+        obs: SimulatedObservation,
+        object: Vec<Point3<f64>>,
+        image: Vec<[f64; 2]>,
+    }
+    let mut cases: Vec<Case> = Vec::with_capacity(opts.trials);
     for _ in 0..opts.trials {
         let (trolley, range) = random_trolley(&mut rng, &mount);
         let truth = mount.camera_from_trolley(&trolley);
@@ -309,31 +380,49 @@ fn mono_scenario(
             5 => counts[1] += 1,
             _ => counts[2] += 1,
         }
-        let e0 = timed(&mut cols[0], || epnp(&object, &image, &camera))
-            .ok()
-            .map(|s| s.pose);
-        let e1 = timed(&mut cols[1], || solve_pnp(&object, &image, &camera, &lm))
-            .ok()
-            .map(|s| s.pose);
-        let e2 = timed(&mut cols[2], || {
-            solve_pnp_robust(&object, &image, &camera, &robust)
-        })
-        .ok()
-        .map(|s| s.solution.pose);
-        let e3 = timed(&mut cols[3], || full.estimate(&obs.frame))
-            .ok()
-            .map(|e| e.camera_from_trolley);
-        for (c, e) in cols.iter_mut().zip([e0, e1, e2, e3]) {
-            c.samples
-                .push((range, e.map(|p| pose_errors(&mount, &truth, &p))));
+        cases.push(Case {
+            range,
+            truth,
+            obs,
+            object,
+            image,
+        });
+    }
+    // each estimator over all cases in one batch (wall and CPU time of the batch)
+    let mut results: Vec<Vec<Option<Isometry3<f64>>>> = Vec::with_capacity(4);
+    for (k, col) in cols.iter_mut().enumerate() {
+        let timer = BatchTimer::start();
+        let out: Vec<Option<Isometry3<f64>>> = cases
+            .iter()
+            .map(|c| match k {
+                0 => epnp(&c.object, &c.image, &camera).ok().map(|s| s.pose),
+                1 => solve_pnp(&c.object, &c.image, &camera, &lm)
+                    .ok()
+                    .map(|s| s.pose),
+                2 => solve_pnp_robust(&c.object, &c.image, &camera, &robust)
+                    .ok()
+                    .map(|s| s.solution.pose),
+                _ => full
+                    .estimate(&c.obs.frame)
+                    .ok()
+                    .map(|e| e.camera_from_trolley),
+            })
+            .collect();
+        timer.stop(col, cases.len());
+        results.push(out);
+    }
+    for (i, c) in cases.iter().enumerate() {
+        for (col, res) in cols.iter_mut().zip(&results) {
+            col.samples
+                .push((c.range, res[i].map(|p| pose_errors(&mount, &c.truth, &p))));
         }
         dump.push(DumpCase {
             scenario: name.clone(),
             sigma_px: opts.sigma_px,
-            observation: obs,
-            truth,
-            estimate: e3,
-            estimate_epnp_lm: e1,
+            observation: c.obs,
+            truth: c.truth,
+            estimate: results[3][i],
+            estimate_epnp_lm: results[1][i],
         });
     }
     MonoScenario {
@@ -382,6 +471,7 @@ fn lidar_scenario(opts: &PerceptionEvalOptions, seed: u64) -> LidarScenario {
         points += cloud.len();
         let config = BackPlaneConfig {
             roi: Some(Roi::around(&prior, mount.z, 0.35)),
+            prior: Some(prior),
             ransac: crate::perception::plane::RansacConfig {
                 seed: rng.random(),
                 ..Default::default()
@@ -426,16 +516,204 @@ fn lidar_scenario(opts: &PerceptionEvalOptions, seed: u64) -> LidarScenario {
     }
 }
 
+/// One LiDAR fit for a trolley expected at `prior` (sensor frame).
+fn lidar_fit(
+    lidar: &mut SimulatedLidar,
+    scene: &crate::perception::lidar::LidarScene,
+    prior: &PlanarPose,
+    seed: u64,
+) -> Result<crate::perception::plane::BackPlaneEstimate, crate::perception::plane::PlaneError> {
+    let model = lidar.model;
+    let cloud = lidar.scan(scene);
+    let config = BackPlaneConfig {
+        roi: Some(Roi::around(prior, model.mount.z, 0.35)),
+        prior: Some(*prior),
+        ransac: crate::perception::plane::RansacConfig {
+            seed,
+            ..Default::default()
+        },
+        sensor_height: model.mount.z,
+        half_fov: model.half_fov(),
+        ..BackPlaneConfig::default()
+    };
+    fit_back_plane(&cloud, &config)
+}
+
+fn docking_scenario(opts: &PerceptionEvalOptions, seed: u64) -> DockingScenario {
+    use crate::perception::filter::{FilterConfig, PoseFilter, PoseMeasurement};
+    let model = LidarModel::REFERENCE;
+    let mount = model.mount;
+    let sensor_on_robot = PlanarPose::new(mount.x, mount.y, mount.yaw);
+    let mut lidar = SimulatedLidar::new(model, seed);
+    let mut rng = ChaCha8Rng::seed_from_u64(seed.wrapping_add(5));
+    let frames = 30;
+    let sequences = (opts.lidar_trials / 10).max(1);
+    let mut tracked = Collector::default();
+    let mut at_catch = Collector::default();
+    for _ in 0..sequences {
+        // the trolley in the world; the robot starts with the sensor 2 m behind its back plane
+        let trolley = PlanarPose::new(0.0, 0.0, uniform(&mut rng, -3.1, 3.1));
+        let back = trolley.compose(&PlanarPose::new(BACK_PLANE_X, 0.0, 0.0));
+        let start_sensor = back.compose(&PlanarPose::new(
+            -2.0,
+            uniform(&mut rng, -0.1, 0.1),
+            uniform(&mut rng, -0.3, 0.3),
+        ));
+        let end_sensor = back.compose(&PlanarPose::new(
+            -0.3,
+            uniform(&mut rng, -0.01, 0.01),
+            uniform(&mut rng, -0.02, 0.02),
+        ));
+        // clutter laid out as seen from the start pose, then put in the world
+        let start_robot = start_sensor.compose(&sensor_on_robot.inverse());
+        let seen = cluttered_scene(start_robot.inverse().compose(&trolley), &mut rng);
+        let back_to_world = start_robot.inverse();
+        let obstacles: Vec<crate::perception::lidar::Obstacle> = seen
+            .obstacles
+            .iter()
+            .map(|o| relative_obstacle(o, &back_to_world))
+            .collect();
+        let mut filter = match PoseFilter::new(FilterConfig::default()) {
+            Ok(f) => f,
+            Err(_) => {
+                return DockingScenario {
+                    sequences: 0,
+                    frames,
+                    tracked: tracked.finish("", &LIDAR_BINS),
+                    at_catch: at_catch.finish("", &LIDAR_BINS).overall,
+                };
+            }
+        };
+        // odometry: the robot's own idea of its pose, drifting 1 % of the distance and 0.005 rad/m
+        let mut true_robot = start_sensor.compose(&sensor_on_robot.inverse());
+        let mut odom_robot = true_robot;
+        // the first prior comes from the approach stage: about 10 cm and 0.05 rad off
+        let mut prior_world = PlanarPose::new(
+            trolley.x + 0.1 * standard_normal(&mut rng),
+            trolley.y + 0.1 * standard_normal(&mut rng),
+            trolley.theta + 0.05 * standard_normal(&mut rng),
+        );
+        for k in 0..frames {
+            let f = k as f64 / (frames - 1) as f64;
+            let target_sensor = PlanarPose::new(
+                start_sensor.x + f * (end_sensor.x - start_sensor.x),
+                start_sensor.y + f * (end_sensor.y - start_sensor.y),
+                start_sensor.theta
+                    + f * crate::perception::model::wrap_angle(
+                        end_sensor.theta - start_sensor.theta,
+                    ),
+            );
+            let next_robot = target_sensor.compose(&sensor_on_robot.inverse());
+            if k > 0 {
+                let step = true_robot.inverse().compose(&next_robot);
+                let dist = step.x.hypot(step.y);
+                let noisy = PlanarPose::new(
+                    step.x * (1.0 + 0.01 * standard_normal(&mut rng)),
+                    step.y * (1.0 + 0.01 * standard_normal(&mut rng)),
+                    step.theta + 0.005 * dist * standard_normal(&mut rng),
+                );
+                odom_robot = odom_robot.compose(&noisy);
+            }
+            true_robot = next_robot;
+            let odom_sensor = odom_robot.compose(&sensor_on_robot);
+            let true_sensor = true_robot.compose(&sensor_on_robot);
+            // scene in the robot frame for the simulator
+            let scene_robot = crate::perception::lidar::LidarScene {
+                trolley: Some(true_robot.inverse().compose(&trolley)),
+                obstacles: obstacles
+                    .iter()
+                    .map(|o| relative_obstacle(o, &true_robot))
+                    .collect(),
+                floor: true,
+            };
+            let prior_sensor = odom_sensor.inverse().compose(&prior_world);
+            let fit = lidar_fit(&mut lidar, &scene_robot, &prior_sensor, rng.random());
+            let t = 0.1 * k as f64;
+            let measurement = fit.ok().and_then(|e| {
+                let sigma_pos = match e.edges {
+                    EdgeState::Both => 0.003,
+                    EdgeState::LeftOnly | EdgeState::RightOnly => 0.006,
+                    EdgeState::Neither => return None,
+                };
+                Some(PoseMeasurement {
+                    pose: odom_sensor.compose(&e.trolley),
+                    sigma_pos,
+                    sigma_yaw: 0.006,
+                })
+            });
+            let _ = filter.update(t, measurement.as_ref());
+            if let Some(est) = filter.estimate() {
+                prior_world = est.pose;
+            }
+            let truth_sensor = true_sensor.inverse().compose(&trolley);
+            let est_sensor = odom_sensor.inverse().compose(&prior_world);
+            let truth_back = truth_sensor.compose(&PlanarPose::new(BACK_PLANE_X, 0.0, 0.0));
+            let est_back = est_sensor.compose(&PlanarPose::new(BACK_PLANE_X, 0.0, 0.0));
+            let range = truth_back.x.hypot(truth_back.y);
+            let err = filter.estimate().map(|_| {
+                (
+                    truth_back.distance(&est_back),
+                    truth_back.heading_error(&est_back),
+                )
+            });
+            tracked.samples.push((range.clamp(0.3, 2.0), err));
+            if k == frames - 1 {
+                at_catch.samples.push((0.3, err));
+            }
+        }
+    }
+    DockingScenario {
+        sequences,
+        frames,
+        tracked: tracked.finish("tracked LiDAR estimate (filter + odometry)", &LIDAR_BINS),
+        at_catch: at_catch.finish("at the catch pose", &[0.3, 2.0]).overall,
+    }
+}
+
+/// An obstacle given in the world expressed in the frame of `robot`.
+fn relative_obstacle(
+    o: &crate::perception::lidar::Obstacle,
+    robot: &PlanarPose,
+) -> crate::perception::lidar::Obstacle {
+    use crate::perception::lidar::Obstacle;
+    let inv = robot.inverse();
+    match *o {
+        Obstacle::Wall { a, b, height } => {
+            let (ax, ay) = inv.transform_point(a[0], a[1]);
+            let (bx, by) = inv.transform_point(b[0], b[1]);
+            Obstacle::Wall {
+                a: [ax, ay],
+                b: [bx, by],
+                height,
+            }
+        }
+        Obstacle::Person { x, y, heading } => {
+            let (px, py) = inv.transform_point(x, y);
+            Obstacle::Person {
+                x: px,
+                y: py,
+                heading: heading + inv.theta,
+            }
+        }
+        Obstacle::Crate { pose, half } => Obstacle::Crate {
+            pose: inv.compose(&pose),
+            half,
+        },
+    }
+}
+
 /// Runs the perception evaluation; mono cases are appended to `dump`.
 #[must_use]
 pub fn eval_perception(opts: &PerceptionEvalOptions, dump: &mut Vec<DumpCase>) -> PerceptionReport {
     let clean = mono_scenario(opts, 0.0, opts.seed, dump);
     let outliers = mono_scenario(opts, opts.outlier_rate, opts.seed.wrapping_add(1), dump);
     let lidar = lidar_scenario(opts, opts.seed.wrapping_add(2));
+    let docking = docking_scenario(opts, opts.seed.wrapping_add(3));
     PerceptionReport {
         options: *opts,
         mono: vec![clean, outliers],
         lidar,
+        docking,
     }
 }
 

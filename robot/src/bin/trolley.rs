@@ -141,7 +141,16 @@ fn bin_line(label: &str, b: &BinStats) -> String {
 }
 
 fn print_estimator(e: &EstimatorStats, unit: &str) {
-    println!(" {} ({:.1} us per estimate)", e.name, e.mean_time_us);
+    if e.mean_cpu_us > 0.0 {
+        println!(
+            " {} ({:.1} us CPU, {:.1} us wall per estimate)",
+            e.name, e.mean_cpu_us, e.mean_time_us
+        );
+    } else if e.mean_time_us > 0.0 {
+        println!(" {} ({:.1} us wall per estimate)", e.name, e.mean_time_us);
+    } else {
+        println!(" {}", e.name);
+    }
     println!("{}", bin_line("all", &e.overall));
     for b in &e.bins {
         println!(
@@ -181,6 +190,13 @@ fn print_perception(r: &PerceptionReport) {
     );
     print_estimator(&r.lidar.estimator, "m");
     println!("{}", bin_line("both edges", &r.lidar.both_edges));
+    println!();
+    println!(
+        "DOCKING SEQUENCES, 2 m -> 0.3 m in {} frames, LiDAR tracked with the filter and 1 % odometry | {} sequences",
+        r.docking.frames, r.docking.sequences
+    );
+    print_estimator(&r.docking.tracked, "m");
+    println!("{}", bin_line("at catch", &r.docking.at_catch));
     println!();
     println!(
         "errors: mono = distance between trolley origins; LiDAR = back-plane centre on the floor; yaw about the floor normal."

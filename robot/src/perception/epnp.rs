@@ -142,6 +142,14 @@ impl RobustPnpSolution {
 /// # Errors
 /// The first problem found, as a [`PnpError`].
 pub fn validate(object: &[Point3<f64>], image: &[[f64; 2]]) -> Result<(), PnpError> {
+    check(object, image).map(|_| ())
+}
+
+/// Centroid, principal axes (columns) and scatter eigenvalues (descending) of the model points.
+pub(crate) type Pca = (Vector3<f64>, Matrix3<f64>, [f64; 3]);
+
+/// [`validate`], returning the PCA it computed for the collinearity test.
+pub(crate) fn check(object: &[Point3<f64>], image: &[[f64; 2]]) -> Result<Pca, PnpError> {
     if object.len() != image.len() {
         return Err(PnpError::LengthMismatch {
             objects: object.len(),
@@ -163,21 +171,16 @@ pub fn validate(object: &[Point3<f64>], image: &[[f64; 2]]) -> Result<(), PnpErr
     {
         return Err(PnpError::NonFiniteObjectPoint { index });
     }
-    let (_, eig) = principal_axes(object);
+    let p = pca(object);
+    let eig = p.2;
     let scale = eig[0].max(f64::MIN_POSITIVE);
     if eig[1] <= 1e-12 * scale || eig[0] <= 1e-24 {
         return Err(PnpError::Collinear);
     }
-    Ok(())
+    Ok(p)
 }
 
-/// Centroid and PCA (eigenvalues of the scatter matrix, descending, with their axes as columns).
-fn principal_axes(object: &[Point3<f64>]) -> (Vector3<f64>, [f64; 3]) {
-    let (c, _, vals) = pca(object);
-    (c, vals)
-}
-
-fn pca(object: &[Point3<f64>]) -> (Vector3<f64>, Matrix3<f64>, [f64; 3]) {
+fn pca(object: &[Point3<f64>]) -> Pca {
     let n = object.len().max(1) as f64;
     let c = object
         .iter()
@@ -220,8 +223,8 @@ pub fn epnp(
     image: &[[f64; 2]],
     camera: &PinholeCamera,
 ) -> Result<PnpSolution, PnpError> {
-    validate(object, image)?;
-    epnp_unchecked(object, image, camera)
+    let pca = check(object, image)?;
+    epnp_with_pca(object, image, camera, &pca)
 }
 
 fn epnp_unchecked(
@@ -229,8 +232,18 @@ fn epnp_unchecked(
     image: &[[f64; 2]],
     camera: &PinholeCamera,
 ) -> Result<PnpSolution, PnpError> {
+    epnp_with_pca(object, image, camera, &pca(object))
+}
+
+/// EPnP on points already checked, with their PCA.
+pub(crate) fn epnp_with_pca(
+    object: &[Point3<f64>],
+    image: &[[f64; 2]],
+    camera: &PinholeCamera,
+    pca: &Pca,
+) -> Result<PnpSolution, PnpError> {
     let xn: Vec<[f64; 2]> = image.iter().map(|&uv| camera.normalize(uv)).collect();
-    let (r, t) = epnp_normalized(object, &xn)?;
+    let (r, t) = epnp_normalized(object, &xn, pca)?;
     let pose = isometry(&r, &t);
     check_depths(object, &pose)?;
     Ok(PnpSolution {
@@ -585,9 +598,10 @@ type Kernel = [[f64; 12]; 4];
 fn epnp_normalized(
     object: &[Point3<f64>],
     xn: &[[f64; 2]],
+    pca: &Pca,
 ) -> Result<(Matrix3<f64>, Vector3<f64>), PnpError> {
     let n = object.len();
-    let (c0, axes, vals) = pca(object);
+    let (c0, axes, vals) = *pca;
     let planar = vals[2] <= 1e-8 * vals[0];
     let m = if planar { 3 } else { 4 };
     let nf = n as f64;
@@ -649,8 +663,8 @@ fn epnp_normalized(
     let rows = pairs.len();
 
     let mut candidates: Vec<[f64; 4]> = Vec::with_capacity(5);
-    // N = 1
-    if let Some([b11]) = least_squares(&l, &rho, rows, [0]) {
+    // N = 1 (planar; the non-planar N = 4 approximation below contains it)
+    if planar && let Some([b11]) = least_squares(&l, &rho, rows, [0]) {
         candidates.push([b11.abs().sqrt(), 0.0, 0.0, 0.0]);
     }
     // N = 2: b11, b12, b22
@@ -680,7 +694,9 @@ fn epnp_normalized(
     // weak-perspective start: every point at one depth, scaled by the spread ratio; its control
     // points projected on the kernel. It rescues 4- and 5-point cases where the linearised starts
     // all fall into the same wrong basin.
-    if let Some(betas) = weak_perspective_betas(object, xn, &alphas, &v, m) {
+    if n <= 5
+        && let Some(betas) = weak_perspective_betas(object, xn, &alphas, &v, m)
+    {
         candidates.push(betas);
     }
 
@@ -932,8 +948,8 @@ fn gauss_newton_betas(
         b[3] = 0.0;
     }
     for _ in 0..iterations {
-        let mut jtj = [[0.0; 4]; 4];
-        let mut jtr = [0.0; 4];
+        let mut jtj = Matrix4::<f64>::zeros();
+        let mut jtr = nalgebra::Vector4::<f64>::zeros();
         let mut sq = 0.0;
         let p = [
             b[0] * b[0],
@@ -949,31 +965,42 @@ fn gauss_newton_betas(
         ];
         for (lr, rr) in l.iter().zip(rho).take(rows) {
             let val: f64 = lr.iter().zip(&p).map(|(x, y)| x * y).sum();
-            let g = [
+            let g = nalgebra::Vector4::new(
                 2.0 * lr[0] * b[0] + lr[1] * b[1] + lr[3] * b[2] + lr[6] * b[3],
                 lr[1] * b[0] + 2.0 * lr[2] * b[1] + lr[4] * b[2] + lr[7] * b[3],
                 lr[3] * b[0] + lr[4] * b[1] + 2.0 * lr[5] * b[2] + lr[8] * b[3],
                 lr[6] * b[0] + lr[7] * b[1] + lr[8] * b[2] + 2.0 * lr[9] * b[3],
-            ];
+            );
             let res = rr - val;
             sq += res * res;
-            for i in 0..4 {
-                jtr[i] += g[i] * res;
-                for j in 0..4 {
-                    jtj[i][j] += g[i] * g[j];
-                }
-            }
+            jtr += g * res;
+            jtj.syger(1.0, &g, &g, 1.0);
         }
         if sq < 1e-30 {
             break;
         }
         if nv == 3 {
-            jtj[3] = [0.0, 0.0, 0.0, 1.0];
+            for k in 0..3 {
+                jtj[(3, k)] = 0.0;
+            }
+            jtj[(3, 3)] = 1.0;
             jtr[3] = 0.0;
         }
-        let Some(delta) = solve_small(jtj, jtr) else {
+        // tiny damping keeps the factorisation defined when a direction is flat
+        let scale = jtj[(0, 0)]
+            .max(jtj[(1, 1)])
+            .max(jtj[(2, 2)])
+            .max(jtj[(3, 3)]);
+        for k in 0..4 {
+            jtj[(k, k)] += 1e-14 * scale;
+        }
+        let Some(chol) = jtj.cholesky() else {
             break;
         };
+        let delta = chol.solve(&jtr);
+        if !delta.iter().all(|d| d.is_finite()) {
+            break;
+        }
         let mut step = 0.0;
         let mut size = 0.0;
         for k in 0..nv {

@@ -11,7 +11,7 @@
 use nalgebra::{Isometry3, Matrix3, Point3, Vector3};
 
 use super::camera::{KeypointFrame, PinholeCamera};
-use super::epnp::{PnpError, RobustPnpConfig, epnp, solve_pnp_robust, validate};
+use super::epnp::{Pca, PnpError, RobustPnpConfig, check, epnp_with_pca, solve_pnp_robust};
 use super::model::{KEYPOINT_COUNT, PlanarPose, SensorMount, trolley_keypoints, wrap_angle};
 
 /// Settings of the monocular pipeline.
@@ -114,9 +114,9 @@ impl MonoEstimator {
             }
         }
         let (object, image) = (&object[..n], &image[..n]);
-        validate(object, image)?;
+        let pca = check(object, image)?;
         let (trolley, inliers, rms_px, hypotheses) = if self.config.floor_constraint {
-            self.floor_robust(object, image)?
+            self.floor_robust(object, image, &pca)?
         } else {
             let robust = solve_pnp_robust(object, image, &self.camera, &self.config.robust)?;
             let mut inl = [false; KEYPOINT_COUNT];
@@ -182,16 +182,19 @@ impl MonoEstimator {
         &self,
         object: &[Point3<f64>],
         image: &[[f64; 2]],
+        pca: &Pca,
     ) -> Result<(PlanarPose, [bool; KEYPOINT_COUNT], f64, usize), PnpError> {
         let n = object.len().min(KEYPOINT_COUNT);
         let thr = self.config.robust.inlier_threshold_px;
         let all = [true; KEYPOINT_COUNT];
         let mut hypotheses = 1;
         // fast path: EPnP start, LM on the floor over all points
-        let first = epnp(object, image, &self.camera).ok().map(|s| {
-            let start = self.mount.trolley_in_robot(&s.pose);
-            self.fit_mask(object, image, &all, &start)
-        });
+        let first = epnp_with_pca(object, image, &self.camera, pca)
+            .ok()
+            .map(|s| {
+                let start = self.mount.trolley_in_robot(&s.pose);
+                self.fit_mask(object, image, &all, &start)
+            });
         if let Some((q, rms)) = first {
             let e = self.errors(object, image, &q);
             if e[..n].iter().all(|&x| x < thr) {
@@ -246,7 +249,8 @@ impl MonoEstimator {
                 consider(q, &mut best);
             }
         }
-        let needed = n.saturating_sub(self.config.robust.max_outliers).max(3);
+        // at least 4 inliers: with 3 the pose is determined but an outlier among them is not
+        let needed = n.saturating_sub(self.config.robust.max_outliers).max(4);
         let Some((_, mut q)) = best else {
             return Err(PnpError::NoConsensus { needed, best: 0 });
         };
@@ -377,7 +381,7 @@ pub fn refine_on_floor(
             let cand = PlanarPose::new(q.x + step[0], q.y + step[1], wrap_angle(q.theta + step[2]));
             let new_cost = cost_of(&cand);
             if new_cost <= cost {
-                improved = step.norm() > 1e-12;
+                improved = step.norm() > 1e-12 && cost - new_cost > 1e-12 * cost;
                 q = cand;
                 cost = new_cost;
                 lambda = (lambda * 0.1).max(1e-12);

@@ -47,6 +47,19 @@ pub enum PlaneError {
         /// Tilt (degrees).
         tilt_deg: f64,
     },
+    /// The plane's heading is too far from the expected trolley's: something else (a person
+    /// between the sensor and the trolley, a crate) dominates the region of interest.
+    #[error("the plane's heading is {deviation_deg:.1} deg away from the expected trolley's")]
+    PriorMismatch {
+        /// Heading deviation (degrees).
+        deviation_deg: f64,
+    },
+    /// The plane's main object is wider than the trolley's back frame: clutter lies in its plane.
+    #[error("the object in the plane is {width:.3} m wide, wider than the back frame")]
+    TooWide {
+        /// Measured width (m).
+        width: f64,
+    },
     /// A setting is out of range.
     #[error("invalid plane-fit setting: {0}")]
     InvalidConfig(&'static str),
@@ -336,12 +349,18 @@ pub struct BackPlaneConfig {
     pub min_inliers: usize,
     /// Sensor height above the floor (m): places the panel's mid-height.
     pub sensor_height: f64,
-    /// Half the sensor's field of view (rad): returns this close to the border mark a cut edge.
+    /// Half the sensor's field of view (rad): an extreme return at the border is a cut, not an edge.
     pub half_fov: f64,
     /// A gap wider than this (m) along the plane splits the returns into separate objects.
     pub cluster_gap: f64,
     /// Accepted deviation of the measured frame width from the model (m).
     pub width_tolerance: f64,
+    /// Expected trolley pose (sensor frame), e.g. the tracked estimate: its lateral position is
+    /// used when neither edge is in view, and a plane whose heading deviates from it by more than
+    /// `max_prior_deviation` is rejected.
+    pub prior: Option<PlanarPose>,
+    /// See `prior` (rad).
+    pub max_prior_deviation: f64,
 }
 
 impl Default for BackPlaneConfig {
@@ -354,6 +373,8 @@ impl Default for BackPlaneConfig {
             half_fov: 35.2f64.to_radians(),
             cluster_gap: 0.06,
             width_tolerance: 0.04,
+            prior: None,
+            max_prior_deviation: 0.3,
         }
     }
 }
@@ -403,9 +424,18 @@ impl BackPlaneEstimate {
 /// Estimates the trolley's back plane from one cloud (sensor frame). Non-finite points are
 /// dropped (no-return markers).
 ///
+/// Steps: ROI filter; RANSAC (vertical planes only) with a least-squares refit; the inliers
+/// projected onto the plane along their rays and split into objects at lateral gaps; the plane
+/// refit on the largest object only (this drops clutter that happens to lie in the plane's band);
+/// edges: an extreme of that object is a real edge when the field of view and the ROI would
+/// have shown more beyond it. The centre is the midpoint of the post axes when both edges are
+/// seen, an edge moved by the model half-width when one is, and the prior's (else the object's
+/// middle) lateral position when neither is.
+///
 /// # Errors
 /// [`PlaneError::EmptyCloud`], [`PlaneError::TooFewPoints`], [`PlaneError::NoPlane`],
-/// [`PlaneError::NotVertical`], [`PlaneError::InvalidConfig`].
+/// [`PlaneError::NotVertical`], [`PlaneError::TooWide`], [`PlaneError::PriorMismatch`],
+/// [`PlaneError::InvalidConfig`].
 pub fn fit_back_plane(
     points: &[Point3<f64>],
     config: &BackPlaneConfig,
@@ -433,76 +463,91 @@ pub fn fit_back_plane(
         });
     }
     let fit = ransac_plane(&roi, &config.ransac, need)?;
-    let mut plane = fit.plane;
-    // normal towards the sensor (the origin): offset > 0 means the origin is on the normal's side
-    if plane.offset < 0.0 {
-        plane = Plane {
-            normal: -plane.normal,
-            offset: -plane.offset,
+    let thr = config.ransac.threshold;
+    let mut plane = towards_sensor(fit.plane);
+    let mut inliers = fit.inliers;
+    let mut rms = fit.rms;
+    let mut cluster: Vec<Sample> = Vec::new();
+    for round in 0..2 {
+        let samples = project_inliers(&roi, &plane, thr);
+        cluster = largest_cluster(samples, config.cluster_gap);
+        if round == 1 {
+            break;
+        }
+        // refit on the main object's points only
+        let (lo, hi) = match (cluster.first(), cluster.last()) {
+            (Some(f), Some(l)) => (f.s - config.cluster_gap, l.s + config.cluster_gap),
+            _ => return Err(PlaneError::NoPlane { best: 0, need }),
         };
-    }
-    let nh = Vector3::new(plane.normal.x, plane.normal.y, 0.0);
-    let nh_len = nh.norm();
-    if nh_len < 1e-9 {
-        return Err(PlaneError::NotVertical { tilt_deg: 90.0 });
-    }
-    // trolley x axis points away from the sensor; its y axis (left) is (n_y, -n_x)
-    let theta = (-plane.normal.y).atan2(-plane.normal.x);
-    let lateral = Vector3::new(plane.normal.y, -plane.normal.x, 0.0) / nh_len;
-
-    // inliers projected along their rays onto the plane: (lateral coordinate, off-axis angle of
-    // the ray, cosine of the ray's horizontal angle to the normal)
-    let mut samples: Vec<[f64; 3]> = Vec::with_capacity(fit.inliers);
-    for p in &roi {
-        if plane.distance(p).abs() >= config.ransac.threshold {
-            continue;
-        }
-        let along = plane.normal.dot(&p.coords);
-        if along.abs() < 1e-9 {
-            continue;
-        }
-        let q = p.coords * (-plane.offset / along);
-        let off_axis = (q.y.hypot(q.z)).atan2(q.x);
-        let qh = q.x.hypot(q.y);
-        let cos_beta = if qh > 1e-9 {
-            (nh.dot(&Vector3::new(q.x, q.y, 0.0)) / (nh_len * qh)).abs()
-        } else {
-            1.0
-        };
-        samples.push([lateral.dot(&q), off_axis, cos_beta]);
-    }
-    samples.sort_by(|a, b| a[0].total_cmp(&b[0]));
-    // largest cluster along the lateral axis
-    let (mut best_lo, mut best_hi, mut start) = (0usize, 0usize, 0usize);
-    for i in 1..=samples.len() {
-        if i == samples.len() || samples[i][0] - samples[i - 1][0] > config.cluster_gap {
-            if i - start > best_hi - best_lo {
-                best_lo = start;
-                best_hi = i;
-            }
-            start = i;
+        let lateral = lateral_axis(&plane);
+        let members: Vec<Point3<f64>> = roi
+            .iter()
+            .filter(|p| plane.distance(p).abs() < thr)
+            .filter(|p| {
+                let along = plane.normal.dot(&p.coords);
+                along.abs() > 1e-9 && {
+                    let s = lateral.dot(&(p.coords * (-plane.offset / along)));
+                    (lo..=hi).contains(&s)
+                }
+            })
+            .copied()
+            .collect();
+        if members.len() >= need
+            && let Some((refit, k, r)) = refit_plane(&members, &plane, thr)
+        {
+            plane = towards_sensor(refit);
+            inliers = k;
+            rms = r;
         }
     }
-    let cluster = &samples[best_lo..best_hi];
+    if plane.tilt() > config.ransac.max_tilt {
+        return Err(PlaneError::NotVertical {
+            tilt_deg: plane.tilt().to_degrees(),
+        });
+    }
     let (Some(first), Some(last)) = (cluster.first().copied(), cluster.last().copied()) else {
         return Err(PlaneError::NoPlane { best: 0, need });
     };
-    // an edge is seen when returns at the extreme lie inside the field of view, not on its border
-    let margin = 1f64.to_radians();
-    let edge_seen = |extreme: f64| {
-        cluster
-            .iter()
-            .filter(|x| (x[0] - extreme).abs() < 0.01)
-            .any(|x| x[1] < config.half_fov - margin)
-    };
-    // a post seen at horizontal angle beta to the normal has its silhouette r / cos(beta) from
-    // its axis, measured in the plane through the axes
-    let post_axis = |x: &[f64; 3], inward: f64| x[0] + inward * POST_RADIUS / x[2].max(0.3);
-    let (s_lo, s_hi) = (first[0], last[0]);
-    let right_seen = edge_seen(s_lo);
-    let left_seen = edge_seen(s_hi);
-    let width = s_hi - s_lo;
+    let lateral = lateral_axis(&plane);
+    let theta = (-plane.normal.y).atan2(-plane.normal.x);
+    let p0 = -plane.normal * plane.offset;
+    let up = plane.normal.cross(&lateral);
+    // what the sensor could have seen of this plane: field of view and ROI, over the panel band
+    let band = [
+        BACK_PLANE_Z_MIN - config.sensor_height,
+        BACK_PLANE_Z_MAX - config.sensor_height,
+    ];
+    let (vis_lo, vis_hi) = visible_span(
+        &plane,
+        &lateral,
+        &up,
+        band,
+        config.half_fov,
+        config.roi.as_ref(),
+    );
+    let margin = 0.01;
+    let right_seen = first.s > vis_lo + margin;
+    let left_seen = last.s < vis_hi - margin;
+    let width = last.s - first.s;
     let model_width = 2.0 * (BACK_PLANE_HALF_WIDTH + POST_RADIUS);
+    if width > model_width + config.width_tolerance {
+        return Err(PlaneError::TooWide { width });
+    }
+    if let Some(prior) = config.prior {
+        let deviation = crate::perception::model::wrap_angle(theta - prior.theta).abs();
+        if deviation > config.max_prior_deviation {
+            return Err(PlaneError::PriorMismatch {
+                deviation_deg: deviation.to_degrees(),
+            });
+        }
+    }
+    // a post seen at horizontal angle beta to the normal has its silhouette r / cos(beta) from
+    // its axis, in the plane through the axes
+    let post_axis = |x: &Sample, inward: f64| x.s + inward * POST_RADIUS / x.cos_beta.max(0.3);
+    let prior_s = config.prior.map(|q| {
+        let (bx, by) = q.transform_point(BACK_PLANE_X, 0.0);
+        lateral.dot(&Vector3::new(bx, by, 0.0))
+    });
     let (centre_s, edges) = match (left_seen, right_seen) {
         (true, true) if (width - model_width).abs() <= config.width_tolerance => (
             0.5 * (post_axis(&first, 1.0) + post_axis(&last, -1.0)),
@@ -516,11 +561,12 @@ pub fn fit_back_plane(
             post_axis(&first, 1.0) + BACK_PLANE_HALF_WIDTH,
             EdgeState::RightOnly,
         ),
-        _ => (0.5 * (s_lo + s_hi), EdgeState::Neither),
+        _ => (
+            prior_s.unwrap_or(0.5 * (first.s + last.s)),
+            EdgeState::Neither,
+        ),
     };
     // the plane's point closest to the sensor, moved along the lateral axis and to mid-panel height
-    let p0 = -plane.normal * plane.offset;
-    let up = plane.normal.cross(&lateral);
     let a = centre_s - lateral.dot(&p0);
     let z_mid = 0.5 * (BACK_PLANE_Z_MIN + BACK_PLANE_Z_MAX) - config.sensor_height;
     let b = if up.z.abs() > 1e-9 {
@@ -537,8 +583,136 @@ pub fn fit_back_plane(
         trolley,
         edges,
         roi_points: roi.len(),
-        inliers: fit.inliers,
-        rms: fit.rms,
+        inliers,
+        rms,
         tilt: plane.tilt(),
     })
+}
+
+/// An inlier projected onto the plane along its ray.
+#[derive(Clone, Copy, Debug)]
+struct Sample {
+    /// Lateral coordinate (m) along the trolley's y axis.
+    s: f64,
+    /// Cosine of the ray's horizontal angle to the plane normal.
+    cos_beta: f64,
+}
+
+/// The plane with its normal pointing to the sensor (the origin).
+fn towards_sensor(p: Plane) -> Plane {
+    if p.offset < 0.0 {
+        Plane {
+            normal: -p.normal,
+            offset: -p.offset,
+        }
+    } else {
+        p
+    }
+}
+
+/// The trolley's y axis (left) for a back plane whose normal points to the sensor: `(n_y, -n_x)`.
+fn lateral_axis(p: &Plane) -> Vector3<f64> {
+    let h = p.normal.x.hypot(p.normal.y).max(1e-12);
+    Vector3::new(p.normal.y / h, -p.normal.x / h, 0.0)
+}
+
+fn project_inliers(points: &[Point3<f64>], plane: &Plane, thr: f64) -> Vec<Sample> {
+    let lateral = lateral_axis(plane);
+    let nh = Vector3::new(plane.normal.x, plane.normal.y, 0.0);
+    let nh_len = nh.norm().max(1e-12);
+    let mut out: Vec<Sample> = points
+        .iter()
+        .filter(|p| plane.distance(p).abs() < thr)
+        .filter_map(|p| {
+            let along = plane.normal.dot(&p.coords);
+            if along.abs() < 1e-9 {
+                return None;
+            }
+            let q = p.coords * (-plane.offset / along);
+            let qh = q.x.hypot(q.y);
+            let cos_beta = if qh > 1e-9 {
+                (nh.dot(&Vector3::new(q.x, q.y, 0.0)) / (nh_len * qh)).abs()
+            } else {
+                1.0
+            };
+            Some(Sample {
+                s: lateral.dot(&q),
+                cos_beta,
+            })
+        })
+        .collect();
+    out.sort_by(|a, b| a.s.total_cmp(&b.s));
+    out
+}
+
+/// The largest run of samples without a lateral gap wider than `gap`.
+fn largest_cluster(samples: Vec<Sample>, gap: f64) -> Vec<Sample> {
+    let (mut best_lo, mut best_hi, mut start) = (0usize, 0usize, 0usize);
+    for i in 1..=samples.len() {
+        if i == samples.len() || samples[i].s - samples[i - 1].s > gap {
+            if i - start > best_hi - best_lo {
+                best_lo = start;
+                best_hi = i;
+            }
+            start = i;
+        }
+    }
+    samples[best_lo..best_hi].to_vec()
+}
+
+/// The lateral interval of the plane that lies inside the field of view (a cone of half-angle
+/// `half_fov` about the x axis) and the ROI, at any height of `band` (sensor frame).
+fn visible_span(
+    plane: &Plane,
+    lateral: &Vector3<f64>,
+    up: &Vector3<f64>,
+    band: [f64; 2],
+    half_fov: f64,
+    roi: Option<&Roi>,
+) -> (f64, f64) {
+    let p0 = -plane.normal * plane.offset;
+    let t2 = half_fov.tan().powi(2);
+    let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
+    let steps = 24;
+    for k in 0..=steps {
+        let z = band[0] + (band[1] - band[0]) * k as f64 / steps as f64;
+        if up.z.abs() < 1e-9 {
+            break;
+        }
+        let c = p0 + up * ((z - p0.z) / up.z);
+        // t2 (c.x + a l.x)^2 - (c.y + a l.y)^2 - (c.z + a l.z)^2 >= 0
+        let qa = t2 * lateral.x * lateral.x - lateral.y * lateral.y - lateral.z * lateral.z;
+        let qb = 2.0 * (t2 * c.x * lateral.x - c.y * lateral.y - c.z * lateral.z);
+        let qc = t2 * c.x * c.x - c.y * c.y - c.z * c.z;
+        let disc = qb * qb - 4.0 * qa * qc;
+        let (mut a0, mut a1) = if qa < -1e-12 {
+            if disc < 0.0 {
+                continue;
+            }
+            let r = disc.sqrt();
+            let (x, y) = ((-qb + r) / (2.0 * qa), (-qb - r) / (2.0 * qa));
+            (x.min(y), x.max(y))
+        } else {
+            // a grazing plane: the cone does not bound it laterally
+            (f64::NEG_INFINITY, f64::INFINITY)
+        };
+        if let Some(r) = roi {
+            for (axis, bounds) in [(0usize, r.x), (1usize, r.y)] {
+                let (ci, li) = (c[axis], lateral[axis]);
+                if li.abs() > 1e-9 {
+                    let (x, y) = ((bounds[0] - ci) / li, (bounds[1] - ci) / li);
+                    a0 = a0.max(x.min(y));
+                    a1 = a1.min(x.max(y));
+                } else if !(bounds[0]..=bounds[1]).contains(&ci) {
+                    a1 = a0 - 1.0;
+                }
+            }
+        }
+        if a1 >= a0 {
+            let base = lateral.dot(&c);
+            lo = lo.min(base + a0);
+            hi = hi.max(base + a1);
+        }
+    }
+    (lo, hi)
 }

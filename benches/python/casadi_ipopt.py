@@ -1,0 +1,171 @@
+#!/usr/bin/env python3
+"""CasADi + IPOPT on the reference NMPC problems (the paper's toolchain).
+
+Solves every instance of a file in the `instances.json` format with the formulation of
+`shared/bench/reference_problem.md`: multiple shooting, SX, exact Hessian, MUMPS, tol 1e-6,
+the cold start of the protocol. The problem is built once per stage and re-used with
+parameters; the time is measured around the solve call only. Writes one JSON record per
+instance (status, iterations, objective, max constraint violation, solve time, trajectory).
+
+    python3 casadi_ipopt.py --instances FILE [--horizon N] [--json OUT] [--limit K]
+"""
+
+import argparse
+import json
+import math
+import sys
+import time
+
+import casadi as ca
+
+DT = 0.1
+OBSTACLES = 8
+OBSTACLE_RATE = 0.3
+FOV_RATE = 0.3
+FOV_HALF_ANGLE = math.radians(35.0)
+FOV_EPS = 1e-3
+FOV_SLACK_WEIGHT = 1000.0
+TERMINAL_WEIGHTS = (100.0, 100.0, 50.0)
+CONTROL_WEIGHTS = (1.0, 1.0)
+SPEED_BOUNDS = {"approach": (-0.3, 1.0), "dock": (-0.2, 0.4)}
+
+
+def rk4(x, u):
+    def f(z):
+        return ca.vertcat(u[0] * ca.cos(z[2]), u[0] * ca.sin(z[2]), u[1])
+
+    k1 = f(x)
+    k2 = f(x + DT / 2 * k1)
+    k3 = f(x + DT / 2 * k2)
+    k4 = f(x + DT * k3)
+    return x + DT / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+
+
+def h_obstacle(x, o):
+    return (x[0] - o[0]) ** 2 + (x[1] - o[1]) ** 2 - o[2] ** 2
+
+
+def h_view(x, t):
+    dx = t[0] - x[0]
+    dy = t[1] - x[1]
+    along = dx * ca.cos(x[2]) + dy * ca.sin(x[2])
+    return along / ca.sqrt(dx**2 + dy**2 + FOV_EPS**2) - math.cos(FOV_HALF_ANGLE)
+
+
+class Problem:
+    """One stage's NLP, built once; solved per instance with parameters."""
+
+    def __init__(self, stage, n):
+        self.stage, self.n = stage, n
+        dock = stage == "dock"
+        X = ca.SX.sym("X", 3, n + 1)
+        U = ca.SX.sym("U", 2, n)
+        D = ca.SX.sym("D", n) if dock else ca.SX.sym("D", 0)
+        P = ca.SX.sym("P", 3 + 3 + 3 * OBSTACLES + 2)
+        x0, goal = P[0:3], P[3:6]
+        obstacles = [P[6 + 3 * i : 9 + 3 * i] for i in range(OBSTACLES)]
+        target = P[6 + 3 * OBSTACLES :]
+        e = X[:, n] - goal
+        cost = 0.5 * sum(TERMINAL_WEIGHTS[i] * e[i] ** 2 for i in range(3))
+        g, lbg, ubg = [X[:, 0] - x0], [0.0] * 3, [0.0] * 3
+        for k in range(n):
+            u = U[:, k]
+            cost += 0.5 * (CONTROL_WEIGHTS[0] * u[0] ** 2 + CONTROL_WEIGHTS[1] * u[1] ** 2)
+            g.append(X[:, k + 1] - rk4(X[:, k], u))
+            lbg += [0.0] * 3
+            ubg += [0.0] * 3
+            for o in obstacles:
+                hk, hn = h_obstacle(X[:, k], o), h_obstacle(X[:, k + 1], o)
+                g.append(hn - hk + OBSTACLE_RATE * hk)
+                lbg.append(0.0)
+                ubg.append(math.inf)
+            if dock:
+                hk, hn = h_view(X[:, k], target), h_view(X[:, k + 1], target)
+                g.append(hn - hk + FOV_RATE * hk - D[k])
+                lbg.append(0.0)
+                ubg.append(math.inf)
+                cost += FOV_SLACK_WEIGHT * D[k] ** 2
+        w = ca.vertcat(ca.vec(X), ca.vec(U), D)
+        v_lb, v_ub = SPEED_BOUNDS[stage]
+        self.lbw = [-math.inf] * (3 * (n + 1)) + [v_lb, -1.0] * n + [-math.inf] * D.shape[0]
+        self.ubw = [math.inf] * (3 * (n + 1)) + [v_ub, 1.0] * n + [math.inf] * D.shape[0]
+        self.lbg, self.ubg = lbg, ubg
+        self.nd = D.shape[0]
+        nlp = {"x": w, "f": cost, "g": ca.vertcat(*g), "p": P}
+        opts = {
+            "ipopt.tol": 1e-6,
+            "ipopt.linear_solver": "mumps",
+            "ipopt.hessian_approximation": "exact",
+            "ipopt.print_level": 0,
+            "ipopt.max_iter": 3000,
+            "print_time": False,
+        }
+        self.solver = ca.nlpsol("solver", "ipopt", nlp, opts)
+
+    def solve(self, inst):
+        n = self.n
+        x0 = inst["x0"]
+        p = list(x0) + list(inst["goal"]) + [v for o in inst["obstacles"] for v in o] + list(inst["target"])
+        w0 = list(x0) * (n + 1) + [0.0] * (2 * n) + [0.0] * self.nd
+        start = time.perf_counter()
+        sol = self.solver(x0=w0, p=p, lbx=self.lbw, ubx=self.ubw, lbg=self.lbg, ubg=self.ubg,
+                          lam_x0=0.0, lam_g0=0.0)
+        elapsed = time.perf_counter() - start
+        stats = self.solver.stats()
+        w = sol["x"].full().flatten().tolist()
+        g = sol["g"].full().flatten().tolist()
+        viol = 0.0
+        for gi, lo, hi in zip(g, self.lbg, self.ubg):
+            viol = max(viol, lo - gi, gi - hi)
+        for wi, lo, hi in zip(w, self.lbw, self.ubw):
+            viol = max(viol, lo - wi, wi - hi)
+        x = [w[3 * k : 3 * k + 3] for k in range(n + 1)]
+        off = 3 * (n + 1)
+        u = [w[off + 2 * k : off + 2 * k + 2] for k in range(n)]
+        delta = w[off + 2 * n :]
+        return {
+            "name": inst["name"],
+            "stage": self.stage,
+            "status": stats["return_status"],
+            "success": bool(stats["success"]),
+            "iterations": int(stats["iter_count"]),
+            "objective": float(sol["f"]),
+            "max_violation": max(viol, 0.0),
+            "solve_time_us": elapsed * 1e6,
+            "x": x,
+            "u": u,
+            "slack": delta,
+        }
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--instances", required=True)
+    ap.add_argument("--horizon", type=int, default=None, help="N (default: the file's N)")
+    ap.add_argument("--json", default=None, help="write the records here")
+    ap.add_argument("--limit", type=int, default=None, help="solve only the first K instances")
+    args = ap.parse_args()
+    with open(args.instances) as fh:
+        data = json.load(fh)
+    n = args.horizon or data["N"]
+    instances = data["instances"][: args.limit]
+    problems = {}
+    records = []
+    for inst in instances:
+        stage = inst["stage"]
+        if stage not in problems:
+            problems[stage] = Problem(stage, n)
+        records.append(problems[stage].solve(inst))
+        r = records[-1]
+        print(f"{r['name']:<14} {r['status']:<22} it {r['iterations']:>4}  obj {r['objective']:.10g}"
+              f"  viol {r['max_violation']:.1e}  {r['solve_time_us'] / 1e3:8.2f} ms", file=sys.stderr)
+    out = {"solver": f"CasADi {ca.__version__} + IPOPT", "N": n, "records": records}
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump(out, fh)
+    else:
+        json.dump(out, sys.stdout)
+
+
+if __name__ == "__main__":
+    main()

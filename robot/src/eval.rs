@@ -496,15 +496,6 @@ fn lidar_scenario(opts: &PerceptionEvalOptions, seed: u64) -> LidarScenario {
                 EdgeState::Neither => edges[2] += 1,
             }
         }
-        if let (Some((p, y)), Ok(e)) = (err, &est)
-            && (p > 0.05 || y > 0.05)
-            && std::env::var("TROLLEY_DEBUG").is_ok()
-        {
-            eprintln!(
-                "LIDAR BAD range {range:.3} lat {lateral:.3} yaw {yaw:.3}: pos {p:.3} yaw {y:.3} edges {:?} inl {} roi {} plane {:?} scene {:?}",
-                e.edges, e.inliers, e.roi_points, e.plane, scene.obstacles
-            );
-        }
         col.samples.push((range, err));
     }
     let n = opts.lidar_trials.max(1) as f64;

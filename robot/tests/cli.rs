@@ -1,0 +1,90 @@
+//! The `trolley` command: the evaluation subcommands run, write their JSON, and reject bad options.
+
+use std::process::Command;
+
+fn trolley() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_trolley"))
+}
+
+#[test]
+fn eval_perception_writes_the_report_and_the_dump() {
+    let dir = std::env::temp_dir().join(format!("trolley-cli-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let json = dir.join("report.json");
+    let dump = dir.join("dump.json");
+    let out = trolley()
+        .args([
+            "eval-perception",
+            "--seed",
+            "3",
+            "--trials",
+            "30",
+            "--lidar-trials",
+            "10",
+            "--sigma",
+            "2",
+        ])
+        .arg("--json")
+        .arg(&json)
+        .arg("--dump")
+        .arg(&dump)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        text.contains("MONO") && text.contains("LIDAR") && text.contains("DOCKING"),
+        "{text}"
+    );
+
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    assert_eq!(report["mono"].as_array().unwrap().len(), 2);
+    let dump: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&dump).unwrap()).unwrap();
+    assert_eq!(dump["format"], 1);
+    assert_eq!(dump["camera_matrix"][0][0], 900.0);
+    assert_eq!(dump["object_points"].as_array().unwrap().len(), 6);
+    let case = &dump["cases"][0];
+    assert_eq!(case["image_points"].as_array().unwrap().len(), 6);
+    assert_eq!(case["outlier"].as_array().unwrap().len(), 6);
+    assert_eq!(case["truth"]["R"].as_array().unwrap().len(), 3);
+    assert_eq!(case["truth"]["t"].as_array().unwrap().len(), 3);
+    assert!(case.get("estimate").is_some());
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn eval_fork_reports_the_trials() {
+    let out = trolley()
+        .args(["eval-fork", "--trials", "6"])
+        .output()
+        .unwrap();
+    assert!(out.status.success());
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        text.contains("confirmed correctly 3, refused correctly 3, wrong or faulted 0"),
+        "{text}"
+    );
+}
+
+#[test]
+fn bad_options_are_rejected() {
+    let out = trolley()
+        .args(["eval-perception", "--sigma=-1"])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--sigma"));
+    let out = trolley()
+        .args(["eval-perception", "--outlier-rate", "2"])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let out = trolley().args(["no-such-command"]).output().unwrap();
+    assert!(!out.status.success());
+}

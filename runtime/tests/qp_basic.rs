@@ -99,7 +99,10 @@ fn qp_terminal_equality_solved() {
     assert_close(it.x_n[0], 1.0, 1e-7);
     assert_close(it.pi[0][0], -0.5, 1e-7);
     assert_close(it.pi[1][0], -0.5, 1e-7);
-    assert_close(it.g_n.lam_l[0] - it.g_n.lam_u[0], 0.5, 1e-7);
+    // lower == upper: the free multiplier y carries it, lam_l = lam_u = 0.
+    assert_close(it.g_n.y[0], 0.5, 1e-7);
+    assert_close(it.g_n.signed()[0], -0.5, 1e-7);
+    assert_close(it.g_n.lam_l[0] + it.g_n.lam_u[0], 0.0, 0.0);
     assert_close(s.info().objective, 0.25, 1e-7);
 }
 
@@ -315,6 +318,6 @@ fn workspace_sizes_are_documented() {
         size_of::<QpIterate<40, 3, 3, 9, 0>>()
     );
     assert_eq!(size_of::<OcpQp<40, 3, 3, 9, 0>>(), 44_328);
-    assert_eq!(size_of::<QpSolver<40, 3, 3, 9, 0>>(), 128_456);
-    assert_eq!(size_of::<QpIterate<40, 3, 3, 9, 0>>(), 22_200);
+    assert_eq!(size_of::<QpSolver<40, 3, 3, 9, 0>>(), 147_752);
+    assert_eq!(size_of::<QpIterate<40, 3, 3, 9, 0>>(), 27_024);
 }

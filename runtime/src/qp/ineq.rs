@@ -3,14 +3,27 @@
 //! Each side is written with a slack, `v - lb - s_l = 0`, `ub - v - s_u = 0`, `s, lam >= 0`.
 //! An absent side (infinite bound) has mask 0, slack 1 and multiplier 0, which makes every
 //! formula below branch-free: its residual, weight, step and complementarity are all zero.
+//!
+//! A row with `lower == upper` is an equality `v = lb` with a free multiplier `y` and no slack.
+//! Written as two inequalities it would drive both slacks to zero and the weights `lam / s`
+//! past `1e20`, where the reduced Newton system loses all accuracy; instead its Newton row is
+//! regularised, `dv + EQ_REG dy = -(v - lb)`, which adds the bounded weight `1 / EQ_REG` and
+//! converges like the proximal method of multipliers.
 
 use super::riccati::StepStats;
 
+/// Regularisation `EQ_REG` of the Newton rows of equality constraints (see the module docs).
+const EQ_REG: f64 = 1e-8;
+/// `1 / EQ_REG`.
+const INV_EQ_REG: f64 = 1.0 / EQ_REG;
+
 /// Multipliers and slacks of a block of `M` inequalities `lb <= v <= ub`.
 ///
-/// `lam_l` belongs to `v >= lb`, `lam_u` to `v <= ub`; both are `>= 0`, and `lam_u - lam_l` is the
-/// signed multiplier of the row in the Lagrangian `f + (lam_u - lam_l)' v + ...`. The slacks are
-/// `s_l ~ v - lb` and `s_u ~ ub - v`. Absent sides have `lam = 0` and `s = 1`.
+/// `lam_l` belongs to `v >= lb`, `lam_u` to `v <= ub`; both are `>= 0`. A row with
+/// `lower == upper` has instead the free-sign multiplier `y` (and `lam_l = lam_u = 0`). The
+/// signed multiplier of a row in the Lagrangian `f + (lam_u - lam_l - y)' v + ...` is
+/// [`IneqDuals::signed`]. The slacks are `s_l ~ v - lb` and `s_u ~ ub - v`. Absent sides have
+/// `lam = 0` and `s = 1`.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct IneqDuals<const M: usize> {
     /// Multipliers of the lower bounds.
@@ -21,6 +34,8 @@ pub struct IneqDuals<const M: usize> {
     pub s_l: [f64; M],
     /// Slacks of the upper bounds.
     pub s_u: [f64; M],
+    /// Multipliers of the rows with `lower == upper` (free sign, 0 elsewhere).
+    pub y: [f64; M],
 }
 
 impl<const M: usize> IneqDuals<M> {
@@ -32,18 +47,19 @@ impl<const M: usize> IneqDuals<M> {
             lam_u: [0.0; M],
             s_l: [1.0; M],
             s_u: [1.0; M],
+            y: [0.0; M],
         }
     }
 }
 
 impl<const M: usize> IneqDuals<M> {
-    /// `lam_u - lam_l`: the signed multiplier of each row, as it enters the Lagrangian
-    /// `f + (lam_u - lam_l)' v + ...` (positive when the upper bound is active).
+    /// `lam_u - lam_l - y`: the signed multiplier of each row, as it enters the Lagrangian
+    /// `f + (lam_u - lam_l - y)' v + ...` (positive when the upper bound is active).
     #[must_use]
     pub fn signed(&self) -> [f64; M] {
         let mut out = [0.0; M];
         for i in 0..M {
-            out[i] = self.lam_u[i] - self.lam_l[i];
+            out[i] = self.lam_u[i] - self.lam_l[i] - self.y[i];
         }
         out
     }
@@ -62,6 +78,14 @@ pub(crate) struct IneqWork<const M: usize> {
     pub any_l: bool,
     /// Whether an upper side is present in some row.
     pub any_u: bool,
+    /// Whether some row is an equality (`lower == upper`).
+    pub any_e: bool,
+    /// 1 where the row is an equality, else 0.
+    pub on_e: [f64; M],
+    /// `v - lb` of the equality rows (0 elsewhere).
+    pub r_e: [f64; M],
+    /// Steps of the equality multipliers.
+    pub dy: [f64; M],
     /// 1 where the lower bound is present, else 0.
     pub on_l: [f64; M],
     /// 1 where the upper bound is present, else 0.
@@ -117,6 +141,10 @@ impl<const M: usize> IneqWork<M> {
         Self {
             any_l: false,
             any_u: false,
+            any_e: false,
+            on_e: [0.0; M],
+            r_e: [0.0; M],
+            dy: [0.0; M],
             on_l: [0.0; M],
             on_u: [0.0; M],
             lb: [0.0; M],
@@ -138,7 +166,7 @@ impl<const M: usize> IneqWork<M> {
     }
 
     /// Reads the bounds; `enabled = false` switches the whole block off. Returns the number of
-    /// present sides.
+    /// present inequality sides (equality rows are not counted: they have no complementarity).
     pub(crate) fn setup(
         &mut self,
         lb: &[f64; M],
@@ -151,13 +179,21 @@ impl<const M: usize> IneqWork<M> {
             if enabled && (l > u || l == f64::INFINITY || u == f64::NEG_INFINITY) {
                 return Err(EmptyBox);
             }
-            let has_l = enabled && l > f64::NEG_INFINITY;
-            let has_u = enabled && u < f64::INFINITY;
+            // Finite `l == u` (the infinite cases were rejected above) is an equality.
+            let is_e = enabled && l == u;
+            let has_l = enabled && !is_e && l > f64::NEG_INFINITY;
+            let has_u = enabled && !is_e && u < f64::INFINITY;
+            self.on_e[i] = if is_e { 1.0 } else { 0.0 };
             self.on_l[i] = if has_l { 1.0 } else { 0.0 };
             self.on_u[i] = if has_u { 1.0 } else { 0.0 };
-            self.lb[i] = if has_l { l } else { 0.0 };
+            self.lb[i] = if has_l || is_e { l } else { 0.0 };
             self.ub[i] = if has_u { u } else { 0.0 };
             count += usize::from(has_l) + usize::from(has_u);
+        }
+        self.any_e = self.on_e.iter().any(|&o| o > 0.0);
+        if !self.any_e {
+            self.r_e = [0.0; M];
+            self.dy = [0.0; M];
         }
         // Sides absent in every row are never touched again in this solve: give their arrays
         // the neutral values (residual, steps 0, inverse slack 1, inverse multiplier inf).
@@ -191,6 +227,7 @@ impl<const M: usize> IneqWork<M> {
             d.s_u[i] = self.on_u[i] * su + (1.0 - self.on_u[i]);
             d.lam_l[i] = self.on_l[i] * mu0 / d.s_l[i];
             d.lam_u[i] = self.on_u[i] * mu0 / d.s_u[i];
+            d.y[i] = 0.0;
         }
     }
 
@@ -204,17 +241,33 @@ impl<const M: usize> IneqWork<M> {
             // `max` also replaces a NaN multiplier by the floor.
             d.lam_l[i] = self.on_l[i] * d.lam_l[i].max(floor);
             d.lam_u[i] = self.on_u[i] * d.lam_u[i].max(floor);
+            let y = if d.y[i].is_finite() { d.y[i] } else { 0.0 };
+            d.y[i] = self.on_e[i] * y;
         }
     }
 
     /// Residuals at the values `v` and the Newton weights `lam / s` of both sides.
     pub(crate) fn residuals(&mut self, d: &IneqDuals<M>, v: &[f64; M]) -> BlockStats {
-        match (self.any_l, self.any_u) {
+        let mut st = match (self.any_l, self.any_u) {
             (true, true) => self.residuals_sides::<true, true>(d, v),
             (true, false) => self.residuals_sides::<true, false>(d, v),
             (false, true) => self.residuals_sides::<false, true>(d, v),
             (false, false) => BlockStats::default(),
+        };
+        if self.any_e {
+            for i in 0..M {
+                let e = self.on_e[i];
+                let r = e * (v[i] - self.lb[i]);
+                self.r_e[i] = r;
+                if r.abs() > st.r_max {
+                    st.r_max = r.abs();
+                }
+                // NaN in the residual or the multiplier still reaches `comp`.
+                st.comp += (r + d.y[i]) * 0.0;
+                self.w[i] = e * INV_EQ_REG + (1.0 - e) * self.w[i];
+            }
         }
+        st
     }
 
     /// [`IneqWork::residuals`] for a block whose lower (`L`) / upper (`U`) sides are present
@@ -281,6 +334,11 @@ impl<const M: usize> IneqWork<M> {
             (false, true) => self.newton_rhs_sides::<false, true>(d, corr, sm, gm),
             (false, false) => {}
         }
+        if self.any_e {
+            for i in 0..M {
+                gm[i] += self.r_e[i] * INV_EQ_REG;
+            }
+        }
     }
 
     #[inline(always)]
@@ -320,6 +378,12 @@ impl<const M: usize> IneqWork<M> {
             (true, false) => self.recover_sides::<true, false>(d, dv, stats),
             (false, true) => self.recover_sides::<false, true>(d, dv, stats),
             (false, false) => {}
+        }
+        if self.any_e {
+            // dv + EQ_REG dy = -(v - lb); the free multiplier does not limit the step.
+            for i in 0..M {
+                self.dy[i] = -self.on_e[i] * (self.r_e[i] + dv[i]) * INV_EQ_REG;
+            }
         }
     }
 
@@ -385,6 +449,11 @@ impl<const M: usize> IneqWork<M> {
                 d.lam_u[i] += alpha * self.dlam_u[i];
             }
         }
+        if self.any_e {
+            for i in 0..M {
+                d.y[i] += alpha * self.dy[i];
+            }
+        }
     }
 
     /// `sum lam_l lb - lam_u ub - (lam_l - lam_u)' offset`: this block's part of the value of a
@@ -392,18 +461,23 @@ impl<const M: usize> IneqWork<M> {
     pub(crate) fn farkas_value(&self, d: &IneqDuals<M>, offset: &[f64; M]) -> f64 {
         let mut acc = 0.0;
         for i in 0..M {
-            acc += d.lam_l[i] * (self.lb[i] - offset[i]) - d.lam_u[i] * (self.ub[i] - offset[i]);
+            acc += (d.lam_l[i] + d.y[i]) * (self.lb[i] - offset[i])
+                - d.lam_u[i] * (self.ub[i] - offset[i]);
         }
         acc
     }
 
     /// Largest violation of the recession cone by the direction `dv` (scaled by `1 / scale`):
-    /// `max(-dv / scale)` over lower and `max(dv / scale)` over upper sides.
+    /// `max(-dv / scale)` over lower, `max(dv / scale)` over upper sides and `|dv| / scale` over
+    /// equality rows.
     pub(crate) fn recession_violation(&self, dv: &[f64; M], inv_scale: f64) -> f64 {
         let mut worst: f64 = 0.0;
         for i in 0..M {
             let t = dv[i] * inv_scale;
-            worst = worst.max(-t * self.on_l[i]).max(t * self.on_u[i]);
+            worst = worst
+                .max(-t * self.on_l[i])
+                .max(t * self.on_u[i])
+                .max(t.abs() * self.on_e[i]);
         }
         worst
     }

@@ -204,8 +204,8 @@ impl Summary {
 
 /// Riccati-based primal-dual interior-point solver for [`OcpQp`], with all storage inline.
 ///
-/// `size_of::<QpSolver<40, 3, 3, 9, 0>>()` (the dock QP) is 128 456 bytes (measured by the
-/// test `workspace_sizes_are_documented`), of which [`QpIterate`] is 22 200. [`QpSolver::new`]
+/// `size_of::<QpSolver<40, 3, 3, 9, 0>>()` (the dock QP) is 147 752 bytes (measured by the
+/// test `workspace_sizes_are_documented`), of which [`QpIterate`] is 27 024. [`QpSolver::new`]
 /// returns it by value: on a small stack, build it once into a `static` or a long-lived frame.
 ///
 /// Typical use per QP: write the data into an [`OcpQp`] in place, optionally write a starting
@@ -819,20 +819,20 @@ impl<const N: usize, const NX: usize, const NU: usize, const NG: usize, const NG
     }
 }
 
-/// `dlam_l - dlam_u` of a block.
+/// `dlam_l - dlam_u + dy` of a block.
 fn signed_step<const M: usize>(w: &IneqWork<M>) -> [f64; M] {
     let mut out = [0.0; M];
     for i in 0..M {
-        out[i] = w.dlam_l[i] - w.dlam_u[i];
+        out[i] = w.dlam_l[i] - w.dlam_u[i] + w.dy[i];
     }
     out
 }
 
-/// `lam_l - lam_u` of a block.
+/// `lam_l - lam_u + y` of a block: minus [`IneqDuals::signed`].
 fn signed<const M: usize>(d: &IneqDuals<M>) -> [f64; M] {
     let mut out = [0.0; M];
     for i in 0..M {
-        out[i] = d.lam_l[i] - d.lam_u[i];
+        out[i] = d.lam_l[i] - d.lam_u[i] + d.y[i];
     }
     out
 }

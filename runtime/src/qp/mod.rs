@@ -34,6 +34,8 @@
 //!   forward sweep). Blocks with no lower (or no upper) side skip that side's arithmetic.
 //! - Near the solution, where the weights `lam / s` exceed `1e8`, the corrector step is
 //!   refined (residual of the unreduced Newton system, same factorisation, at most two passes).
+//! - A row with `lower == upper` is an equality with a free multiplier (`IneqDuals::y`) and a
+//!   regularised Newton row (weight `1e8`), not two inequalities whose slacks would both vanish.
 //! - Primal infeasibility is a Farkas certificate in the multipliers, dual infeasibility a
 //!   recession direction in a diverging step; a millionfold growth of the residuals over the
 //!   best iterate stops with [`QpStatus::NumericalError`].

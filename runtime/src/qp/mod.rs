@@ -45,8 +45,8 @@
 //!
 //! Measured (`cargo run --release -p runtime --example qp_timing --features std`): random
 //! dock-shaped QPs (`N = 40`, 3 states, 3 inputs, 9 one-sided rows) to `1e-6` in a median of 10
-//! iterations, about 0.29 ms cold on this 2-core machine, 11-13x faster than Clarabel in the
-//! same run.
+//! iterations, 0.25-0.35 ms cold on the shared 2-core development machine (the spread is its
+//! load), 11-16x faster than Clarabel at the same tolerance in the same run.
 //!
 //! # How an SQP uses it
 //! ```

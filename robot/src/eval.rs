@@ -326,6 +326,7 @@ fn mono_scenario(
         mount,
         MonoConfig {
             robust,
+            pixel_sigma: opts.sigma_px.max(0.125),
             ..MonoConfig::default()
         },
     );

@@ -127,7 +127,7 @@ fn run(command: Command) -> Result<(), String> {
 fn bin_line(label: &str, b: &BinStats) -> String {
     let est = b.trials - b.failures;
     format!(
-        "  {label:<12} n={:<5} pos {:.4} m (var {:.2e}, p95 {:.3}, max {:.3})  yaw {:.4} rad (var {:.2e})  fail {:.1} %  gross {:.1} %",
+        "  {label:<12} n={:<5} pos {:.4} m (var {:.2e}, p95 {:.3}, max {:.3})  yaw {:.4} rad (var {:.2e})  fail {} ({:.1} %)  gross {} ({:.1} %)",
         b.trials,
         b.mean_pos,
         b.var_pos,
@@ -135,7 +135,9 @@ fn bin_line(label: &str, b: &BinStats) -> String {
         b.max_pos,
         b.mean_yaw,
         b.var_yaw,
+        b.failures,
         100.0 * b.failures as f64 / b.trials.max(1) as f64,
+        b.gross,
         100.0 * b.gross as f64 / est.max(1) as f64,
     )
 }
@@ -202,8 +204,9 @@ fn print_perception(r: &PerceptionReport) {
         "errors: mono = distance between trolley origins; LiDAR = back-plane centre on the floor; yaw about the floor normal."
     );
     println!(
-        "gross: position error > {} m or yaw error > {} rad.",
+        "gross: position error > max({} m, {} x range) or yaw error > {} rad; fail: no estimate (an error returned).",
         robot::eval::GROSS_POSITION,
+        robot::eval::GROSS_POSITION_SHARE,
         robot::eval::GROSS_YAW
     );
 }

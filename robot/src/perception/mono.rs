@@ -24,6 +24,10 @@ pub struct MonoConfig {
     /// Fit `(x, y, theta)` with the trolley on the floor (level camera at known height) instead
     /// of a free 6-DoF pose.
     pub floor_constraint: bool,
+    /// Expected keypoint noise (px, per coordinate). With the floor constraint, a fit whose sum of
+    /// squared errors exceeds the 99.9 % chi-square bound for this noise is not accepted as is:
+    /// it hides an outlier that no single error reveals.
+    pub pixel_sigma: f64,
 }
 
 impl Default for MonoConfig {
@@ -32,6 +36,7 @@ impl Default for MonoConfig {
             min_confidence: 0.3,
             robust: RobustPnpConfig::default(),
             floor_constraint: true,
+            pixel_sigma: 2.0,
         }
     }
 }
@@ -195,9 +200,20 @@ impl MonoEstimator {
                 let start = self.mount.trolley_in_robot(&s.pose);
                 self.fit_mask(object, image, &all, &start)
             });
+        let consistent = |e: &[f64; KEYPOINT_COUNT], mask: &[bool; KEYPOINT_COUNT]| {
+            let (mut sq, mut m) = (0.0, 0);
+            for k in 0..n {
+                if mask[k] {
+                    sq += e[k] * e[k];
+                    m += 1;
+                }
+            }
+            let s2 = self.config.pixel_sigma * self.config.pixel_sigma;
+            m >= 2 && sq <= s2 * chi2_999(2 * m - 3)
+        };
         if let Some((q, rms)) = first {
             let e = self.errors(object, image, &q);
-            if e[..n].iter().all(|&x| x < thr) {
+            if e[..n].iter().all(|&x| x < thr) && consistent(&e, &all) {
                 return Ok((q, all, rms, hypotheses));
             }
         }
@@ -247,6 +263,18 @@ impl MonoEstimator {
                 }
                 let (q, _) = self.fit_mask(object, image, &mask, &h);
                 consider(q, &mut best);
+                // tighten: refit on the points within the inlier threshold of that fit
+                let e = self.errors(object, image, &q);
+                let mut strict = [false; KEYPOINT_COUNT];
+                let mut count = 0;
+                for k in 0..n {
+                    strict[k] = e[k] < thr;
+                    count += usize::from(strict[k]);
+                }
+                if count >= 3 && strict != mask {
+                    let (q2, _) = self.fit_mask(object, image, &strict, &q);
+                    consider(q2, &mut best);
+                }
             }
         }
         // at least 4 inliers: with 3 the pose is determined but an outlier among them is not
@@ -273,8 +301,16 @@ impl MonoEstimator {
             (q, rms) = self.fit_mask(object, image, &mask, &q);
         }
         let e = self.errors(object, image, &q);
+        let mut count = 0;
         for k in 0..n {
             mask[k] = e[k] < thr;
+            count += usize::from(mask[k]);
+        }
+        if count < needed || !consistent(&e, &mask) {
+            return Err(PnpError::NoConsensus {
+                needed,
+                best: count,
+            });
         }
         Ok((q, mask, rms, hypotheses))
     }
@@ -291,6 +327,23 @@ impl MonoEstimator {
         let s = (height - o.z) / d.z;
         // in front, and not absurdly far (a keypoint near the horizon)
         (s > 0.0 && s < 100.0).then(|| (o.x + s * d.x, o.y + s * d.y))
+    }
+}
+
+/// The 99.9 % quantile of the chi-square distribution with `dof` degrees of freedom (table up
+/// to 12, Wilson-Hilferty beyond).
+fn chi2_999(dof: usize) -> f64 {
+    const TABLE: [f64; 12] = [
+        10.83, 13.82, 16.27, 18.47, 20.52, 22.46, 24.32, 26.12, 27.88, 29.59, 31.26, 32.91,
+    ];
+    match dof {
+        0 => 0.0,
+        1..=12 => TABLE[dof - 1],
+        _ => {
+            let k = dof as f64;
+            let z = 3.090_2;
+            k * (1.0 - 2.0 / (9.0 * k) + z * (2.0 / (9.0 * k)).sqrt()).powi(3)
+        }
     }
 }
 

@@ -15,5 +15,6 @@ mod problem;
 pub mod qp;
 #[cfg(feature = "std")]
 pub mod reference;
+pub mod sqp;
 
 pub use problem::{KernelError, OcpProblem, as_array, as_array_mut};

@@ -1,0 +1,131 @@
+//! KKT residuals of the NLP at a linearisation point.
+//!
+//! The stored QP holds the exact first-order data of the NLP at the iterate (gradients `q`, `r`,
+//! Jacobians `A`, `B`, `C`, `D`, the dynamics defects `b`, and the bounds shifted by the iterate),
+//! so the residuals are computed from it and the NLP multipliers:
+//!
+//! ```text
+//! stat_u_k = r_k + B_k' pi_k + D_k' nu_g_k + nu_u_k                      (k < N)
+//! stat_x_k = q_k + A_k' pi_k - pi_{k-1} + C_k' nu_g_k + nu_x_k            (1 <= k < N)
+//! stat_x_N = q_N - pi_{N-1} + C_N' nu_gN + nu_xN
+//! eq       = max |F(x_k, u_k) - x_{k+1}|
+//! ineq     = max (lb - v, v - ub, 0) over all bounds and constraints
+//! comp     = max |nu| (v - lb) for nu < 0, nu (ub - v) for nu > 0
+//! ```
+//!
+//! with signed multipliers `nu` (positive where an upper side is active), as in the
+//! Lagrangian `f + sum pi_k' (F(x_k, u_k) - x_{k+1}) + nu' v`.
+
+use super::{KktResiduals, SqpIterate};
+use crate::qp::OcpQp;
+
+/// Max of `acc` and `|v|`, propagating NaN.
+#[inline]
+fn amax(acc: f64, v: f64) -> f64 {
+    let a = v.abs();
+    if a.is_nan() || acc.is_nan() {
+        f64::NAN
+    } else if a > acc {
+        a
+    } else {
+        acc
+    }
+}
+
+/// Violation and complementarity of one row whose shifted bounds are `dl = lb - v`,
+/// `du = ub - v` and whose signed multiplier is `nu`.
+#[inline]
+fn row(dl: f64, du: f64, nu: f64, ineq: &mut f64, comp: &mut f64) {
+    *ineq = amax(*ineq, dl.max(0.0));
+    *ineq = amax(*ineq, (-du).max(0.0));
+    if nu < 0.0 {
+        // Lower side: needs a finite lower bound.
+        *comp = amax(*comp, if dl.is_finite() { nu * dl } else { nu });
+    } else if nu > 0.0 {
+        *comp = amax(*comp, if du.is_finite() { nu * du } else { nu });
+    } else if nu.is_nan() {
+        *comp = f64::NAN;
+    }
+}
+
+fn rows<const M: usize>(
+    lb: &[f64; M],
+    ub: &[f64; M],
+    nu: &[f64; M],
+    ineq: &mut f64,
+    comp: &mut f64,
+) {
+    for i in 0..M {
+        row(lb[i], ub[i], nu[i], ineq, comp);
+    }
+}
+
+/// KKT residuals of the iterate `it` whose linearisation is `qp` (see the module documentation).
+#[allow(clippy::needless_range_loop)]
+pub(crate) fn residuals<
+    const N: usize,
+    const NX: usize,
+    const NU: usize,
+    const NG: usize,
+    const NGN: usize,
+>(
+    qp: &OcpQp<N, NX, NU, NG, NGN>,
+    it: &SqpIterate<N, NX, NU, NG, NGN>,
+) -> KktResiduals {
+    let mut stat: f64 = 0.0;
+    let mut eq: f64 = 0.0;
+    let mut ineq: f64 = 0.0;
+    let mut comp: f64 = 0.0;
+    for k in 0..N {
+        let st = &qp.stages[k];
+        // Stationarity in u_k.
+        for j in 0..NU {
+            let mut v = st.r[j] + it.nu_u[k][j];
+            for i in 0..NX {
+                v += st.B[i][j] * it.pi[k][i];
+            }
+            for i in 0..NG {
+                v += st.D[i][j] * it.nu_g[k][i];
+            }
+            stat = amax(stat, v);
+        }
+        // Stationarity in x_k (x_0 is fixed).
+        if k > 0 {
+            for j in 0..NX {
+                let mut v = st.q[j] + it.nu_x[k][j] - it.pi[k - 1][j];
+                for i in 0..NX {
+                    v += st.A[i][j] * it.pi[k][i];
+                }
+                for i in 0..NG {
+                    v += st.C[i][j] * it.nu_g[k][i];
+                }
+                stat = amax(stat, v);
+            }
+            rows(&st.x_lb, &st.x_ub, &it.nu_x[k], &mut ineq, &mut comp);
+        }
+        for i in 0..NX {
+            eq = amax(eq, st.b[i]);
+        }
+        rows(&st.u_lb, &st.u_ub, &it.nu_u[k], &mut ineq, &mut comp);
+        rows(&st.g_lb, &st.g_ub, &it.nu_g[k], &mut ineq, &mut comp);
+    }
+    let t = &qp.terminal;
+    for j in 0..NX {
+        let mut v = t.q[j] + it.nu_xn[j];
+        if N > 0 {
+            v -= it.pi[N - 1][j];
+        }
+        for i in 0..NGN {
+            v += t.C[i][j] * it.nu_gn[i];
+        }
+        stat = amax(stat, v);
+    }
+    rows(&t.x_lb, &t.x_ub, &it.nu_xn, &mut ineq, &mut comp);
+    rows(&t.g_lb, &t.g_ub, &it.nu_gn, &mut ineq, &mut comp);
+    KktResiduals {
+        stat,
+        eq,
+        ineq,
+        comp,
+    }
+}

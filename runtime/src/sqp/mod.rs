@@ -1,0 +1,1458 @@
+//! Sequential quadratic programming for [`OcpProblem`]s on the Riccati interior-point QP solver.
+//!
+//! [`Sqp`] solves
+//!
+//! ```text
+//! min  sum_{k<N} l(x_k, u_k, p) + l_N(x_N, p)
+//! s.t. x_{k+1} = F(x_k, u_k, p), x_0 given, bounds on x_k (k >= 1) and u_k,
+//!      G_LB <= g(x_k, u_k, p) <= G_UB, G_TERMINAL_LB <= g_N(x_N, p) <= G_TERMINAL_UB
+//! ```
+//!
+//! Each iteration linearises the problem at the iterate with the generated kernels, forms the
+//! exact Hessian of the Lagrangian `l + pi_k' F + nu_k' g` per stage (or the Gauss-Newton
+//! Hessian of the cost alone), makes every stage block positive definite (eigenvalue projection
+//! or mirroring of the `(NX + NU)` block, only where the block is not already convex enough,
+//! plus an optional Levenberg-Marquardt term), solves the QP in the step `(dx, du)` with
+//! [`QpSolver`], and takes a step along it chosen by a backtracking line search on the l1 merit
+//! function ([`globalization`]). It stops when the KKT residuals of the NLP ([`kkt`]) are within
+//! the tolerances.
+//!
+//! Multipliers follow the QP's sign convention: the Lagrangian is
+//! `f + sum_k pi_k' (F(x_k, u_k) - x_{k+1}) + nu' v` with signed `nu` (positive where the upper
+//! side of a row `v` is active, negative where the lower side is).
+//!
+//! Modes:
+//! - [`Sqp::solve`] / [`Sqp::solve_with_clock`]: a full solve from a cold, warm or shifted
+//!   start ([`SqpStart`]), with iteration and wall-time limits (the time source is injected
+//!   through [`Clock`], so the solver stays `no_std`).
+//! - Real-time iterations: [`Sqp::rti_preparation`] (shift, linearise, convexify, build the QP:
+//!   everything that does not need the new `x_0`) then [`Sqp::rti_feedback`] (embed `x_0`,
+//!   solve the QP, take the full step). The interior-point factorisations depend on the QP's
+//!   own iterates, so they are not part of the preparation.
+//!
+//! The solver never allocates and never panics: every outcome is an [`SqpStatus`]; when a solve
+//! does not converge, the iterate with the smallest KKT error seen is restored.
+#![cfg_attr(
+    not(test),
+    deny(clippy::unwrap_used, clippy::expect_used, clippy::panic)
+)]
+#![allow(clippy::needless_range_loop)]
+
+pub mod globalization;
+pub mod kkt;
+pub mod regularize;
+
+use core::marker::PhantomData;
+
+use crate::OcpProblem;
+use crate::qp::{OcpQp, QpSettings, QpSettingsError, QpSolver, QpStatus, WarmStart};
+use globalization::{MeritTerms, merit_terms};
+use regularize::{Block, EigenFix, MAX_BLOCK, convexify};
+
+/// Capacity (number of `f64`) of the scratch buffers that receive the sparse kernel outputs;
+/// every `*_ROWS` table of the problem and `NG`, `NGN` must fit ([`Sqp::new`] checks).
+pub const KERNEL_CAPACITY: usize = 512;
+
+/// How the Hessian of each QP is formed.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum HessianApproximation {
+    /// Exact Hessian of the Lagrangian; stage blocks with an eigenvalue below
+    /// [`SqpSettings::min_eigenvalue`] get those eigenvalues raised to it.
+    ExactProject,
+    /// Exact Hessian of the Lagrangian; small or negative eigenvalues are replaced by their
+    /// absolute value (at least [`SqpSettings::min_eigenvalue`]).
+    ExactMirror,
+    /// Hessian of the cost alone (the multipliers are left out), then projected as
+    /// [`HessianApproximation::ExactProject`].
+    GaussNewton,
+}
+
+/// What a solve starts from.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum SqpStart {
+    /// The reference cold start: `x_k = x_0`, `u_k = 0` (slacks 0), all multipliers 0, and
+    /// every other piece of solver state reset.
+    #[default]
+    Cold,
+    /// The stored iterate (for example the previous solution) as it is, with `x_0` replaced.
+    Warm,
+    /// The stored iterate shifted by one stage (MPC warm start): `z_k <- z_{k+1}`, the last
+    /// input repeated, `x_N <- F(x_N, u_{N-1})`, multipliers shifted alike.
+    Shifted,
+}
+
+/// How a solve ended. A solve never panics; it always returns one of these.
+#[repr(u8)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash)]
+pub enum SqpStatus {
+    /// Nothing has run yet.
+    #[default]
+    Unsolved = 0,
+    /// All KKT residuals are within the tolerances.
+    Converged,
+    /// The iteration limit was reached; the best iterate is kept.
+    MaxIterations,
+    /// The wall-time limit was (or would have been, by the last iteration's duration) reached;
+    /// the best iterate is kept.
+    TimeLimit,
+    /// A QP could not be solved (iteration limit, not convex, numerical error); the best iterate
+    /// is kept.
+    QpFailure,
+    /// A QP subproblem was primal infeasible: the linearised constraints have no common point.
+    Infeasible,
+    /// A parameter, `x_0` or a kernel value is NaN or infinite; the best iterate is kept.
+    NonFinite,
+    /// The parameter slice has the wrong length (no iterate was changed).
+    InvalidInput,
+    /// [`Sqp::rti_feedback`] took one real-time step; the residuals in [`SqpInfo`] are those of
+    /// the linearisation point.
+    RealTimeStep,
+}
+
+impl SqpStatus {
+    /// `true` for [`SqpStatus::Converged`].
+    #[must_use]
+    pub const fn is_converged(self) -> bool {
+        matches!(self, SqpStatus::Converged)
+    }
+}
+
+/// Infinity norms of the KKT residuals of the NLP (see [`kkt`]).
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct KktResiduals {
+    /// Stationarity of the Lagrangian in `x_1..x_N`, `u_0..u_{N-1}`.
+    pub stat: f64,
+    /// Dynamics defects `F(x_k, u_k) - x_{k+1}`.
+    pub eq: f64,
+    /// Violation of bounds and constraints.
+    pub ineq: f64,
+    /// Complementarity (and sign errors of multipliers).
+    pub comp: f64,
+}
+
+impl KktResiduals {
+    /// Largest of the four (NaN if any is NaN).
+    #[must_use]
+    pub fn max(&self) -> f64 {
+        let v = [self.stat, self.eq, self.ineq, self.comp];
+        if v.iter().any(|r| r.is_nan()) {
+            return f64::NAN;
+        }
+        v.iter().fold(0.0, |a: f64, &b| a.max(b))
+    }
+}
+
+/// What a solve reports besides its status.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct SqpInfo {
+    /// Final status.
+    pub status: SqpStatus,
+    /// SQP iterations (QPs solved).
+    pub iterations: u32,
+    /// Interior-point iterations over all QPs.
+    pub qp_iterations: u32,
+    /// Objective at the returned iterate.
+    pub objective: f64,
+    /// KKT residuals at the returned iterate.
+    pub residuals: KktResiduals,
+    /// Largest constraint violation (dynamics, bounds, constraints) at the returned iterate.
+    pub max_violation: f64,
+    /// Final l1 penalty parameter of the merit function.
+    pub penalty: f64,
+    /// Step length of the last iteration.
+    pub last_step: f64,
+    /// Iterations whose line search hit the smallest step without sufficient decrease.
+    pub line_search_failures: u32,
+    /// Stage blocks changed by the convexification in the last iteration.
+    pub regularized_blocks: u32,
+    /// Wall time of the solve in seconds as measured by the [`Clock`] (0 without one).
+    pub solve_time: f64,
+}
+
+/// Settings of [`Sqp`]. Build with [`SqpSettings::default`] and the `with_*` setters.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct SqpSettings {
+    /// SQP iteration limit.
+    pub max_iter: u32,
+    /// Wall-time limit in seconds (`inf`: none); needs a [`Clock`].
+    pub max_time: f64,
+    /// Tolerance on stationarity (absolute, infinity norm).
+    pub tol_stat: f64,
+    /// Tolerance on the dynamics defects.
+    pub tol_eq: f64,
+    /// Tolerance on the constraint violation.
+    pub tol_ineq: f64,
+    /// Tolerance on complementarity.
+    pub tol_comp: f64,
+    /// Hessian approximation.
+    pub hessian: HessianApproximation,
+    /// Floor of the eigenvalues of every stage block after convexification.
+    pub min_eigenvalue: f64,
+    /// Levenberg-Marquardt term added to the diagonal of every Hessian block (0: none).
+    pub levenberg_marquardt: f64,
+    /// Whether to search along the step on the l1 merit function (`false`: full steps).
+    pub line_search: bool,
+    /// Armijo constant `eta` in `(0, 1/2)`.
+    pub armijo: f64,
+    /// Backtracking factor in `(0, 1)`.
+    pub backtrack: f64,
+    /// Smallest step length tried; if it fails too, it is taken anyway.
+    pub min_step: f64,
+    /// The penalty is kept at least `penalty_factor * |lambda|_inf + penalty_offset`.
+    pub penalty_factor: f64,
+    /// See [`SqpSettings::penalty_factor`].
+    pub penalty_offset: f64,
+    /// Settings of the QP solver.
+    pub qp: QpSettings,
+    /// How the QP of every SQP iteration after the first is started.
+    pub qp_warm_start: WarmStart,
+}
+
+impl SqpSettings {
+    /// Defaults: 200 iterations, no time limit, tolerances `1e-6`, exact Hessian with
+    /// projection to `1e-8`, l1 merit line search, QP tolerances `1e-9` (complementarity
+    /// `1e-11`).
+    #[must_use]
+    pub const fn default() -> Self {
+        Self {
+            max_iter: 200,
+            max_time: f64::INFINITY,
+            tol_stat: 1e-6,
+            tol_eq: 1e-6,
+            tol_ineq: 1e-6,
+            tol_comp: 1e-6,
+            hessian: HessianApproximation::ExactProject,
+            min_eigenvalue: 1e-8,
+            levenberg_marquardt: 0.0,
+            line_search: true,
+            armijo: 1e-4,
+            backtrack: 0.5,
+            min_step: 1e-4,
+            penalty_factor: 1.5,
+            penalty_offset: 1.0,
+            qp: QpSettings::default()
+                .with_tol(1e-9)
+                .with_tol_comp(1e-11)
+                .with_max_iter(100),
+            qp_warm_start: WarmStart::Cold,
+        }
+    }
+
+    /// Sets [`SqpSettings::max_iter`].
+    #[must_use]
+    pub const fn with_max_iter(mut self, max_iter: u32) -> Self {
+        self.max_iter = max_iter;
+        self
+    }
+
+    /// Sets [`SqpSettings::max_time`] (seconds).
+    #[must_use]
+    pub const fn with_max_time(mut self, seconds: f64) -> Self {
+        self.max_time = seconds;
+        self
+    }
+
+    /// Sets all four KKT tolerances.
+    #[must_use]
+    pub const fn with_tol(mut self, tol: f64) -> Self {
+        self.tol_stat = tol;
+        self.tol_eq = tol;
+        self.tol_ineq = tol;
+        self.tol_comp = tol;
+        self
+    }
+
+    /// Sets [`SqpSettings::hessian`].
+    #[must_use]
+    pub const fn with_hessian(mut self, hessian: HessianApproximation) -> Self {
+        self.hessian = hessian;
+        self
+    }
+
+    /// Sets [`SqpSettings::min_eigenvalue`].
+    #[must_use]
+    pub const fn with_min_eigenvalue(mut self, eps: f64) -> Self {
+        self.min_eigenvalue = eps;
+        self
+    }
+
+    /// Sets [`SqpSettings::levenberg_marquardt`].
+    #[must_use]
+    pub const fn with_levenberg_marquardt(mut self, lm: f64) -> Self {
+        self.levenberg_marquardt = lm;
+        self
+    }
+
+    /// Sets [`SqpSettings::line_search`].
+    #[must_use]
+    pub const fn with_line_search(mut self, on: bool) -> Self {
+        self.line_search = on;
+        self
+    }
+
+    /// Sets [`SqpSettings::qp`].
+    #[must_use]
+    pub const fn with_qp(mut self, qp: QpSettings) -> Self {
+        self.qp = qp;
+        self
+    }
+
+    /// Sets [`SqpSettings::qp_warm_start`].
+    #[must_use]
+    pub const fn with_qp_warm_start(mut self, start: WarmStart) -> Self {
+        self.qp_warm_start = start;
+        self
+    }
+
+    /// Checks every field (and the QP settings).
+    ///
+    /// # Errors
+    /// The first field out of range.
+    pub fn validate(&self) -> Result<(), SqpError> {
+        let positive = |v: f64| v.is_finite() && v > 0.0;
+        let checks: [(bool, &'static str, &'static str); 12] = [
+            (self.max_iter > 0, "max_iter", "> 0"),
+            (
+                self.max_time > 0.0 && !self.max_time.is_nan(),
+                "max_time",
+                "> 0 (inf for none)",
+            ),
+            (positive(self.tol_stat), "tol_stat", "finite and > 0"),
+            (positive(self.tol_eq), "tol_eq", "finite and > 0"),
+            (positive(self.tol_ineq), "tol_ineq", "finite and > 0"),
+            (positive(self.tol_comp), "tol_comp", "finite and > 0"),
+            (
+                positive(self.min_eigenvalue),
+                "min_eigenvalue",
+                "finite and > 0",
+            ),
+            (
+                self.levenberg_marquardt.is_finite() && self.levenberg_marquardt >= 0.0,
+                "levenberg_marquardt",
+                "finite and >= 0",
+            ),
+            (
+                self.armijo > 0.0 && self.armijo < 0.5,
+                "armijo",
+                "in (0, 1/2)",
+            ),
+            (
+                self.backtrack > 0.0 && self.backtrack < 1.0,
+                "backtrack",
+                "in (0, 1)",
+            ),
+            (
+                self.min_step > 0.0 && self.min_step <= 1.0,
+                "min_step",
+                "in (0, 1]",
+            ),
+            (
+                positive(self.penalty_factor)
+                    && self.penalty_factor >= 1.0
+                    && self.penalty_offset.is_finite()
+                    && self.penalty_offset >= 0.0,
+                "penalty_factor",
+                ">= 1, with penalty_offset finite and >= 0",
+            ),
+        ];
+        for (ok, field, requirement) in checks {
+            if !ok {
+                return Err(SqpError::Settings { field, requirement });
+            }
+        }
+        self.qp.validate().map_err(SqpError::QpSettings)
+    }
+}
+
+impl Default for SqpSettings {
+    fn default() -> Self {
+        SqpSettings::default()
+    }
+}
+
+/// Why an [`Sqp`] could not be built.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum SqpError {
+    /// A const generic differs from the problem's constant.
+    Dimension {
+        /// Which size (`"N"`, `"NX"`, ...).
+        what: &'static str,
+        /// The problem's value.
+        problem: usize,
+        /// The const generic.
+        solver: usize,
+    },
+    /// A table or bound slice of the problem has the wrong length.
+    Table {
+        /// The table.
+        what: &'static str,
+    },
+    /// A sparsity index is out of range.
+    SparsityIndex {
+        /// The table.
+        what: &'static str,
+    },
+    /// A kernel output does not fit [`KERNEL_CAPACITY`], or `NX + NU` exceeds
+    /// [`regularize::MAX_BLOCK`].
+    Capacity {
+        /// The table.
+        what: &'static str,
+        /// Needed size.
+        needed: usize,
+        /// Available size.
+        capacity: usize,
+    },
+    /// A settings field is out of range.
+    Settings {
+        /// The field.
+        field: &'static str,
+        /// What it must satisfy.
+        requirement: &'static str,
+    },
+    /// A QP settings field is out of range.
+    QpSettings(QpSettingsError),
+}
+
+impl core::fmt::Display for SqpError {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        match self {
+            SqpError::Dimension {
+                what,
+                problem,
+                solver,
+            } => write!(
+                f,
+                "{what} is {problem} in the problem but {solver} in the solver"
+            ),
+            SqpError::Table { what } => write!(f, "problem table `{what}` has the wrong length"),
+            SqpError::SparsityIndex { what } => {
+                write!(f, "problem table `{what}` has an index out of range")
+            }
+            SqpError::Capacity {
+                what,
+                needed,
+                capacity,
+            } => write!(f, "`{what}` needs {needed} entries, capacity is {capacity}"),
+            SqpError::Settings { field, requirement } => {
+                write!(f, "SQP setting `{field}` must be {requirement}")
+            }
+            SqpError::QpSettings(e) => e.fmt(f),
+        }
+    }
+}
+
+/// A monotonic time source in seconds, injected so that the solver stays `no_std`.
+pub trait Clock {
+    /// Seconds since an arbitrary fixed origin.
+    fn now(&mut self) -> f64;
+}
+
+impl<F: FnMut() -> f64> Clock for F {
+    fn now(&mut self) -> f64 {
+        self()
+    }
+}
+
+/// A clock that always reads 0: no time limit can trigger.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct NoClock;
+
+impl Clock for NoClock {
+    fn now(&mut self) -> f64 {
+        0.0
+    }
+}
+
+/// The primal-dual NLP iterate (signs as in the [module documentation](self)).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct SqpIterate<
+    const N: usize,
+    const NX: usize,
+    const NU: usize,
+    const NG: usize,
+    const NGN: usize,
+> {
+    /// States `x_0..x_{N-1}` (`x[0]` is the fixed initial state).
+    pub x: [[f64; NX]; N],
+    /// Terminal state `x_N`.
+    pub x_n: [f64; NX],
+    /// Stage inputs (controls, then slacks).
+    pub u: [[f64; NU]; N],
+    /// Dynamics multipliers: `pi[k]` belongs to `x_{k+1} = F(x_k, u_k)`.
+    pub pi: [[f64; NX]; N],
+    /// Signed multipliers of the stage constraints.
+    pub nu_g: [[f64; NG]; N],
+    /// Signed multipliers of the input bounds.
+    pub nu_u: [[f64; NU]; N],
+    /// Signed multipliers of the state bounds (`nu_x[0]` unused).
+    pub nu_x: [[f64; NX]; N],
+    /// Signed multipliers of the terminal state bounds.
+    pub nu_xn: [f64; NX],
+    /// Signed multipliers of the terminal constraints.
+    pub nu_gn: [f64; NGN],
+}
+
+impl<const N: usize, const NX: usize, const NU: usize, const NG: usize, const NGN: usize>
+    SqpIterate<N, NX, NU, NG, NGN>
+{
+    /// All zeros.
+    #[must_use]
+    pub const fn new() -> Self {
+        Self {
+            x: [[0.0; NX]; N],
+            x_n: [0.0; NX],
+            u: [[0.0; NU]; N],
+            pi: [[0.0; NX]; N],
+            nu_g: [[0.0; NG]; N],
+            nu_u: [[0.0; NU]; N],
+            nu_x: [[0.0; NX]; N],
+            nu_xn: [0.0; NX],
+            nu_gn: [0.0; NGN],
+        }
+    }
+
+    /// The reference cold start from `x0`: every state `x0`, inputs and multipliers 0.
+    pub fn cold(&mut self, x0: &[f64; NX]) {
+        *self = Self::new();
+        for x in &mut self.x {
+            *x = *x0;
+        }
+        self.x_n = *x0;
+    }
+
+    /// `x_k` for `k = 0..=N`.
+    #[must_use]
+    pub fn state(&self, k: usize) -> Option<&[f64; NX]> {
+        if k == N {
+            Some(&self.x_n)
+        } else {
+            self.x.get(k)
+        }
+    }
+
+    fn shift_multipliers(&mut self) {
+        if N == 0 {
+            return;
+        }
+        for k in 0..N - 1 {
+            self.pi[k] = self.pi[k + 1];
+            self.nu_g[k] = self.nu_g[k + 1];
+            self.nu_u[k] = self.nu_u[k + 1];
+            self.nu_x[k] = self.nu_x[k + 1];
+        }
+        self.nu_x[N - 1] = self.nu_xn;
+    }
+}
+
+impl<const N: usize, const NX: usize, const NU: usize, const NG: usize, const NGN: usize> Default
+    for SqpIterate<N, NX, NU, NG, NGN>
+{
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+fn check_dim(what: &'static str, problem: usize, solver: usize) -> Result<(), SqpError> {
+    if problem == solver {
+        Ok(())
+    } else {
+        Err(SqpError::Dimension {
+            what,
+            problem,
+            solver,
+        })
+    }
+}
+
+fn check_len(what: &'static str, len: usize, expected: usize) -> Result<(), SqpError> {
+    if len == expected {
+        Ok(())
+    } else {
+        Err(SqpError::Table { what })
+    }
+}
+
+fn check_sparse(
+    what: &'static str,
+    rows: &[u16],
+    cols: Option<&[u16]>,
+    nrows: usize,
+    ncols: usize,
+    lower: bool,
+) -> Result<(), SqpError> {
+    if rows.len() > KERNEL_CAPACITY {
+        return Err(SqpError::Capacity {
+            what,
+            needed: rows.len(),
+            capacity: KERNEL_CAPACITY,
+        });
+    }
+    if let Some(cols) = cols {
+        check_len(what, cols.len(), rows.len())?;
+        for (&r, &c) in rows.iter().zip(cols) {
+            if usize::from(r) >= nrows || usize::from(c) >= ncols || (lower && c > r) {
+                return Err(SqpError::SparsityIndex { what });
+            }
+        }
+    } else if rows.iter().any(|&r| usize::from(r) >= nrows) {
+        return Err(SqpError::SparsityIndex { what });
+    }
+    Ok(())
+}
+
+fn all_finite(v: &[f64]) -> bool {
+    v.iter().all(|x| x.is_finite())
+}
+
+/// Largest `|v|` over a slice (NaN propagates as infinity).
+fn max_abs(v: &[f64], acc: f64) -> f64 {
+    v.iter().fold(acc, |a, &b| {
+        let b = b.abs();
+        if b.is_nan() { f64::INFINITY } else { a.max(b) }
+    })
+}
+
+/// SQP solver for the problem `P` with all storage inline (see the [module documentation](self)).
+///
+/// The const generics must equal `P::N`, `P::NX`, `P::NU`, `P::NG`, `P::NG_TERMINAL`
+/// ([`Sqp::new`] checks). The value is large (it holds an [`OcpQp`] and a [`QpSolver`]); build it
+/// once, in a long-lived frame or a `static`.
+pub struct Sqp<
+    P: OcpProblem,
+    const N: usize,
+    const NX: usize,
+    const NU: usize,
+    const NG: usize,
+    const NGN: usize,
+> {
+    settings: SqpSettings,
+    qp: OcpQp<N, NX, NU, NG, NGN>,
+    qp_solver: QpSolver<N, NX, NU, NG, NGN>,
+    iterate: SqpIterate<N, NX, NU, NG, NGN>,
+    best: SqpIterate<N, NX, NU, NG, NGN>,
+    trial_x: [[f64; NX]; N],
+    trial_xn: [f64; NX],
+    trial_u: [[f64; NU]; N],
+    scratch: [f64; KERNEL_CAPACITY],
+    info: SqpInfo,
+    best_info: SqpInfo,
+    residuals: KktResiduals,
+    objective: f64,
+    penalty: f64,
+    regularized: u32,
+    prepared: bool,
+    problem: PhantomData<P>,
+}
+
+impl<
+    P: OcpProblem,
+    const N: usize,
+    const NX: usize,
+    const NU: usize,
+    const NG: usize,
+    const NGN: usize,
+> Sqp<P, N, NX, NU, NG, NGN>
+{
+    /// A solver for `P` with validated settings.
+    ///
+    /// # Errors
+    /// A const generic that differs from `P`'s sizes, a malformed problem table, a kernel output
+    /// larger than [`KERNEL_CAPACITY`], `NX + NU > MAX_BLOCK`, or an invalid setting.
+    pub fn new(settings: SqpSettings) -> Result<Self, SqpError> {
+        check_dim("N", P::N, N)?;
+        check_dim("NX", P::NX, NX)?;
+        check_dim("NU", P::NU, NU)?;
+        check_dim("NG", P::NG, NG)?;
+        check_dim("NG_TERMINAL", P::NG_TERMINAL, NGN)?;
+        if NX + NU > MAX_BLOCK {
+            return Err(SqpError::Capacity {
+                what: "NX + NU",
+                needed: NX + NU,
+                capacity: MAX_BLOCK,
+            });
+        }
+        for (what, len) in [("NG", NG), ("NG_TERMINAL", NGN), ("NX", NX), ("NU", NU)] {
+            if len > KERNEL_CAPACITY {
+                return Err(SqpError::Capacity {
+                    what,
+                    needed: len,
+                    capacity: KERNEL_CAPACITY,
+                });
+            }
+        }
+        check_len("X_LB", P::X_LB.len(), NX)?;
+        check_len("X_UB", P::X_UB.len(), NX)?;
+        check_len("U_LB", P::U_LB.len(), NU)?;
+        check_len("U_UB", P::U_UB.len(), NU)?;
+        check_len("G_LB", P::G_LB.len(), NG)?;
+        check_len("G_UB", P::G_UB.len(), NG)?;
+        check_len("G_TERMINAL_LB", P::G_TERMINAL_LB.len(), NGN)?;
+        check_len("G_TERMINAL_UB", P::G_TERMINAL_UB.len(), NGN)?;
+        let nz = NX + NU;
+        check_sparse(
+            "JAC_DYNAMICS",
+            P::JAC_DYNAMICS_ROWS,
+            Some(P::JAC_DYNAMICS_COLS),
+            NX,
+            nz,
+            false,
+        )?;
+        check_sparse(
+            "JAC_STAGE_CONSTRAINTS",
+            P::JAC_STAGE_CONSTRAINTS_ROWS,
+            Some(P::JAC_STAGE_CONSTRAINTS_COLS),
+            NG,
+            nz,
+            false,
+        )?;
+        check_sparse(
+            "JAC_TERMINAL_CONSTRAINTS",
+            P::JAC_TERMINAL_CONSTRAINTS_ROWS,
+            Some(P::JAC_TERMINAL_CONSTRAINTS_COLS),
+            NGN,
+            NX,
+            false,
+        )?;
+        check_sparse(
+            "GRAD_STAGE_COST",
+            P::GRAD_STAGE_COST_ROWS,
+            None,
+            nz,
+            1,
+            false,
+        )?;
+        check_sparse(
+            "GRAD_TERMINAL_COST",
+            P::GRAD_TERMINAL_COST_ROWS,
+            None,
+            NX,
+            1,
+            false,
+        )?;
+        check_sparse(
+            "HESS_STAGE",
+            P::HESS_STAGE_ROWS,
+            Some(P::HESS_STAGE_COLS),
+            nz,
+            nz,
+            true,
+        )?;
+        check_sparse(
+            "HESS_TERMINAL",
+            P::HESS_TERMINAL_ROWS,
+            Some(P::HESS_TERMINAL_COLS),
+            NX,
+            NX,
+            true,
+        )?;
+        settings.validate()?;
+        let qp_solver = QpSolver::new(settings.qp).map_err(SqpError::QpSettings)?;
+        Ok(Self {
+            settings,
+            qp: OcpQp::new(),
+            qp_solver,
+            iterate: SqpIterate::new(),
+            best: SqpIterate::new(),
+            trial_x: [[0.0; NX]; N],
+            trial_xn: [0.0; NX],
+            trial_u: [[0.0; NU]; N],
+            scratch: [0.0; KERNEL_CAPACITY],
+            info: SqpInfo::default(),
+            best_info: SqpInfo::default(),
+            residuals: KktResiduals::default(),
+            objective: 0.0,
+            penalty: 0.0,
+            regularized: 0,
+            prepared: false,
+            problem: PhantomData,
+        })
+    }
+
+    /// The settings in use.
+    #[must_use]
+    pub fn settings(&self) -> &SqpSettings {
+        &self.settings
+    }
+
+    /// Replaces the settings (the iterate is kept).
+    ///
+    /// # Errors
+    /// The first invalid field; the old settings stay.
+    pub fn set_settings(&mut self, settings: SqpSettings) -> Result<(), SqpError> {
+        settings.validate()?;
+        self.qp_solver
+            .set_settings(settings.qp)
+            .map_err(SqpError::QpSettings)?;
+        self.settings = settings;
+        Ok(())
+    }
+
+    /// The current iterate: the solution after [`SqpStatus::Converged`], otherwise the best
+    /// iterate seen.
+    #[must_use]
+    pub fn iterate(&self) -> &SqpIterate<N, NX, NU, NG, NGN> {
+        &self.iterate
+    }
+
+    /// The iterate, to be written before a [`SqpStart::Warm`] solve.
+    pub fn iterate_mut(&mut self) -> &mut SqpIterate<N, NX, NU, NG, NGN> {
+        self.prepared = false;
+        &mut self.iterate
+    }
+
+    /// What the last solve or real-time step reported.
+    #[must_use]
+    pub fn info(&self) -> &SqpInfo {
+        &self.info
+    }
+
+    /// The first input `u_0` of the current iterate (the MPC command).
+    #[must_use]
+    pub fn first_input(&self) -> [f64; NU] {
+        self.iterate.u.first().copied().unwrap_or([0.0; NU])
+    }
+
+    /// Resets every piece of solver state and sets the iterate to the reference cold start
+    /// from `x0`.
+    pub fn reset(&mut self, x0: &[f64; NX]) {
+        self.iterate.cold(x0);
+        self.best = self.iterate;
+        self.penalty = 0.0;
+        self.prepared = false;
+        self.info = SqpInfo::default();
+        self.qp_solver
+            .iterate_mut()
+            .clone_from(&crate::qp::QpIterate::new());
+    }
+
+    /// Solves from `start` for the initial state `x0` and parameters `p`, without a time source
+    /// (so [`SqpSettings::max_time`] cannot trigger). See [`Sqp::solve_with_clock`].
+    pub fn solve(&mut self, x0: &[f64; NX], p: &[f64], start: SqpStart) -> SqpStatus {
+        self.solve_with_clock(x0, p, start, &mut NoClock)
+    }
+
+    /// Solves from `start` for the initial state `x0` and parameters `p` (length `P::NP`),
+    /// measuring time with `clock`. Never panics and never allocates; the status is also in
+    /// [`Sqp::info`], the solution (or best iterate) in [`Sqp::iterate`].
+    pub fn solve_with_clock<C: Clock>(
+        &mut self,
+        x0: &[f64; NX],
+        p: &[f64],
+        start: SqpStart,
+        clock: &mut C,
+    ) -> SqpStatus {
+        let t0 = clock.now();
+        self.prepared = false;
+        self.info = SqpInfo::default();
+        if p.len() != P::NP {
+            self.info.status = SqpStatus::InvalidInput;
+            return SqpStatus::InvalidInput;
+        }
+        if !all_finite(x0) || !all_finite(p) {
+            self.info.status = SqpStatus::NonFinite;
+            return SqpStatus::NonFinite;
+        }
+        match start {
+            SqpStart::Cold => self.reset(x0),
+            SqpStart::Warm => {}
+            SqpStart::Shifted => self.shift(p),
+        }
+        if let Some(x) = self.iterate.x.first_mut() {
+            *x = *x0;
+        }
+        if !self.iterate_is_finite() {
+            self.reset(x0);
+        }
+        self.best = self.iterate;
+        self.best_info = SqpInfo {
+            objective: f64::NAN,
+            residuals: KktResiduals {
+                stat: f64::INFINITY,
+                eq: f64::INFINITY,
+                ineq: f64::INFINITY,
+                comp: f64::INFINITY,
+            },
+            max_violation: f64::INFINITY,
+            ..SqpInfo::default()
+        };
+        let mut best_error = f64::INFINITY;
+        let mut have_best = false;
+        let mut last_duration: f64 = 0.0;
+        let status: SqpStatus;
+        let mut iter: u32 = 0;
+        loop {
+            let t_iter = clock.now();
+            if let Err(s) = self.linearize(p) {
+                status = s;
+                break;
+            }
+            let err = self.residuals.max();
+            if err.is_finite() && err < best_error {
+                best_error = err;
+                have_best = true;
+                self.best = self.iterate;
+                self.best_info.objective = self.objective;
+                self.best_info.residuals = self.residuals;
+                self.best_info.max_violation = self.residuals.eq.max(self.residuals.ineq);
+            }
+            if self.converged() {
+                status = SqpStatus::Converged;
+                break;
+            }
+            if iter >= self.settings.max_iter {
+                status = SqpStatus::MaxIterations;
+                break;
+            }
+            if self.settings.max_time.is_finite() {
+                let elapsed = clock.now() - t0;
+                if elapsed + last_duration >= self.settings.max_time {
+                    status = SqpStatus::TimeLimit;
+                    break;
+                }
+            }
+            self.qp.x0 = [0.0; NX];
+            let qp_start = if iter == 0 {
+                WarmStart::Cold
+            } else {
+                self.settings.qp_warm_start
+            };
+            let qp_status = self.qp_solver.solve(&self.qp, qp_start);
+            self.info.qp_iterations += self.qp_solver.info().iterations;
+            iter += 1;
+            self.info.iterations = iter;
+            match qp_status {
+                QpStatus::Solved => {}
+                QpStatus::PrimalInfeasible => {
+                    status = SqpStatus::Infeasible;
+                    break;
+                }
+                QpStatus::NonFiniteData => {
+                    status = SqpStatus::NonFinite;
+                    break;
+                }
+                _ => {
+                    status = SqpStatus::QpFailure;
+                    break;
+                }
+            }
+            match self.step(p) {
+                Ok(()) => {}
+                Err(s) => {
+                    status = s;
+                    break;
+                }
+            }
+            last_duration = clock.now() - t_iter;
+        }
+        if status == SqpStatus::Converged {
+            self.info.objective = self.objective;
+            self.info.residuals = self.residuals;
+            self.info.max_violation = self.residuals.eq.max(self.residuals.ineq);
+        } else if have_best {
+            self.iterate = self.best;
+            self.info.objective = self.best_info.objective;
+            self.info.residuals = self.best_info.residuals;
+            self.info.max_violation = self.best_info.max_violation;
+        } else {
+            self.info.objective = f64::NAN;
+            self.info.residuals = self.best_info.residuals;
+            self.info.max_violation = f64::INFINITY;
+        }
+        self.info.status = status;
+        self.info.penalty = self.penalty;
+        self.info.regularized_blocks = self.regularized;
+        self.info.solve_time = clock.now() - t0;
+        status
+    }
+
+    /// Real-time iteration, preparation phase: optionally shifts the iterate (MPC), linearises
+    /// the problem at it, convexifies the Hessian and builds the QP; everything except the new
+    /// initial state. Returns [`SqpStatus::Unsolved`] when the QP is ready, otherwise the reason
+    /// it is not ([`SqpStatus::InvalidInput`], [`SqpStatus::NonFinite`]). Before the first call,
+    /// [`Sqp::reset`] sets the cold start.
+    pub fn rti_preparation(&mut self, p: &[f64], shift: bool) -> SqpStatus {
+        self.prepared = false;
+        if p.len() != P::NP {
+            return SqpStatus::InvalidInput;
+        }
+        if !all_finite(p) {
+            return SqpStatus::NonFinite;
+        }
+        if shift {
+            self.shift(p);
+        }
+        if !self.iterate_is_finite() {
+            let x0 = self.iterate.x.first().copied().unwrap_or([0.0; NX]);
+            self.reset(&x0);
+        }
+        match self.linearize(p) {
+            Ok(()) => {
+                self.prepared = true;
+                SqpStatus::Unsolved
+            }
+            Err(s) => s,
+        }
+    }
+
+    /// Real-time iteration, feedback phase: embeds the measured `x0` into the prepared QP, solves
+    /// it and takes the full step. Returns [`SqpStatus::RealTimeStep`] on success; without a
+    /// preceding successful [`Sqp::rti_preparation`] it returns [`SqpStatus::Unsolved`] and does
+    /// nothing.
+    pub fn rti_feedback(&mut self, x0: &[f64; NX]) -> SqpStatus {
+        let status = self.rti_feedback_inner(x0);
+        self.info.status = status;
+        status
+    }
+
+    fn rti_feedback_inner(&mut self, x0: &[f64; NX]) -> SqpStatus {
+        self.info = SqpInfo {
+            objective: self.objective,
+            residuals: self.residuals,
+            max_violation: self.residuals.eq.max(self.residuals.ineq),
+            penalty: self.penalty,
+            regularized_blocks: self.regularized,
+            ..SqpInfo::default()
+        };
+        if !self.prepared {
+            return SqpStatus::Unsolved;
+        }
+        if !all_finite(x0) {
+            return SqpStatus::NonFinite;
+        }
+        self.prepared = false;
+        let x_lin = self.iterate.x.first().copied().unwrap_or([0.0; NX]);
+        for i in 0..NX {
+            self.qp.x0[i] = x0[i] - x_lin[i];
+        }
+        let qp_status = self.qp_solver.solve(&self.qp, WarmStart::Cold);
+        self.info.iterations = 1;
+        self.info.qp_iterations = self.qp_solver.info().iterations;
+        match qp_status {
+            QpStatus::Solved | QpStatus::MaxIterations => {}
+            QpStatus::PrimalInfeasible => return SqpStatus::Infeasible,
+            QpStatus::NonFiniteData => return SqpStatus::NonFinite,
+            _ => return SqpStatus::QpFailure,
+        }
+        let d = self.qp_solver.iterate();
+        let it = &mut self.iterate;
+        let mut finite = true;
+        for k in 0..N {
+            for i in 0..NX {
+                it.x[k][i] += d.x[k][i];
+            }
+            for j in 0..NU {
+                it.u[k][j] += d.u[k][j];
+            }
+            finite &= all_finite(&it.x[k]) && all_finite(&it.u[k]);
+        }
+        for i in 0..NX {
+            it.x_n[i] += d.x_n[i];
+        }
+        finite &= all_finite(&it.x_n);
+        if let Some(x) = it.x.first_mut() {
+            *x = *x0;
+        }
+        Self::take_duals(it, d, 1.0);
+        self.info.last_step = 1.0;
+        if finite {
+            SqpStatus::RealTimeStep
+        } else {
+            let x0 = *x0;
+            self.reset(&x0);
+            SqpStatus::NonFinite
+        }
+    }
+
+    fn iterate_is_finite(&self) -> bool {
+        let it = &self.iterate;
+        it.x.iter().all(|v| all_finite(v))
+            && it.u.iter().all(|v| all_finite(v))
+            && all_finite(&it.x_n)
+            && it.pi.iter().all(|v| all_finite(v))
+            && it.nu_g.iter().all(|v| all_finite(v))
+            && it.nu_u.iter().all(|v| all_finite(v))
+            && it.nu_x.iter().all(|v| all_finite(v))
+            && all_finite(&it.nu_xn)
+            && all_finite(&it.nu_gn)
+    }
+
+    fn converged(&self) -> bool {
+        let r = &self.residuals;
+        let s = &self.settings;
+        r.stat <= s.tol_stat && r.eq <= s.tol_eq && r.ineq <= s.tol_ineq && r.comp <= s.tol_comp
+    }
+
+    /// Shifts the iterate by one stage (see [`SqpStart::Shifted`]).
+    fn shift(&mut self, p: &[f64]) {
+        let it = &mut self.iterate;
+        if N == 0 {
+            return;
+        }
+        for k in 0..N - 1 {
+            it.x[k] = it.x[k + 1];
+            it.u[k] = it.u[k + 1];
+        }
+        it.x[N - 1] = it.x_n;
+        let mut next = [0.0; NX];
+        if P::dynamics(&it.x_n, &it.u[N - 1], p, &mut next).is_ok() && all_finite(&next) {
+            it.x_n = next;
+        }
+        it.shift_multipliers();
+    }
+
+    /// Copies the QP multipliers into the NLP iterate: `nu <- nu + alpha (nu_QP - nu)`.
+    fn take_duals(
+        it: &mut SqpIterate<N, NX, NU, NG, NGN>,
+        d: &crate::qp::QpIterate<N, NX, NU, NG, NGN>,
+        alpha: f64,
+    ) {
+        fn mix<const M: usize>(a: &mut [f64; M], b: &[f64; M], alpha: f64) {
+            for i in 0..M {
+                a[i] += alpha * (b[i] - a[i]);
+            }
+        }
+        for k in 0..N {
+            mix(&mut it.pi[k], &d.pi[k], alpha);
+            mix(&mut it.nu_g[k], &d.g[k].signed(), alpha);
+            mix(&mut it.nu_u[k], &d.u_bounds[k].signed(), alpha);
+            if k > 0 {
+                mix(&mut it.nu_x[k], &d.x_bounds[k].signed(), alpha);
+            }
+        }
+        mix(&mut it.nu_xn, &d.x_n_bounds.signed(), alpha);
+        mix(&mut it.nu_gn, &d.g_n.signed(), alpha);
+    }
+
+    /// Line search along the QP step and the update of the iterate.
+    fn step(&mut self, p: &[f64]) -> Result<(), SqpStatus> {
+        let d = self.qp_solver.iterate();
+        // Penalty: at least a margin above the largest QP multiplier.
+        let mut lam_max: f64 = 0.0;
+        for k in 0..N {
+            lam_max = max_abs(&d.pi[k], lam_max);
+            lam_max = max_abs(&d.g[k].signed(), lam_max);
+            lam_max = max_abs(&d.u_bounds[k].signed(), lam_max);
+            if k > 0 {
+                lam_max = max_abs(&d.x_bounds[k].signed(), lam_max);
+            }
+        }
+        lam_max = max_abs(&d.x_n_bounds.signed(), lam_max);
+        lam_max = max_abs(&d.g_n.signed(), lam_max);
+        if !lam_max.is_finite() {
+            return Err(SqpStatus::QpFailure);
+        }
+        let needed = self.settings.penalty_factor * lam_max + self.settings.penalty_offset;
+        if needed > self.penalty {
+            self.penalty = needed;
+        }
+        let rho = self.penalty;
+
+        // Directional derivative of the merit function.
+        let mut grad_d = 0.0;
+        for k in 1..N {
+            grad_d += crate::linalg::dot(&self.qp.stages[k].q, &d.x[k]);
+        }
+        for k in 0..N {
+            grad_d += crate::linalg::dot(&self.qp.stages[k].r, &d.u[k]);
+        }
+        grad_d += crate::linalg::dot(&self.qp.terminal.q, &d.x_n);
+
+        let current: MeritTerms = merit_terms::<P, N, NX, NU, NG, NGN>(
+            &self.iterate.x,
+            &self.iterate.x_n,
+            &self.iterate.u,
+            p,
+            &mut self.scratch,
+        )?;
+        let phi0 = current.merit(rho);
+        let slope = (grad_d - rho * current.violation).min(0.0);
+
+        let mut alpha = 1.0;
+        let mut accepted = !self.settings.line_search;
+        if !accepted {
+            loop {
+                for k in 0..N {
+                    for i in 0..NX {
+                        self.trial_x[k][i] = self.iterate.x[k][i] + alpha * d.x[k][i];
+                    }
+                    for j in 0..NU {
+                        self.trial_u[k][j] = self.iterate.u[k][j] + alpha * d.u[k][j];
+                    }
+                }
+                if let (Some(t), Some(x)) = (self.trial_x.first_mut(), self.iterate.x.first()) {
+                    *t = *x;
+                }
+                for i in 0..NX {
+                    self.trial_xn[i] = self.iterate.x_n[i] + alpha * d.x_n[i];
+                }
+                let trial = merit_terms::<P, N, NX, NU, NG, NGN>(
+                    &self.trial_x,
+                    &self.trial_xn,
+                    &self.trial_u,
+                    p,
+                    &mut self.scratch,
+                );
+                if let Ok(t) = trial {
+                    let phi = t.merit(rho);
+                    let allowed = phi0 + self.settings.armijo * alpha * slope;
+                    // Rounding: accept a merit change within a relative 1e-12 of phi0.
+                    if phi <= allowed + 1e-12 * phi0.abs().max(1.0) {
+                        accepted = true;
+                        break;
+                    }
+                }
+                let next = alpha * self.settings.backtrack;
+                if next < self.settings.min_step {
+                    break;
+                }
+                alpha = next;
+            }
+            if !accepted {
+                self.info.line_search_failures += 1;
+            }
+        }
+        let d = self.qp_solver.iterate();
+        let it = &mut self.iterate;
+        for k in 1..N {
+            for i in 0..NX {
+                it.x[k][i] += alpha * d.x[k][i];
+            }
+        }
+        for k in 0..N {
+            for j in 0..NU {
+                it.u[k][j] += alpha * d.u[k][j];
+            }
+        }
+        for i in 0..NX {
+            it.x_n[i] += alpha * d.x_n[i];
+        }
+        Self::take_duals(it, d, alpha);
+        self.info.last_step = alpha;
+        Ok(())
+    }
+
+    /// Evaluates every kernel at the iterate and writes the QP in the step; computes the
+    /// objective and the KKT residuals.
+    fn linearize(&mut self, p: &[f64]) -> Result<(), SqpStatus> {
+        let kernel = |_| SqpStatus::InvalidInput;
+        let eps = self.settings.min_eigenvalue;
+        let lm = self.settings.levenberg_marquardt;
+        let (fix, gauss_newton) = match self.settings.hessian {
+            HessianApproximation::ExactProject => (EigenFix::Project, false),
+            HessianApproximation::ExactMirror => (EigenFix::Mirror, false),
+            HessianApproximation::GaussNewton => (EigenFix::Project, true),
+        };
+        let zero_x = [0.0; NX];
+        let zero_g = [0.0; NG];
+        let zero_gn = [0.0; NGN];
+        let mut objective = 0.0;
+        let mut regularized = 0;
+        let mut finite = true;
+        let buf = &mut self.scratch;
+        let it = &self.iterate;
+        for k in 0..N {
+            let st = &mut self.qp.stages[k];
+            let xk = &it.x[k];
+            let uk = &it.u[k];
+            let next = it.x.get(k + 1).unwrap_or(&it.x_n);
+
+            // Dynamics and Jacobian.
+            let mut f = [0.0; NX];
+            P::dynamics(xk, uk, p, &mut f).map_err(kernel)?;
+            for i in 0..NX {
+                st.b[i] = f[i] - next[i];
+            }
+            let jac = buf
+                .get_mut(..P::JAC_DYNAMICS_ROWS.len())
+                .ok_or(SqpStatus::InvalidInput)?;
+            P::dynamics_jacobian(xk, uk, p, jac).map_err(kernel)?;
+            st.A = [[0.0; NX]; NX];
+            st.B = [[0.0; NU]; NX];
+            for ((&r, &c), &v) in P::JAC_DYNAMICS_ROWS
+                .iter()
+                .zip(P::JAC_DYNAMICS_COLS)
+                .zip(jac.iter())
+            {
+                let (r, c) = (usize::from(r), usize::from(c));
+                if c < NX {
+                    st.A[r][c] = v;
+                } else {
+                    st.B[r][c - NX] = v;
+                }
+            }
+
+            // Cost and gradient.
+            objective += P::stage_cost(xk, uk, p).map_err(kernel)?;
+            let grad = buf
+                .get_mut(..P::GRAD_STAGE_COST_ROWS.len())
+                .ok_or(SqpStatus::InvalidInput)?;
+            P::stage_cost_gradient(xk, uk, p, grad).map_err(kernel)?;
+            st.q = [0.0; NX];
+            st.r = [0.0; NU];
+            for (&r, &v) in P::GRAD_STAGE_COST_ROWS.iter().zip(grad.iter()) {
+                let r = usize::from(r);
+                if r < NX {
+                    st.q[r] = v;
+                } else {
+                    st.r[r - NX] = v;
+                }
+            }
+
+            // Constraints and Jacobian.
+            let mut g = [0.0; NG];
+            P::stage_constraints(xk, uk, p, &mut g).map_err(kernel)?;
+            for i in 0..NG {
+                st.g_lb[i] = P::G_LB[i] - g[i];
+                st.g_ub[i] = P::G_UB[i] - g[i];
+            }
+            let jac = buf
+                .get_mut(..P::JAC_STAGE_CONSTRAINTS_ROWS.len())
+                .ok_or(SqpStatus::InvalidInput)?;
+            P::stage_constraints_jacobian(xk, uk, p, jac).map_err(kernel)?;
+            st.C = [[0.0; NX]; NG];
+            st.D = [[0.0; NU]; NG];
+            for ((&r, &c), &v) in P::JAC_STAGE_CONSTRAINTS_ROWS
+                .iter()
+                .zip(P::JAC_STAGE_CONSTRAINTS_COLS)
+                .zip(jac.iter())
+            {
+                let (r, c) = (usize::from(r), usize::from(c));
+                if c < NX {
+                    st.C[r][c] = v;
+                } else {
+                    st.D[r][c - NX] = v;
+                }
+            }
+
+            // Bounds, shifted to the step.
+            for i in 0..NU {
+                st.u_lb[i] = P::U_LB[i] - uk[i];
+                st.u_ub[i] = P::U_UB[i] - uk[i];
+            }
+            for i in 0..NX {
+                st.x_lb[i] = P::X_LB[i] - xk[i];
+                st.x_ub[i] = P::X_UB[i] - xk[i];
+            }
+
+            // Hessian of the Lagrangian, convexified.
+            let hess = buf
+                .get_mut(..P::HESS_STAGE_ROWS.len())
+                .ok_or(SqpStatus::InvalidInput)?;
+            if gauss_newton {
+                P::stage_hessian_lagrangian(xk, uk, p, &zero_x, &zero_g, 1.0, hess)
+            } else {
+                P::stage_hessian_lagrangian(xk, uk, p, &it.pi[k], &it.nu_g[k], 1.0, hess)
+            }
+            .map_err(kernel)?;
+            let mut h: Block = [[0.0; MAX_BLOCK]; MAX_BLOCK];
+            for ((&r, &c), &v) in P::HESS_STAGE_ROWS
+                .iter()
+                .zip(P::HESS_STAGE_COLS)
+                .zip(hess.iter())
+            {
+                let (r, c) = (usize::from(r), usize::from(c));
+                h[r][c] = v;
+                h[c][r] = v;
+            }
+            for i in 0..NX + NU {
+                h[i][i] += lm;
+            }
+            if convexify(&mut h, NX + NU, eps, fix) {
+                regularized += 1;
+            }
+            for i in 0..NX {
+                for j in 0..NX {
+                    st.Q[i][j] = h[i][j];
+                }
+            }
+            for i in 0..NU {
+                for j in 0..NX {
+                    st.S[i][j] = h[NX + i][j];
+                }
+                for j in 0..NU {
+                    st.R[i][j] = h[NX + i][NX + j];
+                }
+            }
+            finite &= all_finite(&st.b) && all_finite(&st.q) && all_finite(&st.r);
+            finite &= all_finite(&g) && (0..NX + NU).all(|i| all_finite(&h[i][..NX + NU]));
+            finite &= st.A.iter().chain(st.C.iter()).all(|r| all_finite(r));
+            finite &= st.B.iter().chain(st.D.iter()).all(|r| all_finite(r));
+        }
+
+        // Terminal stage.
+        let t = &mut self.qp.terminal;
+        let xn = &it.x_n;
+        objective += P::terminal_cost(xn, p).map_err(kernel)?;
+        let grad = buf
+            .get_mut(..P::GRAD_TERMINAL_COST_ROWS.len())
+            .ok_or(SqpStatus::InvalidInput)?;
+        P::terminal_cost_gradient(xn, p, grad).map_err(kernel)?;
+        t.q = [0.0; NX];
+        for (&r, &v) in P::GRAD_TERMINAL_COST_ROWS.iter().zip(grad.iter()) {
+            t.q[usize::from(r)] = v;
+        }
+        let mut g = [0.0; NGN];
+        P::terminal_constraints(xn, p, &mut g).map_err(kernel)?;
+        for i in 0..NGN {
+            t.g_lb[i] = P::G_TERMINAL_LB[i] - g[i];
+            t.g_ub[i] = P::G_TERMINAL_UB[i] - g[i];
+        }
+        let jac = buf
+            .get_mut(..P::JAC_TERMINAL_CONSTRAINTS_ROWS.len())
+            .ok_or(SqpStatus::InvalidInput)?;
+        P::terminal_constraints_jacobian(xn, p, jac).map_err(kernel)?;
+        t.C = [[0.0; NX]; NGN];
+        for ((&r, &c), &v) in P::JAC_TERMINAL_CONSTRAINTS_ROWS
+            .iter()
+            .zip(P::JAC_TERMINAL_CONSTRAINTS_COLS)
+            .zip(jac.iter())
+        {
+            t.C[usize::from(r)][usize::from(c)] = v;
+        }
+        for i in 0..NX {
+            t.x_lb[i] = P::X_LB[i] - xn[i];
+            t.x_ub[i] = P::X_UB[i] - xn[i];
+        }
+        let hess = buf
+            .get_mut(..P::HESS_TERMINAL_ROWS.len())
+            .ok_or(SqpStatus::InvalidInput)?;
+        if gauss_newton {
+            P::terminal_hessian_lagrangian(xn, p, &zero_gn, 1.0, hess)
+        } else {
+            P::terminal_hessian_lagrangian(xn, p, &it.nu_gn, 1.0, hess)
+        }
+        .map_err(kernel)?;
+        let mut h: Block = [[0.0; MAX_BLOCK]; MAX_BLOCK];
+        for ((&r, &c), &v) in P::HESS_TERMINAL_ROWS
+            .iter()
+            .zip(P::HESS_TERMINAL_COLS)
+            .zip(hess.iter())
+        {
+            let (r, c) = (usize::from(r), usize::from(c));
+            h[r][c] = v;
+            h[c][r] = v;
+        }
+        for i in 0..NX {
+            h[i][i] += lm;
+        }
+        if convexify(&mut h, NX, eps, fix) {
+            regularized += 1;
+        }
+        for i in 0..NX {
+            for j in 0..NX {
+                t.Q[i][j] = h[i][j];
+            }
+        }
+        finite &= all_finite(&t.q) && all_finite(&g) && objective.is_finite();
+        finite &= (0..NX).all(|i| all_finite(&h[i][..NX]));
+        finite &= t.C.iter().all(|r| all_finite(r));
+
+        self.regularized = regularized;
+        if !finite {
+            return Err(SqpStatus::NonFinite);
+        }
+        self.objective = objective;
+        self.residuals = kkt::residuals(&self.qp, &self.iterate);
+        Ok(())
+    }
+}

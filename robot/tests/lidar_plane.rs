@@ -293,3 +293,20 @@ fn invalid_settings_are_errors() {
         Err(PlaneError::InvalidConfig(_))
     ));
 }
+
+#[test]
+fn a_plane_far_from_the_expected_position_is_rejected() {
+    let (robot_frame, sensor_frame) = trolley_at(1.0, 0.0, 0.0);
+    let pts = scan(robot_frame, vec![], 12);
+    // the ROI still covers the trolley, but the prior says it should be half a metre farther
+    let far = PlanarPose::new(sensor_frame.x + 0.5, sensor_frame.y, 0.0);
+    let config = BackPlaneConfig {
+        prior: Some(far),
+        ..config_for(sensor_frame)
+    };
+    let r = fit_back_plane(&pts, &config);
+    assert!(
+        matches!(r, Err(PlaneError::PriorMismatch { distance, .. }) if distance > 0.4),
+        "{r:?}"
+    );
+}

@@ -47,12 +47,17 @@ pub enum PlaneError {
         /// Tilt (degrees).
         tilt_deg: f64,
     },
-    /// The plane's heading is too far from the expected trolley's: something else (a person
-    /// between the sensor and the trolley, a crate) dominates the region of interest.
-    #[error("the plane's heading is {deviation_deg:.1} deg away from the expected trolley's")]
+    /// The plane is too far from the expected trolley (heading or back-plane centre): something
+    /// else (a person between the sensor and the trolley, a crate) dominates the region of
+    /// interest.
+    #[error(
+        "the plane is {deviation_deg:.1} deg and {distance:.3} m away from the expected trolley's back plane"
+    )]
     PriorMismatch {
         /// Heading deviation (degrees).
         deviation_deg: f64,
+        /// Distance between the found and the expected back-plane centres (m).
+        distance: f64,
     },
     /// The plane's main object is wider than the trolley's back frame: clutter lies in its plane.
     #[error("the object in the plane is {width:.3} m wide, wider than the back frame")]
@@ -356,11 +361,14 @@ pub struct BackPlaneConfig {
     /// Accepted deviation of the measured frame width from the model (m).
     pub width_tolerance: f64,
     /// Expected trolley pose (sensor frame), e.g. the tracked estimate: its lateral position is
-    /// used when neither edge is in view, and a plane whose heading deviates from it by more than
-    /// `max_prior_deviation` is rejected.
+    /// used when neither edge is in view, and a result whose heading deviates from it by more
+    /// than `max_prior_deviation` or whose back-plane centre lies farther than
+    /// `max_prior_distance` from the expected one is rejected.
     pub prior: Option<PlanarPose>,
     /// See `prior` (rad).
     pub max_prior_deviation: f64,
+    /// See `prior` (m).
+    pub max_prior_distance: f64,
 }
 
 impl Default for BackPlaneConfig {
@@ -375,6 +383,7 @@ impl Default for BackPlaneConfig {
             width_tolerance: 0.04,
             prior: None,
             max_prior_deviation: 0.3,
+            max_prior_distance: 0.35,
         }
     }
 }
@@ -533,14 +542,6 @@ pub fn fit_back_plane(
     if width > model_width + config.width_tolerance {
         return Err(PlaneError::TooWide { width });
     }
-    if let Some(prior) = config.prior {
-        let deviation = crate::perception::model::wrap_angle(theta - prior.theta).abs();
-        if deviation > config.max_prior_deviation {
-            return Err(PlaneError::PriorMismatch {
-                deviation_deg: deviation.to_degrees(),
-            });
-        }
-    }
     // a post seen at horizontal angle beta to the normal has its silhouette r / cos(beta) from
     // its axis, in the plane through the axes
     let post_axis = |x: &Sample, inward: f64| x.s + inward * POST_RADIUS / x.cos_beta.max(0.3);
@@ -577,6 +578,17 @@ pub fn fit_back_plane(
     let c = p0 + lateral * a + up * b;
     let (s, co) = theta.sin_cos();
     let trolley = PlanarPose::new(c.x - BACK_PLANE_X * co, c.y - BACK_PLANE_X * s, theta);
+    if let Some(prior) = config.prior {
+        let deviation = crate::perception::model::wrap_angle(theta - prior.theta).abs();
+        let (bx, by) = prior.transform_point(BACK_PLANE_X, 0.0);
+        let distance = (c.x - bx).hypot(c.y - by);
+        if deviation > config.max_prior_deviation || distance > config.max_prior_distance {
+            return Err(PlaneError::PriorMismatch {
+                deviation_deg: deviation.to_degrees(),
+                distance,
+            });
+        }
+    }
     Ok(BackPlaneEstimate {
         plane,
         centre: [c.x, c.y],

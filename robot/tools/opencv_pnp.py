@@ -61,7 +61,7 @@ def main(path):
     for scenario, cases in by_scenario.items():
         print(f"{scenario}: {len(cases)} cases")
         for method in methods:
-            pos, yaw, fails, elapsed = [], [], 0, 0.0
+            pos, yaw, ranges, fails, elapsed = [], [], [], 0, 0.0
             for case in cases:
                 keep = [i for i, p in enumerate(case["image_points"]) if p is not None]
                 if len(keep) < 4:
@@ -83,12 +83,14 @@ def main(path):
                 Rt = np.array(case["truth"]["R"])
                 tt = np.array(case["truth"]["t"])
                 pos.append(float(np.linalg.norm(t - tt)))
+                ranges.append(math.hypot(tt[0], tt[2]))
                 yaw.append(abs(wrap(heading(R) - heading(Rt))))
             n = max(len(pos), 1)
-            gross = sum(1 for p, y, c in zip(pos, yaw, cases) if p > 0.25 or y > 0.25)
+            # gross as in the Rust report: position error > max(0.25 m, 5 % of the range) or yaw > 0.25 rad
+            gross = sum(1 for p, y, r in zip(pos, yaw, ranges) if p > max(0.25, 0.05 * r) or y > 0.25)
             print(f"  {method:<20} pos {sum(pos) / n:.4f} m  yaw {sum(yaw) / n:.4f} rad  "
-                  f"fail {100 * fails / len(cases):.1f} %  >0.25 m|rad {100 * gross / n:.1f} %  "
-                  f"{1e6 * elapsed / max(len(cases) - fails, 1):.1f} us per call (Python)")
+                  f"fail {100 * fails / len(cases):.1f} %  gross {gross} ({100 * gross / n:.1f} %)  "
+                  f"{1e6 * elapsed / max(len(cases) - fails, 1):.1f} us per call (from Python, not comparable)")
 
 
 if __name__ == "__main__":

@@ -53,6 +53,9 @@ use regularize::{Block, EigenFix, MAX_BLOCK, convexify};
 /// every `*_ROWS` table of the problem and `NG`, `NGN` must fit ([`Sqp::new`] checks).
 pub const KERNEL_CAPACITY: usize = 512;
 
+/// Largest [`SqpSettings::nonmonotone_memory`].
+pub const NONMONOTONE_CAPACITY: usize = 32;
+
 /// How the Hessian of each QP is formed.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum HessianApproximation {
@@ -202,6 +205,11 @@ pub struct SqpSettings {
     pub penalty_factor: f64,
     /// See [`SqpSettings::penalty_factor`].
     pub penalty_offset: f64,
+    /// Non-monotone line search: a step is compared with the largest merit value of the last
+    /// `nonmonotone_memory` accepted iterates (each re-evaluated with the current penalty), so
+    /// the merit may rise temporarily. `1` is the classic monotone Armijo search; at most
+    /// [`NONMONOTONE_CAPACITY`].
+    pub nonmonotone_memory: usize,
     /// Settings of the QP solver.
     pub qp: QpSettings,
     /// How the QP of every SQP iteration after the first is started.
@@ -230,6 +238,7 @@ impl SqpSettings {
             min_step: 1e-4,
             penalty_factor: 1.5,
             penalty_offset: 1.0,
+            nonmonotone_memory: 8,
             qp: QpSettings::default()
                 .with_tol(1e-9)
                 .with_tol_comp(1e-11)
@@ -290,6 +299,13 @@ impl SqpSettings {
         self
     }
 
+    /// Sets [`SqpSettings::nonmonotone_memory`].
+    #[must_use]
+    pub const fn with_nonmonotone_memory(mut self, memory: usize) -> Self {
+        self.nonmonotone_memory = memory;
+        self
+    }
+
     /// Sets [`SqpSettings::qp`].
     #[must_use]
     pub const fn with_qp(mut self, qp: QpSettings) -> Self {
@@ -310,7 +326,12 @@ impl SqpSettings {
     /// The first field out of range.
     pub fn validate(&self) -> Result<(), SqpError> {
         let positive = |v: f64| v.is_finite() && v > 0.0;
-        let checks: [(bool, &'static str, &'static str); 12] = [
+        let checks: [(bool, &'static str, &'static str); 13] = [
+            (
+                self.nonmonotone_memory >= 1 && self.nonmonotone_memory <= NONMONOTONE_CAPACITY,
+                "nonmonotone_memory",
+                "in 1..=NONMONOTONE_CAPACITY",
+            ),
             (self.max_iter > 0, "max_iter", "> 0"),
             (
                 self.max_time > 0.0 && !self.max_time.is_nan(),
@@ -640,6 +661,10 @@ pub struct Sqp<
     objective: f64,
     penalty: f64,
     regularized: u32,
+    /// Objective and violation of the last accepted iterates (ring buffer).
+    history: [MeritTerms; NONMONOTONE_CAPACITY],
+    history_len: usize,
+    history_next: usize,
     prepared: bool,
     problem: PhantomData<P>,
 }
@@ -763,6 +788,9 @@ impl<
             objective: 0.0,
             penalty: 0.0,
             regularized: 0,
+            history: [MeritTerms::default(); NONMONOTONE_CAPACITY],
+            history_len: 0,
+            history_next: 0,
             prepared: false,
             problem: PhantomData,
         })
@@ -875,6 +903,8 @@ impl<
             max_violation: f64::INFINITY,
             ..SqpInfo::default()
         };
+        self.history_len = 0;
+        self.history_next = 0;
         let mut best_error = f64::INFINITY;
         let mut have_best = false;
         let mut last_duration: f64 = 0.0;
@@ -1165,6 +1195,21 @@ impl<
             &mut self.scratch,
         )?;
         let phi0 = current.merit(rho);
+        // Non-monotone reference: the largest merit of the remembered iterates.
+        let mut phi_ref = phi0;
+        let memory = self.settings.nonmonotone_memory.min(NONMONOTONE_CAPACITY);
+        for h in self
+            .history
+            .iter()
+            .take(self.history_len.min(memory.saturating_sub(1)))
+        {
+            phi_ref = phi_ref.max(h.merit(rho));
+        }
+        if let Some(slot) = self.history.get_mut(self.history_next) {
+            *slot = current;
+        }
+        self.history_next = (self.history_next + 1) % memory.max(1);
+        self.history_len = (self.history_len + 1).min(memory);
         let slope = (grad_d - rho * current.violation).min(0.0);
 
         let mut alpha = 1.0;
@@ -1194,7 +1239,7 @@ impl<
                 );
                 if let Ok(t) = trial {
                     let phi = t.merit(rho);
-                    let allowed = phi0 + self.settings.armijo * alpha * slope;
+                    let allowed = phi_ref + self.settings.armijo * alpha * slope;
                     // Rounding: accept a merit change within a relative 1e-12 of phi0.
                     if phi <= allowed + 1e-12 * phi0.abs().max(1.0) {
                         accepted = true;

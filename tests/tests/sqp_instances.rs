@@ -1,0 +1,266 @@
+//! The SQP on all 40 reference instances from the reference cold start: every solve reaches a
+//! KKT point, checked here by an evaluation written from the kernels (not the solver's own
+//! residuals); dock reaches the best known objective; approach (several local minima) is
+//! compared with IPOPT. Also: NaN and infinite inputs give a status, not a panic or a hang.
+
+#![allow(clippy::needless_range_loop)]
+
+use benches::instances::{Instance, Stage, load, reference_path};
+use generated::{Approach, Dock, approach_parameters, dock_parameters};
+use runtime::OcpProblem;
+use runtime::sqp::{Sqp, SqpIterate, SqpSettings, SqpStart, SqpStatus};
+
+const TOL: f64 = 1e-6;
+
+/// KKT residuals of an iterate, evaluated independently from the kernels with dense matrices.
+#[derive(Debug, Default)]
+struct Kkt {
+    stat: f64,
+    eq: f64,
+    viol: f64,
+    comp: f64,
+    objective: f64,
+}
+
+fn dense(rows: &[u16], cols: &[u16], vals: &[f64], nrows: usize, ncols: usize) -> Vec<Vec<f64>> {
+    let mut m = vec![vec![0.0; ncols]; nrows];
+    for ((&r, &c), &v) in rows.iter().zip(cols).zip(vals) {
+        m[r as usize][c as usize] = v;
+    }
+    m
+}
+
+/// Violation and complementarity of `v` in `[lb, ub]` with signed multiplier `nu`.
+fn bound(v: f64, lb: f64, ub: f64, nu: f64, kkt: &mut Kkt) {
+    kkt.viol = kkt.viol.max(lb - v).max(v - ub);
+    let c = if nu > 0.0 {
+        if ub.is_finite() { nu * (ub - v) } else { nu }
+    } else if nu < 0.0 {
+        if lb.is_finite() { -nu * (v - lb) } else { -nu }
+    } else {
+        0.0
+    };
+    kkt.comp = kkt.comp.max(c.abs());
+}
+
+fn evaluate<P: OcpProblem, const N: usize, const NU: usize, const NG: usize>(
+    it: &SqpIterate<N, 3, NU, NG, 0>,
+    p: &[f64],
+) -> Kkt {
+    let (nx, nu, ng) = (P::NX, P::NU, P::NG);
+    let nz = nx + nu;
+    let mut kkt = Kkt::default();
+    // Gradient of the Lagrangian in every x_k (k = 0..=N) and u_k.
+    let mut gx = vec![vec![0.0; nx]; N + 1];
+    let mut gu = vec![vec![0.0; nu]; N];
+    for k in 0..N {
+        let (x, u) = (&it.x[k][..], &it.u[k][..]);
+        let next: &[f64] = if k + 1 < N { &it.x[k + 1] } else { &it.x_n };
+        kkt.objective += P::stage_cost(x, u, p).unwrap();
+        let mut f = vec![0.0; nx];
+        P::dynamics(x, u, p, &mut f).unwrap();
+        for i in 0..nx {
+            kkt.eq = kkt.eq.max((f[i] - next[i]).abs());
+        }
+        let mut jf = vec![0.0; P::JAC_DYNAMICS_ROWS.len()];
+        P::dynamics_jacobian(x, u, p, &mut jf).unwrap();
+        let jf = dense(P::JAC_DYNAMICS_ROWS, P::JAC_DYNAMICS_COLS, &jf, nx, nz);
+        let mut grad = vec![0.0; P::GRAD_STAGE_COST_ROWS.len()];
+        P::stage_cost_gradient(x, u, p, &mut grad).unwrap();
+        let mut g = vec![0.0; ng];
+        P::stage_constraints(x, u, p, &mut g).unwrap();
+        let mut jg = vec![0.0; P::JAC_STAGE_CONSTRAINTS_ROWS.len()];
+        P::stage_constraints_jacobian(x, u, p, &mut jg).unwrap();
+        let jg = dense(
+            P::JAC_STAGE_CONSTRAINTS_ROWS,
+            P::JAC_STAGE_CONSTRAINTS_COLS,
+            &jg,
+            ng,
+            nz,
+        );
+        let mut lz = vec![0.0; nz];
+        for (&r, &v) in P::GRAD_STAGE_COST_ROWS.iter().zip(&grad) {
+            lz[r as usize] += v;
+        }
+        for j in 0..nz {
+            for i in 0..nx {
+                lz[j] += jf[i][j] * it.pi[k][i];
+            }
+            for i in 0..ng {
+                lz[j] += jg[i][j] * it.nu_g[k][i];
+            }
+        }
+        for i in 0..nx {
+            gx[k][i] += lz[i];
+            gx[k + 1][i] -= it.pi[k][i];
+        }
+        for j in 0..nu {
+            gu[k][j] = lz[nx + j] + it.nu_u[k][j];
+            bound(u[j], P::U_LB[j], P::U_UB[j], it.nu_u[k][j], &mut kkt);
+        }
+        for i in 0..ng {
+            bound(g[i], P::G_LB[i], P::G_UB[i], it.nu_g[k][i], &mut kkt);
+        }
+        if k > 0 {
+            for i in 0..nx {
+                gx[k][i] += it.nu_x[k][i];
+                bound(x[i], P::X_LB[i], P::X_UB[i], it.nu_x[k][i], &mut kkt);
+            }
+        }
+    }
+    kkt.objective += P::terminal_cost(&it.x_n, p).unwrap();
+    let mut grad = vec![0.0; P::GRAD_TERMINAL_COST_ROWS.len()];
+    P::terminal_cost_gradient(&it.x_n, p, &mut grad).unwrap();
+    for (&r, &v) in P::GRAD_TERMINAL_COST_ROWS.iter().zip(&grad) {
+        gx[N][r as usize] += v;
+    }
+    for i in 0..nx {
+        gx[N][i] += it.nu_xn[i];
+        bound(it.x_n[i], P::X_LB[i], P::X_UB[i], it.nu_xn[i], &mut kkt);
+    }
+    assert_eq!(
+        P::NG_TERMINAL,
+        0,
+        "terminal constraints are not evaluated here"
+    );
+    // x_0 is fixed: no stationarity condition for it.
+    for v in gx.iter().skip(1).flatten().chain(gu.iter().flatten()) {
+        kkt.stat = kkt.stat.max(v.abs());
+    }
+    kkt
+}
+
+#[derive(Debug)]
+struct Outcome {
+    name: String,
+    stage: Stage,
+    objective: f64,
+    ipopt: f64,
+    best_known: f64,
+}
+
+#[track_caller]
+fn check<P: OcpProblem, const N: usize, const NU: usize, const NG: usize>(
+    sqp: &mut Sqp<P, N, 3, NU, NG, 0>,
+    inst: &Instance,
+    p: &[f64],
+) -> Outcome {
+    let status = sqp.solve(&inst.x0, p, SqpStart::Cold);
+    let info = *sqp.info();
+    assert_eq!(status, SqpStatus::Converged, "{}: {info:?}", inst.name);
+    let kkt = evaluate::<P, N, NU, NG>(sqp.iterate(), p);
+    assert!(
+        kkt.stat <= TOL && kkt.eq <= TOL && kkt.viol <= TOL && kkt.comp <= TOL,
+        "{}: independent KKT check failed: {kkt:?}",
+        inst.name
+    );
+    assert!(
+        (kkt.objective - info.objective).abs() <= 1e-9 * kkt.objective.abs().max(1.0),
+        "{}: objective {} reported as {}",
+        inst.name,
+        kkt.objective,
+        info.objective
+    );
+    let r = inst.reference.expect("the reference set has references");
+    Outcome {
+        name: inst.name.clone(),
+        stage: inst.stage,
+        objective: kkt.objective,
+        ipopt: r.ipopt_objective,
+        best_known: r.best_known_objective,
+    }
+}
+
+fn rel(a: f64, b: f64) -> f64 {
+    (a - b) / b.abs().max(1e-12)
+}
+
+#[test]
+fn sqp_reaches_a_kkt_point_on_every_reference_instance_from_the_cold_start() {
+    let set = load(&reference_path()).expect("reference instances");
+    assert_eq!(set.instances.len(), 40);
+    let settings = SqpSettings::default();
+    let mut approach = Box::new(Sqp::<Approach, 40, 3, 2, 8, 0>::new(settings).unwrap());
+    let mut dock = Box::new(Sqp::<Dock, 40, 3, 3, 9, 0>::new(settings).unwrap());
+    let outcomes: Vec<Outcome> = set
+        .instances
+        .iter()
+        .map(|inst| match inst.stage {
+            Stage::Approach => {
+                let p = approach_parameters(inst.goal, &inst.obstacles);
+                check(&mut approach, inst, &p)
+            }
+            Stage::Dock => {
+                let p = dock_parameters(inst.goal, &inst.obstacles, inst.target);
+                check(&mut dock, inst, &p)
+            }
+        })
+        .collect();
+    for o in outcomes.iter().filter(|o| o.stage == Stage::Dock) {
+        assert!(
+            rel(o.objective, o.best_known).abs() <= 1e-4,
+            "{}: dock objective {} vs best known {}",
+            o.name,
+            o.objective,
+            o.best_known
+        );
+    }
+    let approach: Vec<&Outcome> = outcomes
+        .iter()
+        .filter(|o| o.stage == Stage::Approach)
+        .collect();
+    let as_good = approach
+        .iter()
+        .filter(|o| rel(o.objective, o.ipopt) <= 1e-4)
+        .count();
+    // Measured: 13 of 20 with the default (globalised) settings; the goal is 14
+    // (see the report of the SQP work). This guards against regressions below the measured
+    // figure.
+    assert!(
+        as_good >= 13,
+        "approach no worse than IPOPT on only {as_good} of 20: {approach:#?}"
+    );
+}
+
+#[test]
+fn non_finite_inputs_give_a_status() {
+    let set = load(&reference_path()).expect("reference instances");
+    let inst = set
+        .instances
+        .iter()
+        .find(|i| i.stage == Stage::Dock)
+        .unwrap();
+    let mut dock = Box::new(Sqp::<Dock, 40, 3, 3, 9, 0>::new(SqpSettings::default()).unwrap());
+    let p = dock_parameters(inst.goal, &inst.obstacles, inst.target);
+    for bad in [f64::NAN, f64::INFINITY, f64::NEG_INFINITY] {
+        let mut q = p;
+        q[5] = bad;
+        assert_eq!(
+            dock.solve(&inst.x0, &q, SqpStart::Cold),
+            SqpStatus::NonFinite
+        );
+        let mut x0 = inst.x0;
+        x0[2] = bad;
+        assert_eq!(dock.solve(&x0, &p, SqpStart::Cold), SqpStatus::NonFinite);
+        assert_eq!(dock.info().status, SqpStatus::NonFinite);
+    }
+    assert_eq!(
+        dock.solve(&inst.x0, &p[..10], SqpStart::Cold),
+        SqpStatus::InvalidInput
+    );
+    // A NaN planted in the warm-start iterate is detected and replaced by the cold start.
+    dock.iterate_mut().u[3][0] = f64::NAN;
+    assert_eq!(
+        dock.solve(&inst.x0, &p, SqpStart::Warm),
+        SqpStatus::Converged
+    );
+    // The solver is still usable after all of that.
+    assert_eq!(
+        dock.solve(&inst.x0, &p, SqpStart::Cold),
+        SqpStatus::Converged
+    );
+    // Mismatched const generics are an error at construction, not a panic later.
+    assert!(Sqp::<Dock, 20, 3, 3, 9, 0>::new(SqpSettings::default()).is_err());
+    assert!(Sqp::<Dock, 40, 3, 2, 9, 0>::new(SqpSettings::default()).is_err());
+    assert!(Sqp::<Dock, 40, 3, 3, 9, 0>::new(SqpSettings::default().with_tol(f64::NAN)).is_err());
+}

@@ -1,0 +1,165 @@
+//! Closed loop: 80 MPC steps on the exact model (one RK4 step of the unicycle per period, as in
+//! the reference problem) for 8 reference instances, warm-started by shifting the previous
+//! solution. Every step reports a status, and the robot never enters an obstacle
+//! (`h_ob >= 0` at every simulated state). Run with full SQP solves and with real-time
+//! iterations.
+
+use benches::instances::{Instance, Stage, load, reference_path};
+use generated::{Approach, Dock, approach_parameters, dock_parameters};
+use runtime::OcpProblem;
+use runtime::sqp::{Sqp, SqpSettings, SqpStart, SqpStatus};
+
+const STEPS: usize = 80;
+const DT: f64 = 0.1;
+
+fn unicycle(x: [f64; 3], v: f64, w: f64) -> [f64; 3] {
+    [v * x[2].cos(), v * x[2].sin(), w]
+}
+
+/// One RK4 step of the unicycle (the exact model of the reference problem).
+fn rk4(x: [f64; 3], v: f64, w: f64) -> [f64; 3] {
+    let add =
+        |a: [f64; 3], b: [f64; 3], s: f64| [a[0] + s * b[0], a[1] + s * b[1], a[2] + s * b[2]];
+    let k1 = unicycle(x, v, w);
+    let k2 = unicycle(add(x, k1, DT / 2.0), v, w);
+    let k3 = unicycle(add(x, k2, DT / 2.0), v, w);
+    let k4 = unicycle(add(x, k3, DT), v, w);
+    std::array::from_fn(|i| x[i] + DT / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i]))
+}
+
+fn min_obstacle_h(x: &[f64; 3], obstacles: &[[f64; 3]; 8]) -> f64 {
+    obstacles
+        .iter()
+        .map(|o| (x[0] - o[0]).powi(2) + (x[1] - o[1]).powi(2) - o[2] * o[2])
+        .fold(f64::INFINITY, f64::min)
+}
+
+#[derive(Debug, Default)]
+struct Summary {
+    converged: usize,
+    other: Vec<SqpStatus>,
+    min_h: f64,
+    final_distance: f64,
+    start_distance: f64,
+}
+
+/// Runs the loop; `rti` selects one real-time iteration per period instead of a full solve.
+fn run<P: OcpProblem, const NU: usize, const NG: usize>(
+    sqp: &mut Sqp<P, 40, 3, NU, NG, 0>,
+    inst: &Instance,
+    p: &[f64],
+    rti: bool,
+) -> Summary {
+    let mut x = inst.x0;
+    let dist =
+        |x: &[f64; 3]| ((x[0] - inst.goal[0]).powi(2) + (x[1] - inst.goal[1]).powi(2)).sqrt();
+    let mut s = Summary {
+        min_h: min_obstacle_h(&x, &inst.obstacles),
+        start_distance: dist(&x),
+        ..Summary::default()
+    };
+    if rti {
+        sqp.reset(&x);
+    }
+    for step in 0..STEPS {
+        let status = if rti {
+            let prep = sqp.rti_preparation(p, step > 0);
+            assert_eq!(
+                prep,
+                SqpStatus::Unsolved,
+                "{}: preparation {prep:?}",
+                inst.name
+            );
+            sqp.rti_feedback(&x)
+        } else {
+            let start = if step == 0 {
+                SqpStart::Cold
+            } else {
+                SqpStart::Shifted
+            };
+            sqp.solve(&x, p, start)
+        };
+        assert_eq!(sqp.info().status, status);
+        assert_ne!(status, SqpStatus::Unsolved);
+        let ok = if rti {
+            SqpStatus::RealTimeStep
+        } else {
+            SqpStatus::Converged
+        };
+        if status == ok {
+            s.converged += 1;
+        } else {
+            s.other.push(status);
+        }
+        // The command: the first input, clamped to the bounds (the robot's safe handling of a
+        // non-converged step would go here).
+        let u = sqp.first_input();
+        let v = u[0].clamp(P::U_LB[0], P::U_UB[0]);
+        let w = u[1].clamp(P::U_LB[1], P::U_UB[1]);
+        x = rk4(x, v, w);
+        let h = min_obstacle_h(&x, &inst.obstacles);
+        assert!(
+            h >= 0.0,
+            "{}: step {step}: entered an obstacle (h = {h}) at {x:?}",
+            inst.name
+        );
+        s.min_h = s.min_h.min(h);
+    }
+    s.final_distance = dist(&x);
+    s
+}
+
+fn instances() -> Vec<Instance> {
+    let set = load(&reference_path()).expect("reference instances");
+    let pick = |stage: Stage| {
+        set.instances
+            .iter()
+            .filter(move |i| i.stage == stage)
+            .step_by(5)
+            .cloned()
+    };
+    pick(Stage::Approach).chain(pick(Stage::Dock)).collect()
+}
+
+fn closed_loop(rti: bool) {
+    let settings = SqpSettings::default().with_max_iter(50);
+    let mut approach = Box::new(Sqp::<Approach, 40, 3, 2, 8, 0>::new(settings).unwrap());
+    let mut dock = Box::new(Sqp::<Dock, 40, 3, 3, 9, 0>::new(settings).unwrap());
+    let list = instances();
+    assert_eq!(list.len(), 8);
+    for inst in &list {
+        let s = match inst.stage {
+            Stage::Approach => {
+                let p = approach_parameters(inst.goal, &inst.obstacles);
+                run(&mut approach, inst, &p, rti)
+            }
+            Stage::Dock => {
+                let p = dock_parameters(inst.goal, &inst.obstacles, inst.target);
+                run(&mut dock, inst, &p, rti)
+            }
+        };
+        println!("{} rti={rti}: {s:?}", inst.name);
+        assert!(
+            s.converged * 10 >= STEPS * 9,
+            "{}: only {} of {STEPS} steps ended normally: {:?}",
+            inst.name,
+            s.converged,
+            s.other
+        );
+        assert!(
+            s.final_distance < s.start_distance,
+            "{}: no progress to the goal: {s:?}",
+            inst.name
+        );
+    }
+}
+
+#[test]
+fn mpc_with_shifted_warm_start_stays_out_of_obstacles() {
+    closed_loop(false);
+}
+
+#[test]
+fn real_time_iterations_stay_out_of_obstacles() {
+    closed_loop(true);
+}

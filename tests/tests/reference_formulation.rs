@@ -36,8 +36,8 @@ fn evaluate<P: OcpProblem>(r: &Record, p: &[f64]) -> (f64, f64, f64) {
         u.extend(r.slack.get(k));
         objective += P::stage_cost(&r.x[k], &u, p).unwrap();
         P::dynamics(&r.x[k], &u, p, &mut next).unwrap();
-        for i in 0..3 {
-            defect = defect.max((next[i] - r.x[k + 1][i]).abs());
+        for (n, x) in next.iter().zip(&r.x[k + 1]) {
+            defect = defect.max((n - x).abs());
         }
         P::stage_constraints(&r.x[k], &u, p, &mut g).unwrap();
         for (i, gi) in g.iter().enumerate() {

@@ -158,6 +158,13 @@ fn main() {
         };
         rows.push(row);
     }
+    println!(
+        "size_of Sqp: approach {} B, dock {} B, approach N=20 {} B, dock N=20 {} B",
+        std::mem::size_of::<Sqp<Approach, 40, 3, 2, 8, 0>>(),
+        std::mem::size_of::<Sqp<Dock, 40, 3, 3, 9, 0>>(),
+        std::mem::size_of::<Sqp<ApproachN20, 20, 3, 2, 8, 0>>(),
+        std::mem::size_of::<Sqp<DockN20, 20, 3, 3, 9, 0>>(),
+    );
     for stage in [Stage::Approach, Stage::Dock] {
         let r: Vec<&Row> = rows.iter().filter(|r| r.stage == stage).collect();
         println!(

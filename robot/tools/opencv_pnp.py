@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Run OpenCV's PnP on a `trolley eval-perception --dump FILE` document and print the same figures.
 
-    pip install opencv-python-headless numpy
+    pip install -r robot/tools/requirements.txt
     python3 robot/tools/opencv_pnp.py dump.json
 
 Errors as in the Rust evaluation: distance between the true and estimated trolley origins, and the

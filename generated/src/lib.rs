@@ -5,6 +5,7 @@
 //! function per kernel on fixed-size arrays, and a unit type implementing
 //! [`runtime::OcpProblem`]. `#![no_std]`, no heap.
 #![no_std]
+#![forbid(unsafe_code)]
 
 macro_rules! problem {
     ($module:ident, $file:literal, $doc:literal) => {

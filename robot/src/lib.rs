@@ -7,6 +7,8 @@
 //!   detection) and a simulated fork to test it against.
 //! - [`eval`]: the evaluations behind `trolley eval-perception` and `trolley eval-fork`.
 
+#![forbid(unsafe_code)]
+
 pub mod control;
 pub mod eval;
 pub mod perception;

@@ -1,5 +1,3 @@
-//! Benchmarks and side-by-side solver comparisons on the reference instances.
-#![cfg_attr(not(test), deny(clippy::unwrap_used, clippy::panic))]
+//! Benchmarks and side-by-side solver comparisons on the reference instances (the instance
+//! files are read with `robot::instances`).
 #![forbid(unsafe_code)]
-
-pub mod instances;

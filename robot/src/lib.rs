@@ -6,11 +6,15 @@
 //! - [`control`]: the fork controller (draw-wire encoder feedback, grasp / block / fault
 //!   detection) and a simulated fork to test it against.
 //! - [`eval`]: the evaluations behind `trolley eval-perception` and `trolley eval-fork`.
+//! - [`instances`], [`solve`]: instance files and `trolley solve`, the generated NMPC solvers on
+//!   every instance of a file.
 
 #![forbid(unsafe_code)]
 
 pub mod control;
 pub mod eval;
+pub mod instances;
 pub mod perception;
+pub mod solve;
 
 mod noise;

@@ -12,7 +12,7 @@
 
 use std::time::Instant;
 
-use benches::instances::{Instance, Stage, load, reference_path};
+use robot::instances::{Instance, Stage, load, reference_path};
 use generated::{Approach, ApproachN20, Dock, DockN20, approach_parameters, dock_parameters};
 use runtime::OcpProblem;
 use runtime::qp::WarmStart;
@@ -89,7 +89,7 @@ fn main() {
         .find(|(i, a)| {
             !a.starts_with("--")
                 && (*i == 0
-                    || !matches!(args[i - 1].as_str(), "--hessian" | "--repeats" | "--memory"))
+                    || !matches!(args[i - 1].as_str(), "--hessian" | "--repeats" | "--memory" | "--ws-floor"))
         })
         .map(|(_, a)| a)
         .map_or_else(reference_path, std::path::PathBuf::from);
@@ -118,6 +118,11 @@ fn main() {
             }
             "--full-step" => settings = settings.with_line_search(false),
             "--qp-warm" => settings = settings.with_qp_warm_start(WarmStart::PrimalDual),
+            "--qp-cold" => settings = settings.with_qp_warm_start(WarmStart::Cold),
+            "--ws-floor" => {
+                let f = it.next().and_then(|r| r.parse().ok()).unwrap_or(1e-10);
+                settings = settings.with_qp(settings.qp.with_warm_start_floor(f));
+            }
             "--repeats" => {
                 let r = it.next().and_then(|r| r.parse().ok()).unwrap_or(5);
                 REPEATS.with(|c| c.set(r));

@@ -4,7 +4,7 @@
 //! (`h_ob >= 0` at every simulated state). Run with full SQP solves and with real-time
 //! iterations.
 
-use benches::instances::{Instance, Stage, load, reference_path};
+use robot::instances::{Instance, Stage, load, reference_path};
 use generated::{Approach, Dock, approach_parameters, dock_parameters};
 use runtime::OcpProblem;
 use runtime::sqp::{Sqp, SqpSettings, SqpStart, SqpStatus};

@@ -5,7 +5,7 @@
 
 #![allow(clippy::needless_range_loop)]
 
-use benches::instances::{Instance, Stage, load, reference_path};
+use robot::instances::{Instance, Stage, load, reference_path};
 use generated::{Approach, Dock, approach_parameters, dock_parameters};
 use runtime::OcpProblem;
 use runtime::sqp::{Sqp, SqpIterate, SqpSettings, SqpStart, SqpStatus};

@@ -9,7 +9,7 @@
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
 
-use benches::instances::{Stage, load, reference_path};
+use robot::instances::{Stage, load, reference_path};
 use generated::{Approach, Dock, approach_parameters, dock_parameters};
 use runtime::sqp::{Sqp, SqpSettings, SqpStart};
 

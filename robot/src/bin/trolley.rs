@@ -9,6 +9,8 @@ use robot::eval::{
     BinStats, EstimatorStats, ForkReport, PerceptionEvalOptions, PerceptionReport, dump_json,
     eval_fork, eval_perception,
 };
+use robot::solve::{Horizon, SolveRecord, median, quantile, solve_instances};
+use runtime::sqp::SqpSettings;
 
 /// The trolley-collection robot program.
 #[derive(Debug, Parser)]
@@ -44,6 +46,19 @@ enum Command {
         /// Write every monocular case (inputs, truth, estimates) as JSON here.
         #[arg(long)]
         dump: Option<PathBuf>,
+    },
+    /// Solve every instance of an instance file (the format of `shared/bench/instances.json`)
+    /// with the generated NMPC solvers from the reference cold start.
+    Solve {
+        /// The instance file.
+        #[arg(long)]
+        instances: PathBuf,
+        /// Use the N = 20 problems (and the files' `n20` references).
+        #[arg(long)]
+        n20: bool,
+        /// Write one record per instance (status, iterations, objective, violation, time, u) here.
+        #[arg(long)]
+        json: Option<PathBuf>,
     },
     /// Run randomised lift trials (with and without a trolley) and jam trials on the simulated fork.
     EvalFork {
@@ -112,6 +127,22 @@ fn run(command: Command) -> Result<(), String> {
             }
             Ok(())
         }
+        Command::Solve {
+            instances,
+            n20,
+            json,
+        } => {
+            let set = robot::instances::load(&instances).map_err(|e| e.to_string())?;
+            let horizon = if n20 { Horizon::N20 } else { Horizon::N40 };
+            let records = solve_instances(&set, horizon, SqpSettings::default())
+                .map_err(|e| format!("solver setup: {e:?}"))?;
+            print_solve(&records);
+            if let Some(path) = json {
+                let text = serde_json::to_string_pretty(&records).map_err(|e| e.to_string())?;
+                fs::write(&path, text).map_err(|e| format!("{}: {e}", path.display()))?;
+            }
+            Ok(())
+        }
         Command::EvalFork { seed, trials, json } => {
             let report = eval_fork(seed, trials);
             print_fork(&report);
@@ -121,6 +152,52 @@ fn run(command: Command) -> Result<(), String> {
             }
             Ok(())
         }
+    }
+}
+
+fn print_solve(records: &[SolveRecord]) {
+    println!(
+        "{:<14} {:<14} {:>4} {:>6} {:>14} {:>14} {:>9} {:>9} {:>10}",
+        "instance", "status", "it", "qp_it", "objective", "ipopt", "viol", "kkt", "time us"
+    );
+    for r in records {
+        println!(
+            "{:<14} {:<14} {:>4} {:>6} {:>14.8} {:>14.8} {:>9.1e} {:>9.1e} {:>10.1}",
+            r.name,
+            r.status,
+            r.iterations,
+            r.qp_iterations,
+            r.objective,
+            r.ipopt_objective.unwrap_or(f64::NAN),
+            r.max_violation,
+            r.kkt_residual,
+            r.solve_time_us
+        );
+    }
+    for stage in ["approach", "dock"] {
+        let rows: Vec<&SolveRecord> = records.iter().filter(|r| r.stage == stage).collect();
+        if rows.is_empty() {
+            continue;
+        }
+        let converged = rows.iter().filter(|r| r.status == "Converged").count();
+        let no_worse = rows
+            .iter()
+            .filter(|r| {
+                r.ipopt_objective
+                    .is_some_and(|i| r.objective <= i + 1e-4 * i.abs().max(1.0))
+            })
+            .count();
+        let mut times: Vec<f64> = rows.iter().map(|r| r.solve_time_us).collect();
+        let mut iterations: Vec<f64> = rows.iter().map(|r| f64::from(r.iterations)).collect();
+        println!(
+            "{stage}: converged {converged}/{n}, objective no worse than IPOPT on {no_worse}/{n}, \
+             median iterations {:.1}, time median {:.1} us, p90 {:.1} us, max {:.1} us",
+            median(&mut iterations),
+            median(&mut times),
+            quantile(&mut times, 0.9),
+            quantile(&mut times, 1.0),
+            n = rows.len(),
+        );
     }
 }
 

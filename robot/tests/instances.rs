@@ -1,6 +1,6 @@
 //! The instance loader reads the shared reference file and rejects malformed files by name.
 
-use benches::instances::{InstanceError, Stage, load, parse, reference_path};
+use robot::instances::{InstanceError, Stage, load, parse, reference_path};
 
 #[test]
 fn reference_instances_load() {

@@ -1,0 +1,146 @@
+//! `trolley solve`: the generated NMPC solvers on every instance of an instance file, from the
+//! reference cold start, with one record per instance.
+
+use std::time::Instant;
+
+use generated::{Approach, ApproachN20, Dock, DockN20, approach_parameters, dock_parameters};
+use runtime::OcpProblem;
+use runtime::sqp::{Sqp, SqpError, SqpSettings, SqpStart};
+use serde::Serialize;
+
+use crate::instances::{Instance, InstanceSet, Stage};
+
+/// Horizon of the generated problems to solve with.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Horizon {
+    /// N = 40 (the instance files' references).
+    N40,
+    /// N = 20 (references under `n20`).
+    N20,
+}
+
+/// The outcome of one instance.
+#[derive(Clone, Debug, Serialize)]
+pub struct SolveRecord {
+    /// Instance name.
+    pub name: String,
+    /// `approach` or `dock`.
+    pub stage: &'static str,
+    /// Solver status (`Converged`, `MaxIterations`, ...).
+    pub status: String,
+    /// SQP iterations.
+    pub iterations: u32,
+    /// Interior-point iterations over all QPs.
+    pub qp_iterations: u32,
+    /// Objective at the returned iterate.
+    pub objective: f64,
+    /// Largest constraint violation at the returned iterate.
+    pub max_violation: f64,
+    /// Largest KKT residual at the returned iterate.
+    pub kkt_residual: f64,
+    /// Wall time of the solve in microseconds.
+    pub solve_time_us: f64,
+    /// IPOPT's objective on this instance, when the file has it.
+    pub ipopt_objective: Option<f64>,
+    /// Best objective known, when the file has it.
+    pub best_known_objective: Option<f64>,
+    /// The optimal stage inputs (controls, then slacks).
+    pub u: Vec<Vec<f64>>,
+}
+
+/// One solver per generated problem, built once and re-used for every instance.
+struct Solvers {
+    approach: Box<Sqp<Approach, 40, 3, 2, 8, 0>>,
+    dock: Box<Sqp<Dock, 40, 3, 3, 9, 0>>,
+    approach_n20: Box<Sqp<ApproachN20, 20, 3, 2, 8, 0>>,
+    dock_n20: Box<Sqp<DockN20, 20, 3, 3, 9, 0>>,
+}
+
+fn solve_one<P: OcpProblem, const N: usize, const NU: usize, const NG: usize>(
+    sqp: &mut Sqp<P, N, 3, NU, NG, 0>,
+    inst: &Instance,
+    p: &[f64],
+    stage: &'static str,
+    reference: Option<crate::instances::Reference>,
+) -> SolveRecord {
+    let start = Instant::now();
+    let status = sqp.solve(&inst.x0, p, SqpStart::Cold);
+    let elapsed = start.elapsed();
+    let info = *sqp.info();
+    let u = sqp.iterate().u.iter().map(|u| u.to_vec()).collect();
+    SolveRecord {
+        name: inst.name.clone(),
+        stage,
+        status: format!("{status:?}"),
+        iterations: info.iterations,
+        qp_iterations: info.qp_iterations,
+        objective: info.objective,
+        max_violation: info.max_violation,
+        kkt_residual: info.residuals.max(),
+        solve_time_us: elapsed.as_secs_f64() * 1e6,
+        ipopt_objective: reference.map(|r| r.ipopt_objective),
+        best_known_objective: reference.map(|r| r.best_known_objective),
+        u,
+    }
+}
+
+/// Solves every instance of `set` with the problems of `horizon` and `settings`.
+pub fn solve_instances(
+    set: &InstanceSet,
+    horizon: Horizon,
+    settings: SqpSettings,
+) -> Result<Vec<SolveRecord>, SqpError> {
+    let mut solvers = Solvers {
+        approach: Box::new(Sqp::new(settings)?),
+        dock: Box::new(Sqp::new(settings)?),
+        approach_n20: Box::new(Sqp::new(settings)?),
+        dock_n20: Box::new(Sqp::new(settings)?),
+    };
+    let records = set
+        .instances
+        .iter()
+        .map(|inst| {
+            let reference = match horizon {
+                Horizon::N40 => inst.reference,
+                Horizon::N20 => inst.n20,
+            };
+            let pa = approach_parameters(inst.goal, &inst.obstacles);
+            let pd = dock_parameters(inst.goal, &inst.obstacles, inst.target);
+            match (inst.stage, horizon) {
+                (Stage::Approach, Horizon::N40) => {
+                    solve_one(&mut solvers.approach, inst, &pa, "approach", reference)
+                }
+                (Stage::Dock, Horizon::N40) => {
+                    solve_one(&mut solvers.dock, inst, &pd, "dock", reference)
+                }
+                (Stage::Approach, Horizon::N20) => {
+                    solve_one(&mut solvers.approach_n20, inst, &pa, "approach", reference)
+                }
+                (Stage::Dock, Horizon::N20) => {
+                    solve_one(&mut solvers.dock_n20, inst, &pd, "dock", reference)
+                }
+            }
+        })
+        .collect();
+    Ok(records)
+}
+
+/// Median of `values` (NaN when empty).
+pub fn median(values: &mut [f64]) -> f64 {
+    values.sort_by(f64::total_cmp);
+    match values.len() {
+        0 => f64::NAN,
+        n if n % 2 == 1 => values[n / 2],
+        n => 0.5 * (values[n / 2 - 1] + values[n / 2]),
+    }
+}
+
+/// The `q`-quantile (0..=1) of `values` by the nearest-rank method (NaN when empty).
+pub fn quantile(values: &mut [f64], q: f64) -> f64 {
+    values.sort_by(f64::total_cmp);
+    if values.is_empty() {
+        return f64::NAN;
+    }
+    let rank = (q * values.len() as f64).ceil() as usize;
+    values[rank.clamp(1, values.len()) - 1]
+}

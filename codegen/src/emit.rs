@@ -374,11 +374,14 @@ pub fn emit(ocp: &Ocp, config: &Config) -> Result<TokenStream, CodegenError> {
     let problem_type = match &config.runtime_path {
         Some(runtime) => {
             let imp = trait_impl(ocp, &type_ident, &path(runtime));
+            let runtime = path(runtime);
             quote! {
                 #[doc = #type_doc]
                 #[derive(Clone, Copy, Debug, Default)]
                 pub struct #type_ident;
                 #imp
+                #[doc = " The SQP solver of this problem, with its sizes filled in."]
+                pub type Solver = #runtime::sqp::Sqp<#type_ident, N, NX, NU, NG, NG_TERMINAL>;
             }
         }
         None => quote!(),

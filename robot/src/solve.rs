@@ -3,7 +3,7 @@
 
 use std::time::Instant;
 
-use generated::{Approach, ApproachN20, Dock, DockN20, approach_parameters, dock_parameters};
+use generated::{approach_parameters, dock_parameters};
 use runtime::OcpProblem;
 use runtime::sqp::{Sqp, SqpError, SqpSettings, SqpStart};
 use serde::Serialize;
@@ -50,10 +50,10 @@ pub struct SolveRecord {
 
 /// One solver per generated problem, built once and re-used for every instance.
 struct Solvers {
-    approach: Box<Sqp<Approach, 40, 3, 2, 8, 0>>,
-    dock: Box<Sqp<Dock, 40, 3, 3, 9, 0>>,
-    approach_n20: Box<Sqp<ApproachN20, 20, 3, 2, 8, 0>>,
-    dock_n20: Box<Sqp<DockN20, 20, 3, 3, 9, 0>>,
+    approach: Box<generated::approach::Solver>,
+    dock: Box<generated::dock::Solver>,
+    approach_n20: Box<generated::approach_n20::Solver>,
+    dock_n20: Box<generated::dock_n20::Solver>,
 }
 
 fn solve_one<P: OcpProblem, const N: usize, const NU: usize, const NG: usize>(

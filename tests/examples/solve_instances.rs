@@ -12,8 +12,8 @@
 
 use std::time::Instant;
 
-use robot::instances::{Instance, Stage, load, reference_path};
 use generated::{Approach, ApproachN20, Dock, DockN20, approach_parameters, dock_parameters};
+use robot::instances::{Instance, Stage, load, reference_path};
 use runtime::OcpProblem;
 use runtime::qp::WarmStart;
 use runtime::sqp::{HessianApproximation, Sqp, SqpSettings, SqpStart};
@@ -89,7 +89,10 @@ fn main() {
         .find(|(i, a)| {
             !a.starts_with("--")
                 && (*i == 0
-                    || !matches!(args[i - 1].as_str(), "--hessian" | "--repeats" | "--memory" | "--ws-floor"))
+                    || !matches!(
+                        args[i - 1].as_str(),
+                        "--hessian" | "--repeats" | "--memory" | "--ws-floor"
+                    ))
         })
         .map(|(_, a)| a)
         .map_or_else(reference_path, std::path::PathBuf::from);

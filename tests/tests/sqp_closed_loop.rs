@@ -4,8 +4,8 @@
 //! (`h_ob >= 0` at every simulated state). Run with full SQP solves and with real-time
 //! iterations.
 
-use robot::instances::{Instance, Stage, load, reference_path};
 use generated::{Approach, Dock, approach_parameters, dock_parameters};
+use robot::instances::{Instance, Stage, load, reference_path};
 use runtime::OcpProblem;
 use runtime::sqp::{Sqp, SqpSettings, SqpStart, SqpStatus};
 

@@ -5,8 +5,8 @@
 
 #![allow(clippy::needless_range_loop)]
 
-use robot::instances::{Instance, Stage, load, reference_path};
 use generated::{Approach, Dock, approach_parameters, dock_parameters};
+use robot::instances::{Instance, Stage, load, reference_path};
 use runtime::OcpProblem;
 use runtime::sqp::{Sqp, SqpIterate, SqpSettings, SqpStart, SqpStatus};
 

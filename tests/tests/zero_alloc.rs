@@ -9,8 +9,8 @@
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
 
-use robot::instances::{Stage, load, reference_path};
 use generated::{Approach, Dock, approach_parameters, dock_parameters};
+use robot::instances::{Stage, load, reference_path};
 use runtime::sqp::{Sqp, SqpSettings, SqpStart};
 
 struct Counting;

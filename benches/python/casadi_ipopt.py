@@ -7,7 +7,12 @@ the cold start of the protocol. The problem is built once per stage and re-used 
 parameters; the time is measured around the solve call only. Writes one JSON record per
 instance (status, iterations, objective, max constraint violation, solve time, trajectory).
 
-    python3 casadi_ipopt.py --instances FILE [--horizon N] [--json OUT] [--limit K]
+With --warm, an instance that carries `warm_x0` (the compare harness writes it: the state one
+step later on the exact model) is solved once more from there, warm-started with the cold
+solution shifted by one stage, primal and multipliers (IPOPT's warm_start_init_point, a second
+solver object built once per stage); those records have mode "warm".
+
+    python3 casadi_ipopt.py --instances FILE [--horizon N] [--json OUT] [--limit K] [--warm]
 """
 
 import argparse
@@ -101,17 +106,62 @@ class Problem:
             "print_time": False,
         }
         self.solver = ca.nlpsol("solver", "ipopt", nlp, opts)
+        self.nlp, self.opts = nlp, opts
+        self.warm_solver = None
 
-    def solve(self, inst):
+    def warm(self):
+        """The solver object of the warm-started step (built once, on first use)."""
+        if self.warm_solver is None:
+            opts = dict(self.opts)
+            opts.update({
+                "ipopt.warm_start_init_point": "yes",
+                "ipopt.warm_start_bound_push": 1e-6,
+                "ipopt.warm_start_slack_bound_push": 1e-6,
+                "ipopt.warm_start_mult_bound_push": 1e-6,
+                "ipopt.mu_init": 1e-4,
+            })
+            self.warm_solver = ca.nlpsol("warm", "ipopt", self.nlp, opts)
+        return self.warm_solver
+
+    def shift(self, w, lam_x, lam_g, x1):
+        """Shifts a solution (primal and multipliers) by one stage; x_0 becomes x1."""
+        n, nd = self.n, self.nd
+        off = 3 * (n + 1)
+        X = [w[3 * k : 3 * k + 3] for k in range(n + 1)]
+        U = [w[off + 2 * k : off + 2 * k + 2] for k in range(n)]
+        D = w[off + 2 * n :]
+        xn = rk4(ca.DM(X[n]), ca.DM(U[n - 1])).full().flatten().tolist()
+        X = [list(x1)] + X[2:] + [xn]
+        U = U[1:] + [U[-1]]
+        D = (D[1:] + D[-1:]) if nd else []
+        w_s = [v for x in X for v in x] + [v for u in U for v in u] + D
+
+        per = (len(lam_g) - 3) // n
+        blocks = [lam_g[3 + per * k : 3 + per * (k + 1)] for k in range(n)]
+        # the x_0 constraint takes the multiplier of the first dynamics constraint
+        lg = blocks[0][:3] + [a for b in blocks[1:] + blocks[-1:] for a in b]
+        lxX = lam_x[3:off] + lam_x[off - 3 : off]
+        lxU = lam_x[off + 2 : off + 2 * n] + lam_x[off + 2 * n - 2 : off + 2 * n]
+        lxD = (lam_x[off + 2 * n + 1 :] + lam_x[-1:]) if nd else []
+        return w_s, lxX + lxU + lxD, lg
+
+    def solve(self, inst, warm_from=None):
+        """Cold solve of `inst`, or with `warm_from` (a previous record) the warm-started step."""
         n = self.n
-        x0 = inst["x0"]
+        x0 = inst["warm_x0"] if warm_from else inst["x0"]
         p = list(x0) + list(inst["goal"]) + [v for o in inst["obstacles"] for v in o] + list(inst["target"])
-        w0 = list(x0) * (n + 1) + [0.0] * (2 * n) + [0.0] * self.nd
+        if warm_from:
+            solver = self.warm()
+            w0, lx0, lg0 = self.shift(warm_from["w"], warm_from["lam_x"], warm_from["lam_g"], x0)
+        else:
+            solver = self.solver
+            w0 = list(x0) * (n + 1) + [0.0] * (2 * n) + [0.0] * self.nd
+            lx0, lg0 = 0.0, 0.0
         start = time.perf_counter()
-        sol = self.solver(x0=w0, p=p, lbx=self.lbw, ubx=self.ubw, lbg=self.lbg, ubg=self.ubg,
-                          lam_x0=0.0, lam_g0=0.0)
+        sol = solver(x0=w0, p=p, lbx=self.lbw, ubx=self.ubw, lbg=self.lbg, ubg=self.ubg,
+                     lam_x0=lx0, lam_g0=lg0)
         elapsed = time.perf_counter() - start
-        stats = self.solver.stats()
+        stats = solver.stats()
         w = sol["x"].full().flatten().tolist()
         g = sol["g"].full().flatten().tolist()
         viol = 0.0
@@ -126,6 +176,7 @@ class Problem:
         return {
             "name": inst["name"],
             "stage": self.stage,
+            "mode": "warm" if warm_from else "cold",
             "status": stats["return_status"],
             "success": bool(stats["success"]),
             "iterations": int(stats["iter_count"]),
@@ -135,6 +186,9 @@ class Problem:
             "x": x,
             "u": u,
             "slack": delta,
+            "w": w,
+            "lam_x": sol["lam_x"].full().flatten().tolist(),
+            "lam_g": sol["lam_g"].full().flatten().tolist(),
         }
 
 
@@ -144,6 +198,7 @@ def main():
     ap.add_argument("--horizon", type=int, default=None, help="N (default: the file's N)")
     ap.add_argument("--json", default=None, help="write the records here")
     ap.add_argument("--limit", type=int, default=None, help="solve only the first K instances")
+    ap.add_argument("--warm", action="store_true", help="also the warm-started step (instances with warm_x0)")
     args = ap.parse_args()
     with open(args.instances) as fh:
         data = json.load(fh)
@@ -155,10 +210,15 @@ def main():
         stage = inst["stage"]
         if stage not in problems:
             problems[stage] = Problem(stage, n)
-        records.append(problems[stage].solve(inst))
-        r = records[-1]
-        print(f"{r['name']:<14} {r['status']:<22} it {r['iterations']:>4}  obj {r['objective']:.10g}"
+        cold = problems[stage].solve(inst)
+        records.append(cold)
+        if args.warm and "warm_x0" in inst:
+            records.append(problems[stage].solve(inst, warm_from=cold))
+    for r in records:
+        print(f"{r['name']:<14} {r['mode']:<4} {r['status']:<22} it {r['iterations']:>4}  obj {r['objective']:.10g}"
               f"  viol {r['max_violation']:.1e}  {r['solve_time_us'] / 1e3:8.2f} ms", file=sys.stderr)
+    for r in records:
+        del r["w"], r["lam_x"], r["lam_g"]
     out = {"solver": f"CasADi {ca.__version__} + IPOPT", "N": n, "records": records}
     if args.json:
         with open(args.json, "w") as fh:

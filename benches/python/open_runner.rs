@@ -1,0 +1,90 @@
+// OpEn runner of the compare harness (copied into the build directory by `open_problem.py`).
+//
+// Included by one binary per stage (`src/bin/approach.rs`, `src/bin/dock.rs`, written by
+// `open_problem.py`: the generated C of two opengen solvers cannot be linked into one binary),
+// which defines `solver` (the generated crate), `N1`, `N` and `STAGE`. Links the solver
+// in-process and reads jobs of its stage from the file named by the first argument, one per
+// line:
+//
+// ```text
+// stage name warm(0|1) wx wy wth np p_1 .. p_np
+// ```
+//
+// where `p` starts with x0. For each job it solves from the reference cold start (u = 0, fresh
+// cache, multipliers explicitly zero), and when `warm` is 1 solves again from x0 = (wx, wy, wth)
+// with the controls and multipliers shifted by one stage. Prints one JSON record per solve;
+// the time is measured around the `solve` call only.
+
+use std::time::Instant;
+
+use optimization_engine::alm::AlmOptimizerStatus;
+
+fn record(name: &str, stage: &str, mode: &str, result: &Result<AlmOptimizerStatus, optimization_engine::SolverError>, us: f64, u: &[f64]) -> String {
+    let us_list: Vec<String> = u.iter().map(|v| format!("{v:e}")).collect();
+    match result {
+        Ok(s) => format!(
+            "{{\"name\":\"{name}\",\"stage\":\"{stage}\",\"mode\":\"{mode}\",\"status\":\"{:?}\",\"success\":{},\"iterations\":{},\"inner_iterations\":{},\"reported_objective\":{:e},\"infeasibility\":{:e},\"fpr\":{:e},\"penalty\":{:e},\"solve_time_us\":{us:e},\"u\":[{}]}}",
+            s.exit_status(),
+            s.exit_status() == optimization_engine::core::ExitStatus::Converged,
+            s.num_outer_iterations(),
+            s.num_inner_iterations(),
+            s.cost(),
+            s.delta_y_norm_over_c(),
+            s.last_problem_norm_fpr(),
+            s.penalty(),
+            us_list.join(",")
+        ),
+        Err(e) => format!(
+            "{{\"name\":\"{name}\",\"stage\":\"{stage}\",\"mode\":\"{mode}\",\"status\":\"Error {e:?}\",\"success\":false,\"iterations\":0,\"inner_iterations\":0,\"reported_objective\":null,\"infeasibility\":null,\"fpr\":null,\"penalty\":null,\"solve_time_us\":{us:e},\"u\":[{}]}}",
+            us_list.join(",")
+        ),
+    }
+}
+
+fn main() {
+    let path = std::env::args().nth(1).expect("usage: open_runner JOBS");
+    let text = std::fs::read_to_string(&path).expect("cannot read the jobs file");
+    for line in text.lines().filter(|l| !l.trim().is_empty()) {
+        let f: Vec<&str> = line.split_whitespace().collect();
+        let (stage, name, warm) = (f[0], f[1], f[2] == "1");
+        if stage != STAGE {
+            continue;
+        }
+        let wx0: Vec<f64> = f[3..6].iter().map(|v| v.parse().expect("number")).collect();
+        let np: usize = f[6].parse().expect("np");
+        let mut p: Vec<f64> = f[7..7 + np].iter().map(|v| v.parse().expect("number")).collect();
+        let (solve, init, n1) = (solver::solve, solver::initialize_solver, N1);
+        let nu = 2;
+        // cold start: fresh cache, u = 0, multipliers explicitly zero (never the last solve's)
+        let mut cache = init();
+        let mut u = vec![0.0; nu * N];
+        let y0 = Some(vec![0.0; n1]);
+        let start = Instant::now();
+        let result = solve(&p, &mut cache, &mut u, &y0, &None);
+        let us = start.elapsed().as_secs_f64() * 1e6;
+        println!("{}", record(name, stage, "cold", &result, us, &u));
+        if !warm {
+            continue;
+        }
+        // warm step: x0 advanced, controls and multipliers shifted by one stage
+        p[..3].copy_from_slice(&wx0);
+        let mut us_shift = u[nu..].to_vec();
+        us_shift.extend_from_slice(&u[nu * (N - 1)..]);
+        let per = n1 / N;
+        let y = result
+            .as_ref()
+            .ok()
+            .and_then(|s| s.lagrange_multipliers().clone())
+            .map(|y| {
+                let mut s = y[per..].to_vec();
+                s.extend_from_slice(&y[per * (N - 1)..]);
+                s
+            })
+            .or(y0);
+        let mut u = us_shift;
+        let start = Instant::now();
+        let result = solve(&p, &mut cache, &mut u, &y, &None);
+        let us = start.elapsed().as_secs_f64() * 1e6;
+        println!("{}", record(name, stage, "warm", &result, us, &u));
+    }
+}

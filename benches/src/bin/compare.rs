@@ -1,0 +1,199 @@
+//! `compare`: this project's SQP, CasADi + IPOPT and OpEn side by side on an instance file.
+//!
+//! ```text
+//! cargo run --release -p benches --bin compare -- --instances FILE [--json OUT] [--plot OUT]
+//!     [--limit K] [--skip ipopt,open]
+//! ```
+
+use std::collections::HashMap;
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use benches::peers::{self, OpenSettings};
+use benches::{CompareError, Mode, Record, Solver, ours, plot, table};
+use clap::Parser;
+use runtime::sqp::SqpSettings;
+
+/// Solves every instance of a file with this project's SQP and the peers, in one run.
+#[derive(Parser, Debug)]
+#[command(name = "compare")]
+struct Args {
+    /// Instance file in the format of shared/bench/instances.json.
+    #[arg(long)]
+    instances: PathBuf,
+    /// Write every per-instance figure and the summaries as JSON here.
+    #[arg(long)]
+    json: Option<PathBuf>,
+    /// Write the box plot of solve times (SVG) here.
+    #[arg(long)]
+    plot: Option<PathBuf>,
+    /// Write the Markdown table here (it is always printed).
+    #[arg(long)]
+    table: Option<PathBuf>,
+    /// Solve only the first K instances.
+    #[arg(long)]
+    limit: Option<usize>,
+    /// Peers to leave out (ipopt, open); a missing peer that is not skipped is an error.
+    #[arg(long, value_delimiter = ',')]
+    skip: Vec<String>,
+    /// Python interpreter of the peers.
+    #[arg(long, default_value = "python3")]
+    python: String,
+    /// Build directory of the peers (OpEn's generated crates); default: `compare-work` beside
+    /// this executable.
+    #[arg(long)]
+    work_dir: Option<PathBuf>,
+    /// OpEn's tolerance (PANOC and ALM infeasibility).
+    #[arg(long, default_value_t = 1e-6)]
+    open_tol: f64,
+}
+
+fn work_dir(args: &Args) -> PathBuf {
+    if let Some(d) = &args.work_dir {
+        return d.clone();
+    }
+    std::env::current_exe()
+        .ok()
+        .and_then(|e| e.parent().map(|p| p.join("compare-work")))
+        .unwrap_or_else(|| PathBuf::from("compare-work"))
+}
+
+fn machine() -> String {
+    let cpu = std::fs::read_to_string("/proc/cpuinfo")
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("model name"))
+                .and_then(|l| l.split(':').nth(1))
+                .map(|s| s.trim().to_owned())
+        })
+        .unwrap_or_else(|| "unknown CPU".to_owned());
+    let cores = std::thread::available_parallelism().map_or(0, |n| n.get());
+    format!("{cpu}, {cores} cores available, {}", std::env::consts::ARCH)
+}
+
+fn run(args: &Args) -> Result<(), CompareError> {
+    let mut set = robot::instances::load(&args.instances)?;
+    if let Some(k) = args.limit {
+        set.instances.truncate(k);
+    }
+    for s in &args.skip {
+        if !["ipopt", "open"].contains(&s.as_str()) {
+            return Err(CompareError::Peer {
+                solver: "--skip",
+                message: format!("unknown peer `{s}` (use ipopt, open)"),
+            });
+        }
+    }
+    let work = work_dir(args);
+    std::fs::create_dir_all(&work).map_err(|source| CompareError::Io {
+        path: work.display().to_string(),
+        source,
+    })?;
+    eprintln!(
+        "{} instances (N = {}) from {}",
+        set.instances.len(),
+        set.n,
+        args.instances.display()
+    );
+
+    let out = ours::run_ours(&set, SqpSettings::default())?;
+    let mut records = out.records;
+    let peer_file = work.join("peer_instances.json");
+    peers::write_peer_instances(&set, &out.warm_x0, &peer_file)?;
+
+    let mut skipped = Vec::new();
+    let mut peer_records = Vec::new();
+    for solver in [Solver::Ipopt, Solver::Open] {
+        if args.skip.iter().any(|s| s == solver.key()) {
+            eprintln!("{}: skipped (--skip {})", solver.label(), solver.key());
+            skipped.push((solver, format!("--skip {} given", solver.key())));
+            continue;
+        }
+        eprintln!("{}: running", solver.label());
+        let rs = match solver {
+            Solver::Ipopt => peers::run_ipopt(&args.python, &peer_file, &work.join("ipopt.json"))?,
+            _ => peers::run_open(
+                &args.python,
+                &set,
+                &out.warm_x0,
+                &work.join("open"),
+                OpenSettings {
+                    horizon: set.n,
+                    tol: args.open_tol,
+                },
+            )?,
+        };
+        peer_records.extend(rs);
+    }
+
+    let index: HashMap<&str, usize> = set
+        .instances
+        .iter()
+        .enumerate()
+        .map(|(i, inst)| (inst.name.as_str(), i))
+        .collect();
+    for mut r in peer_records {
+        let Some(&i) = index.get(r.name.as_str()) else {
+            continue;
+        };
+        let inst = &set.instances[i];
+        let x0 = match r.mode {
+            Mode::Cold => inst.x0,
+            Mode::Warm => out.warm_x0[i],
+        };
+        let e = ours::evaluate_instance(inst, set.n, &x0, &r.u)?;
+        r.objective = e.objective;
+        r.max_violation = e.max_violation;
+        records.push(r);
+    }
+    table::fill_gaps(&mut records);
+    let summaries = table::summarize(&records);
+    let md = table::markdown(&summaries, &skipped);
+    println!("{md}");
+    if let Some(path) = &args.table {
+        std::fs::write(path, &md).map_err(|source| CompareError::Io {
+            path: path.display().to_string(),
+            source,
+        })?;
+    }
+    if let Some(path) = &args.json {
+        let doc = serde_json::json!({
+            "instances": args.instances.file_name().map(|f| f.to_string_lossy().into_owned()),
+            "N": set.n,
+            "machine": machine(),
+            "unix_time": std::time::SystemTime::now()
+                .duration_since(std::time::UNIX_EPOCH)
+                .map_or(0, |d| d.as_secs()),
+            "skipped": skipped.iter().map(|(s, why)| serde_json::json!({"solver": s, "why": why})).collect::<Vec<_>>(),
+            "notes": table::NOTES,
+            "summaries": summaries,
+            "records": records.iter().collect::<Vec<&Record>>(),
+        });
+        let text = serde_json::to_string_pretty(&doc).map_err(|source| CompareError::Json {
+            what: path.display().to_string(),
+            source,
+        })?;
+        std::fs::write(path, text).map_err(|source| CompareError::Io {
+            path: path.display().to_string(),
+            source,
+        })?;
+        eprintln!("wrote {}", path.display());
+    }
+    if let Some(path) = &args.plot {
+        plot::box_plot(&records, path)?;
+        eprintln!("wrote {}", path.display());
+    }
+    Ok(())
+}
+
+fn main() -> ExitCode {
+    let args = Args::parse();
+    match run(&args) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("compare: {e}");
+            ExitCode::FAILURE
+        }
+    }
+}

@@ -1,0 +1,146 @@
+//! This project's solver on every instance: the cold solve and the closed-loop warm-started step.
+
+use std::time::Instant;
+
+use generated::{Approach, ApproachN20, Dock, DockN20, approach_parameters, dock_parameters};
+use robot::instances::{Instance, InstanceSet, Stage};
+use runtime::OcpProblem;
+use runtime::sqp::{Sqp, SqpSettings, SqpStart};
+
+use crate::eval::{Evaluation, evaluate, step};
+use crate::{CompareError, Mode, Record, Solver};
+
+/// What [`run_ours`] returns.
+#[derive(Clone, Debug)]
+pub struct OursOutput {
+    /// Cold and warm records, in instance order (cold, warm, cold, warm, ...).
+    pub records: Vec<Record>,
+    /// Per instance, the initial state of the warm-started step: `x0` advanced one step on the
+    /// exact model with the first control of this project's cold solution. Every solver's warm
+    /// step starts from these states, so all solve the same problems.
+    pub warm_x0: Vec<[f64; 3]>,
+}
+
+/// The stage name used in records.
+pub const fn stage_name(stage: Stage) -> &'static str {
+    match stage {
+        Stage::Approach => "approach",
+        Stage::Dock => "dock",
+    }
+}
+
+/// The generated problem's parameter vector of an instance (`x0` is passed separately).
+pub fn parameters(inst: &Instance) -> Vec<f64> {
+    match inst.stage {
+        Stage::Approach => approach_parameters(inst.goal, &inst.obstacles).to_vec(),
+        Stage::Dock => dock_parameters(inst.goal, &inst.obstacles, inst.target).to_vec(),
+    }
+}
+
+/// Evaluates `inputs` on the instance's generated problem for horizon `n` from `x0`.
+pub fn evaluate_instance(
+    inst: &Instance,
+    n: usize,
+    x0: &[f64],
+    inputs: &[Vec<f64>],
+) -> Result<Evaluation, CompareError> {
+    let p = parameters(inst);
+    Ok(match (inst.stage, n) {
+        (Stage::Approach, 40) => evaluate::<Approach>(x0, &p, inputs),
+        (Stage::Dock, 40) => evaluate::<Dock>(x0, &p, inputs),
+        (Stage::Approach, 20) => evaluate::<ApproachN20>(x0, &p, inputs),
+        (Stage::Dock, 20) => evaluate::<DockN20>(x0, &p, inputs),
+        _ => return Err(CompareError::Horizon(n)),
+    })
+}
+
+fn record<P: OcpProblem, const N: usize, const NU: usize, const NG: usize>(
+    sqp: &Sqp<P, N, 3, NU, NG, 0>,
+    inst: &Instance,
+    mode: Mode,
+    x0: &[f64],
+    p: &[f64],
+    seconds: f64,
+) -> Record {
+    let info = *sqp.info();
+    let u: Vec<Vec<f64>> = sqp.iterate().u.iter().map(|u| u.to_vec()).collect();
+    let e = evaluate::<P>(x0, p, &u);
+    Record {
+        solver: Solver::Ours,
+        name: inst.name.clone(),
+        stage: stage_name(inst.stage).to_owned(),
+        mode,
+        status: format!("{:?}", info.status),
+        success: info.status.is_converged(),
+        iterations: info.iterations,
+        inner_iterations: Some(info.qp_iterations),
+        solve_time_us: seconds * 1e6,
+        reported_objective: Some(info.objective),
+        objective: e.objective,
+        max_violation: e.max_violation,
+        gap: None,
+        u,
+    }
+}
+
+/// Cold solve, one step on the exact model, warm-started (shifted) solve.
+fn solve_pair<P: OcpProblem, const N: usize, const NU: usize, const NG: usize>(
+    sqp: &mut Sqp<P, N, 3, NU, NG, 0>,
+    inst: &Instance,
+    out: &mut OursOutput,
+) {
+    let p = parameters(inst);
+    let start = Instant::now();
+    sqp.solve(&inst.x0, &p, SqpStart::Cold);
+    let cold = start.elapsed().as_secs_f64();
+    out.records
+        .push(record(sqp, inst, Mode::Cold, &inst.x0, &p, cold));
+    let u0 = sqp.iterate().u[0];
+    let x1 = step::<P>(&inst.x0, &u0, &p)
+        .and_then(|x| <[f64; 3]>::try_from(x).ok())
+        .unwrap_or(inst.x0);
+    let start = Instant::now();
+    sqp.solve(&x1, &p, SqpStart::Shifted);
+    let warm = start.elapsed().as_secs_f64();
+    out.records
+        .push(record(sqp, inst, Mode::Warm, &x1, &p, warm));
+    out.warm_x0.push(x1);
+}
+
+/// Runs this project's SQP (`settings`) on every instance of `set` for the file's horizon.
+pub fn run_ours(set: &InstanceSet, settings: SqpSettings) -> Result<OursOutput, CompareError> {
+    let mut out = OursOutput {
+        records: Vec::new(),
+        warm_x0: Vec::new(),
+    };
+    match set.n {
+        40 => {
+            let mut a = Box::new(
+                Sqp::<Approach, 40, 3, 2, 8, 0>::new(settings).map_err(CompareError::Sqp)?,
+            );
+            let mut d =
+                Box::new(Sqp::<Dock, 40, 3, 3, 9, 0>::new(settings).map_err(CompareError::Sqp)?);
+            for inst in &set.instances {
+                match inst.stage {
+                    Stage::Approach => solve_pair(&mut a, inst, &mut out),
+                    Stage::Dock => solve_pair(&mut d, inst, &mut out),
+                }
+            }
+        }
+        20 => {
+            let mut a = Box::new(
+                Sqp::<ApproachN20, 20, 3, 2, 8, 0>::new(settings).map_err(CompareError::Sqp)?,
+            );
+            let mut d =
+                Box::new(Sqp::<DockN20, 20, 3, 3, 9, 0>::new(settings).map_err(CompareError::Sqp)?);
+            for inst in &set.instances {
+                match inst.stage {
+                    Stage::Approach => solve_pair(&mut a, inst, &mut out),
+                    Stage::Dock => solve_pair(&mut d, inst, &mut out),
+                }
+            }
+        }
+        n => return Err(CompareError::Horizon(n)),
+    }
+    Ok(out)
+}

@@ -1,0 +1,72 @@
+//! The comparison harness on two reference instances, so that it cannot rot: this project's
+//! solver always, CasADi + IPOPT when `casadi` is importable (skipped with a message otherwise),
+//! OpEn only when `COMPARE_TEST_OPEN=1` (it generates and builds a crate, minutes on CI).
+
+use std::path::PathBuf;
+use std::process::Command;
+
+fn importable(module: &str) -> bool {
+    Command::new("python3")
+        .args(["-c", &format!("import {module}")])
+        .output()
+        .is_ok_and(|o| o.status.success())
+}
+
+#[test]
+fn compare_runs_on_two_instances() {
+    let work = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("compare-test");
+    std::fs::create_dir_all(&work).expect("work dir");
+    let json = work.join("compare.json");
+    let svg = work.join("compare.svg");
+    let with_ipopt = importable("casadi");
+    let with_open = std::env::var("COMPARE_TEST_OPEN").is_ok_and(|v| v == "1")
+        && importable("opengen")
+        && with_ipopt;
+    let mut skip = Vec::new();
+    if !with_ipopt {
+        eprintln!(
+            "SKIPPED: CasADi + IPOPT (python3 cannot import casadi; run benches/python/install.sh)"
+        );
+        skip.push("ipopt");
+    }
+    if !with_open {
+        eprintln!("SKIPPED: OpEn (set COMPARE_TEST_OPEN=1 with opengen installed to include it)");
+        skip.push("open");
+    }
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_compare"));
+    cmd.arg("--instances")
+        .arg(robot::instances::reference_path())
+        .args(["--limit", "2"])
+        .arg("--json")
+        .arg(&json)
+        .arg("--plot")
+        .arg(&svg)
+        .arg("--work-dir")
+        .arg(&work);
+    if !skip.is_empty() {
+        cmd.arg("--skip").arg(skip.join(","));
+    }
+    let out = cmd.output().expect("run compare");
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    eprintln!("{}\n{stdout}", String::from_utf8_lossy(&out.stderr));
+    assert!(out.status.success(), "compare failed");
+    assert!(stdout.contains("| ours (SQP + Riccati IPM) | cold |"));
+
+    let doc: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).expect("json")).expect("parse");
+    let records = doc["records"].as_array().expect("records");
+    let count = |solver: &str| records.iter().filter(|r| r["solver"] == solver).count();
+    // 2 instances x (cold + warm step)
+    assert_eq!(count("ours"), 4);
+    assert_eq!(count("ipopt"), if with_ipopt { 4 } else { 0 });
+    assert_eq!(count("open"), if with_open { 4 } else { 0 });
+    for r in records {
+        assert!(r["solve_time_us"].as_f64().is_some_and(|t| t > 0.0), "{r}");
+        assert!(r["objective"].as_f64().is_some_and(f64::is_finite), "{r}");
+        if r["solver"] == "ours" {
+            assert_eq!(r["success"], true, "{r}");
+        }
+    }
+    let svg = std::fs::read_to_string(&svg).expect("svg");
+    assert!(svg.starts_with("<svg"));
+}

@@ -51,6 +51,25 @@ fn is_at_least(h: &Block, n: usize, eps: f64) -> bool {
 /// Eigen-decomposition of the symmetric leading `n x n` part of `a` by cyclic Jacobi rotations:
 /// on return the diagonal of `a` holds the eigenvalues and the columns of `v` the eigenvectors.
 pub fn jacobi_eigen(a: &mut Block, n: usize, v: &mut Block) {
+    // The stage sizes get their own copies with constant loop bounds (same arithmetic).
+    match n.min(MAX_BLOCK) {
+        2 => jacobi_sized::<2>(a, v),
+        3 => jacobi_sized::<3>(a, v),
+        4 => jacobi_sized::<4>(a, v),
+        5 => jacobi_sized::<5>(a, v),
+        6 => jacobi_sized::<6>(a, v),
+        7 => jacobi_sized::<7>(a, v),
+        8 => jacobi_sized::<8>(a, v),
+        n => jacobi_body(a, n, v),
+    }
+}
+
+fn jacobi_sized<const M: usize>(a: &mut Block, v: &mut Block) {
+    jacobi_body(a, M, v);
+}
+
+#[inline(always)]
+fn jacobi_body(a: &mut Block, n: usize, v: &mut Block) {
     for (i, row) in v.iter_mut().enumerate() {
         for (j, e) in row.iter_mut().enumerate() {
             *e = if i == j { 1.0 } else { 0.0 };

@@ -23,6 +23,13 @@ pub const TERMINAL_WEIGHTS: [f64; 3] = [100.0, 100.0, 50.0];
 pub const CONTROL_WEIGHTS: [f64; 2] = [1.0, 1.0];
 /// Sampling time in seconds.
 pub const DT: f64 = 0.1;
+/// Return stage: radius of the robot's own disc (m), added to each obstacle's radius.
+pub const RETURN_ROBOT_RADIUS: f64 = 0.35;
+/// Return stage: radius of the disc around the carried trolley (m), added to each obstacle's
+/// radius (the trolley's footprint is 0.9 m x 0.6 m).
+pub const RETURN_TROLLEY_RADIUS: f64 = 0.55;
+/// Return stage: distance from the robot's centre to the carried trolley's centre, ahead (m).
+pub const RETURN_TROLLEY_OFFSET: f64 = 0.8;
 
 /// Which stage of the mission a problem plans.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -31,6 +38,10 @@ pub enum Stage {
     Approach,
     /// Drive to the catch pose, LiDAR-based, keeping the trolley in view.
     Dock,
+    /// Carry the trolley to the return spot: a two-disc footprint (robot and trolley ahead),
+    /// slower. Obstacle radii are the obstacles' own (plus margin); the footprint radii
+    /// [`RETURN_ROBOT_RADIUS`] and [`RETURN_TROLLEY_RADIUS`] are added by the problem.
+    Return,
 }
 
 impl Stage {
@@ -39,6 +50,7 @@ impl Stage {
         match self {
             Stage::Approach => (-0.3, 1.0),
             Stage::Dock => (-0.2, 0.4),
+            Stage::Return => (-0.2, 0.6),
         }
     }
 
@@ -47,6 +59,7 @@ impl Stage {
         let stage = match self {
             Stage::Approach => "approach",
             Stage::Dock => "dock",
+            Stage::Return => "return_trolley",
         };
         if n == 40 {
             stage.to_owned()
@@ -80,8 +93,17 @@ pub fn problem(stage: Stage, n: usize) -> Result<Ocp, OcpError> {
     )?;
     let (v_lb, v_ub) = stage.speed_bounds();
     b.bounds("v", v_lb, v_ub)?.bounds("w", -1.0, 1.0)?;
-    for i in 0..OBSTACLES {
-        obstacle(&mut b, i, &px, &py)?;
+    if stage == Stage::Return {
+        let (c, s) = (th.cos(), th.sin());
+        let tx = &px + RETURN_TROLLEY_OFFSET * c;
+        let ty = &py + RETURN_TROLLEY_OFFSET * s;
+        for i in 0..OBSTACLES {
+            carried_obstacle(&mut b, i, [&px, &py], [&tx, &ty])?;
+        }
+    } else {
+        for i in 0..OBSTACLES {
+            obstacle(&mut b, i, &px, &py)?;
+        }
     }
     if stage == Stage::Dock {
         let [xt, yt] = b.parameters(["xt", "yt"])?;
@@ -109,12 +131,33 @@ fn obstacle(b: &mut OcpBuilder, i: usize, px: &Expr, py: &Expr) -> Result<(), Oc
     Ok(())
 }
 
-/// Every problem the robot uses: approach and dock for N = 40 and N = 20.
-pub const VARIANTS: [(Stage, usize); 4] = [
+/// Obstacle `i` against both discs of the return stage's footprint.
+fn carried_obstacle(
+    b: &mut OcpBuilder,
+    i: usize,
+    robot: [&Expr; 2],
+    trolley: [&Expr; 2],
+) -> Result<(), OcpError> {
+    let [xo, yo, r] = b.parameters([
+        format!("xo_{i}").as_str(),
+        format!("yo_{i}").as_str(),
+        format!("r_{i}").as_str(),
+    ])?;
+    let h = cbf::obstacle_disc(robot[0], robot[1], &xo, &yo, &(&r + RETURN_ROBOT_RADIUS));
+    b.cbf(&format!("obstacle_{i}"), &h, OBSTACLE_RATE, Softness::Hard)?;
+    let h = cbf::obstacle_disc(trolley[0], trolley[1], &xo, &yo, &(&r + RETURN_TROLLEY_RADIUS));
+    b.cbf(&format!("trolley_obstacle_{i}"), &h, OBSTACLE_RATE, Softness::Hard)?;
+    Ok(())
+}
+
+/// Every problem the robot uses: approach and dock for N = 40 and N = 20, and the return
+/// stage (trolley attached) for N = 20.
+pub const VARIANTS: [(Stage, usize); 5] = [
     (Stage::Approach, 40),
     (Stage::Dock, 40),
     (Stage::Approach, 20),
     (Stage::Dock, 20),
+    (Stage::Return, 20),
 ];
 
 /// The problems of [`VARIANTS`], in order.

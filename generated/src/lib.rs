@@ -35,17 +35,28 @@ problem!(
 );
 problem!(approach_n20, "approach_n20.rs", "Approach, N = 20.");
 problem!(dock_n20, "dock_n20.rs", "Dock, N = 20.");
+problem!(
+    return_trolley_n20,
+    "return_trolley_n20.rs",
+    "Return, N = 20: carry the trolley to the return spot (two-disc footprint)."
+);
 
 pub use approach::Approach;
 pub use approach_n20::ApproachN20;
 pub use dock::Dock;
 pub use dock_n20::DockN20;
+pub use return_trolley_n20::ReturnTrolleyN20;
 
 /// Number of obstacle slots of every trolley problem (unused slots are parked far away).
 pub const OBSTACLES: usize = 8;
 
 // The packing below must follow `defs/trolley.rs`; a changed definition stops the build here.
-const _: () = assert!(approach::NP == 3 + 3 * OBSTACLES && dock::NP == approach::NP + 2);
+// The return problem packs like the approach problems (`approach_parameters`).
+const _: () = assert!(
+    approach::NP == 3 + 3 * OBSTACLES
+        && dock::NP == approach::NP + 2
+        && return_trolley_n20::NP == approach::NP
+);
 
 /// An obstacle slot that no real obstacle uses: far away and tiny.
 pub const PARKED_OBSTACLE: [f64; 3] = [1e3, 1e3, 0.1];

@@ -6,6 +6,8 @@
 //! - [`control`]: the fork controller (draw-wire encoder feedback, grasp / block / fault
 //!   detection) and a simulated fork to test it against.
 //! - [`eval`]: the evaluations behind `trolley eval-perception` and `trolley eval-fork`.
+//! - [`sim`]: the closed-loop simulator behind `trolley sim` and `trolley batch`: world, base,
+//!   sensors, fork, the mission and the NMPC planner in the loop; scenarios.
 //! - [`instances`], [`solve`]: instance files and `trolley solve`, the generated NMPC solvers on
 //!   every instance of a file.
 
@@ -15,6 +17,7 @@ pub mod control;
 pub mod eval;
 pub mod instances;
 pub mod perception;
+pub mod sim;
 pub mod solve;
 
 mod noise;

@@ -9,6 +9,8 @@ use robot::eval::{
     BinStats, EstimatorStats, ForkReport, PerceptionEvalOptions, PerceptionReport, dump_json,
     eval_fork, eval_perception,
 };
+use robot::sim::scenario::Scenario;
+use robot::sim::{Metrics, SimConfig, Simulation};
 use robot::solve::{Horizon, SolveRecord, median, quantile, solve_instances};
 use runtime::sqp::SqpSettings;
 
@@ -16,12 +18,35 @@ use runtime::sqp::SqpSettings;
 #[derive(Debug, Parser)]
 #[command(name = "trolley", version, about)]
 struct Cli {
+    /// Without a subcommand: `sim` on the default airport hall.
     #[command(subcommand)]
-    command: Command,
+    command: Option<Command>,
 }
 
 #[derive(Debug, Subcommand)]
 enum Command {
+    /// Run the whole mission closed loop on a scenario (a TOML file, a name from
+    /// `robot/scenarios/`, or `random`): summary, metrics.json and a plot.
+    Sim {
+        /// Scenario file or name (default: the airport hall).
+        #[arg(default_value = "airport_hall")]
+        scenario: String,
+        /// Random seed (noise; with `random`, also the scenario).
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Write metrics.json and trajectory.svg here.
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
+    /// Monte Carlo over random scenarios: success rate, collisions, docking errors, solver times.
+    Batch {
+        /// Seeds `A..B` (B exclusive).
+        #[arg(long, default_value = "1..51")]
+        seeds: String,
+        /// Write every run's metrics as JSON here.
+        #[arg(long)]
+        json: Option<PathBuf>,
+    },
     /// Run the simulated camera and LiDAR over random trolley poses and report the pose errors
     /// per range bin for both pipelines, with the time per estimate.
     EvalPerception {
@@ -76,7 +101,12 @@ enum Command {
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
-    match run(cli.command) {
+    let command = cli.command.unwrap_or(Command::Sim {
+        scenario: "airport_hall".to_owned(),
+        seed: 1,
+        out: None,
+    });
+    match run(command) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("trolley: {e}");
@@ -87,6 +117,12 @@ fn main() -> ExitCode {
 
 fn run(command: Command) -> Result<(), String> {
     match command {
+        Command::Sim {
+            scenario,
+            seed,
+            out,
+        } => run_sim(&scenario, seed, out.as_deref()),
+        Command::Batch { seeds, json } => run_batch(&seeds, json.as_deref()),
         Command::EvalPerception {
             seed,
             trials,
@@ -302,4 +338,242 @@ fn print_fork(r: &ForkReport) {
         "  jam trials {}: detected {}, latency mean {:.3} s, max {:.3} s",
         r.jam_trials, r.jams_detected, r.jam_latency[0], r.jam_latency[1]
     );
+}
+
+fn load_scenario(name: &str, seed: u64) -> Result<Scenario, String> {
+    if name == "random" {
+        return Ok(Scenario::random(seed));
+    }
+    let path = std::path::Path::new(name);
+    let candidates = [
+        path.to_path_buf(),
+        PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/scenarios"))
+            .join(format!("{name}.toml")),
+        PathBuf::from("robot/scenarios").join(format!("{name}.toml")),
+    ];
+    let found = candidates
+        .iter()
+        .find(|p| p.is_file())
+        .ok_or_else(|| format!("scenario `{name}`: no such file (and not in robot/scenarios/)"))?;
+    Scenario::load(found).map_err(|e| e.to_string())
+}
+
+fn progress_bar(len: u64, template: &str) -> indicatif::ProgressBar {
+    let bar = indicatif::ProgressBar::new(len);
+    if let Ok(style) = indicatif::ProgressStyle::with_template(template) {
+        bar.set_style(style);
+    }
+    bar
+}
+
+fn run_sim(name: &str, seed: u64, out: Option<&std::path::Path>) -> Result<(), String> {
+    let scenario = load_scenario(name, seed)?;
+    let mut sim =
+        Simulation::new(&scenario, SimConfig::default(), seed).map_err(|e| e.to_string())?;
+    let bar = progress_bar(
+        (scenario.duration * 10.0) as u64,
+        "{spinner} [{elapsed_precise}] {bar:40} sim {pos}/{len} ticks {msg}",
+    );
+    let metrics = sim.run(|t| {
+        bar.set_position((t * 10.0).round() as u64);
+    });
+    bar.finish_and_clear();
+    print_metrics(&metrics);
+    if let Some(dir) = out {
+        fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
+        let text = serde_json::to_string_pretty(&metrics).map_err(|e| e.to_string())?;
+        let m = dir.join("metrics.json");
+        fs::write(&m, text).map_err(|e| format!("{}: {e}", m.display()))?;
+        let svg = dir.join("trajectory.svg");
+        fs::write(&svg, robot::sim::plot::svg(&sim))
+            .map_err(|e| format!("{}: {e}", svg.display()))?;
+        println!("wrote {} and {}", m.display(), svg.display());
+    }
+    Ok(())
+}
+
+fn print_metrics(m: &Metrics) {
+    println!(
+        "scenario {} (seed {}): {} after {:.1} s, final stage {}{}",
+        m.scenario,
+        m.seed,
+        if m.success { "SUCCESS" } else { "FAILURE" },
+        m.time,
+        m.final_stage,
+        m.failure
+            .as_ref()
+            .map(|f| format!(" ({f})"))
+            .unwrap_or_default()
+    );
+    let stages: Vec<String> = m
+        .stage_time
+        .iter()
+        .map(|(k, v)| format!("{k} {v:.1} s"))
+        .collect();
+    println!("  time per stage: {}", stages.join(", "));
+    match m.docking_error {
+        Some([p, y]) => println!(
+            "  final docking error: {:.1} mm, {:.4} rad ({} attempts)",
+            p * 1e3,
+            y,
+            m.dock_attempts
+        ),
+        None => println!("  final docking error: - (no catch)"),
+    }
+    println!(
+        "  minimum clearance {:.3} m; collisions: static {} / people {} (physics steps)",
+        m.min_clearance, m.collisions_static, m.collisions_person
+    );
+    println!(
+        "  trolley in the LiDAR field of view: {:.1} % of the docking time",
+        100.0 * m.fov_kept
+    );
+    println!(
+        "  solver time median {:.2} ms, p99 {:.2} ms, max {:.2} ms; statuses {:?}",
+        m.solver_ms[0], m.solver_ms[1], m.solver_ms[2], m.solver_status
+    );
+    if !m.events.is_empty() {
+        println!("  events {:?}", m.events);
+    }
+}
+
+fn parse_seeds(s: &str) -> Result<std::ops::Range<u64>, String> {
+    let (a, b) = s
+        .split_once("..")
+        .ok_or_else(|| format!("--seeds must look like A..B, got `{s}`"))?;
+    let a: u64 = a
+        .trim()
+        .parse()
+        .map_err(|_| format!("--seeds: bad start `{a}`"))?;
+    let b: u64 = b
+        .trim()
+        .parse()
+        .map_err(|_| format!("--seeds: bad end `{b}`"))?;
+    if b <= a {
+        return Err(format!("--seeds: empty range `{s}`"));
+    }
+    Ok(a..b)
+}
+
+fn run_batch(seeds: &str, json: Option<&std::path::Path>) -> Result<(), String> {
+    let range = parse_seeds(seeds)?;
+    let bar = progress_bar(
+        range.end - range.start,
+        "{spinner} [{elapsed_precise}] {bar:40} {pos}/{len} runs {msg}",
+    );
+    let mut runs = Vec::new();
+    let mut all_times = Vec::new();
+    for seed in range.clone() {
+        let scenario = Scenario::random(seed);
+        let mut sim =
+            Simulation::new(&scenario, SimConfig::default(), seed).map_err(|e| e.to_string())?;
+        let m = sim.run(|_| {});
+        all_times.extend(sim.solve_times().iter().map(|t| t * 1e3));
+        bar.set_message(format!(
+            "last: {} {}",
+            m.scenario,
+            if m.success { "ok" } else { "FAILED" }
+        ));
+        bar.inc(1);
+        runs.push(m);
+    }
+    bar.finish_and_clear();
+    println!(
+        "{:<12} {:>7} {:>8} {:>6} {:>9} {:>9} {:>7} {:>8} {:>8}  failure",
+        "scenario",
+        "success",
+        "time s",
+        "coll",
+        "dock mm",
+        "dock rad",
+        "fov %",
+        "clear m",
+        "p99 ms"
+    );
+    for m in &runs {
+        let (p, y) = m
+            .docking_error
+            .map_or((f64::NAN, f64::NAN), |[p, y]| (p * 1e3, y));
+        println!(
+            "{:<12} {:>7} {:>8.1} {:>6} {:>9.1} {:>9.4} {:>7.1} {:>8.3} {:>8.2}  {}",
+            m.scenario,
+            m.success,
+            m.time,
+            m.collisions_static + m.collisions_person,
+            p,
+            y,
+            100.0 * m.fov_kept,
+            m.min_clearance,
+            m.solver_ms[1],
+            m.failure.clone().unwrap_or_default()
+        );
+    }
+    let n = runs.len();
+    let ok = runs.iter().filter(|m| m.success).count();
+    let collided = runs
+        .iter()
+        .filter(|m| m.collisions_static + m.collisions_person > 0)
+        .count();
+    let mut dock_p: Vec<f64> = runs
+        .iter()
+        .filter_map(|m| m.docking_error.map(|d| d[0] * 1e3))
+        .collect();
+    let mut dock_y: Vec<f64> = runs
+        .iter()
+        .filter_map(|m| m.docking_error.map(|d| d[1]))
+        .collect();
+    let within = runs
+        .iter()
+        .filter(|m| m.docking_error.is_some_and(|[p, y]| p <= 0.02 && y <= 0.02))
+        .count();
+    let mut fov: Vec<f64> = runs
+        .iter()
+        .map(|m| m.fov_kept)
+        .filter(|f| f.is_finite())
+        .collect();
+    let fov_min = fov.iter().copied().fold(f64::INFINITY, f64::min);
+    let fov_mean = fov.iter().sum::<f64>() / fov.len().max(1) as f64;
+    let clear_min = runs
+        .iter()
+        .map(|m| m.min_clearance)
+        .fold(f64::INFINITY, f64::min);
+    println!();
+    println!(
+        "runs {n} (seeds {seeds}): success {ok} ({:.1} %), runs with a collision {collided}, min clearance {clear_min:.3} m",
+        100.0 * ok as f64 / n.max(1) as f64
+    );
+    println!(
+        "docking error: median {:.1} mm / {:.4} rad, max {:.1} mm / {:.4} rad; within 2 cm and 0.02 rad: {within}/{}",
+        median(&mut dock_p),
+        median(&mut dock_y),
+        quantile(&mut dock_p, 1.0),
+        quantile(&mut dock_y, 1.0),
+        dock_p.len()
+    );
+    println!(
+        "trolley in the LiDAR field of view while docking: mean {:.2} %, worst run {:.2} %",
+        100.0 * fov_mean,
+        100.0 * fov_min
+    );
+    println!(
+        "solver time over all steps: median {:.2} ms, p99 {:.2} ms, max {:.2} ms (control period 100 ms)",
+        median(&mut all_times),
+        quantile(&mut all_times, 0.99),
+        quantile(&mut all_times, 1.0)
+    );
+    let mut failures: std::collections::BTreeMap<String, usize> = std::collections::BTreeMap::new();
+    for m in &runs {
+        if let Some(f) = &m.failure {
+            *failures.entry(f.clone()).or_default() += 1;
+        }
+    }
+    if !failures.is_empty() {
+        println!("failures: {failures:?}");
+    }
+    fov.clear();
+    if let Some(path) = json {
+        let text = serde_json::to_string_pretty(&runs).map_err(|e| e.to_string())?;
+        fs::write(path, text).map_err(|e| format!("{}: {e}", path.display()))?;
+    }
+    Ok(())
 }

@@ -1,0 +1,410 @@
+//! The planner: packs the parameters of the generated NMPC problems (goal, the M nearest
+//! obstacles and people with their predicted positions, the trolley point of the field-of-view
+//! constraint), calls the solver (full SQP from the shifted previous solution, or one real-time
+//! iteration), and returns the first control, or a safe braking command when the solver fails.
+//!
+//! Obstacles are given with their own radius; the planner adds the robot's radius and a margin
+//! (the return problem adds its two-disc footprint itself). Headings are unwrapped so that the
+//! goal heading is the one nearest to the robot's.
+
+use std::time::Instant;
+
+use generated::{OBSTACLES, PARKED_OBSTACLE, approach_parameters, dock_parameters};
+use runtime::OcpProblem;
+use runtime::sqp::{Sqp, SqpError, SqpSettings, SqpStart, SqpStatus};
+use serde::Serialize;
+
+use crate::perception::model::wrap_angle;
+
+/// Radius of the robot's footprint disc (m), as in the return problem.
+pub const ROBOT_RADIUS: f64 = 0.35;
+/// Distance from the robot's centre to the carried trolley's centre (m).
+pub const CARRIED_TROLLEY_OFFSET: f64 = 0.8;
+/// Radius of the carried trolley's disc (m).
+pub const CARRIED_TROLLEY_RADIUS: f64 = 0.55;
+
+/// Which generated problem plans.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+pub enum PlanStage {
+    /// `generated::Approach` (N = 40).
+    Approach,
+    /// `generated::Dock` (N = 40), field of view kept on the trolley point.
+    Dock,
+    /// `generated::ReturnTrolleyN20`, trolley attached.
+    Return,
+}
+
+/// How the NMPC is solved at every control step.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+pub enum SolveMode {
+    /// Full SQP from the shifted previous solution (iteration and time limited).
+    Sqp,
+    /// One real-time iteration per step (a full solve after a stage change or a failure).
+    Rti,
+}
+
+/// An obstacle seen by the robot (world frame).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+pub struct ObstacleDisc {
+    /// Centre.
+    pub centre: [f64; 2],
+    /// Own radius (m), without the robot's.
+    pub radius: f64,
+    /// Velocity (m/s), zero for static obstacles.
+    pub velocity: [f64; 2],
+}
+
+/// Planner settings.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct PlannerConfig {
+    /// SQP settings (`max_time` is enforced with the wall clock).
+    pub sqp: SqpSettings,
+    /// Solve mode.
+    pub mode: SolveMode,
+    /// Safety margin added to every obstacle (m).
+    pub margin: f64,
+    /// Moving obstacles are placed where they will be after this time (s) ...
+    pub predict_time: f64,
+    /// ... and grown by their speed times this time (s), so their current position stays covered.
+    pub predict_grow: f64,
+    /// A result whose constraint violation exceeds this is not applied.
+    pub max_violation: f64,
+}
+
+impl Default for PlannerConfig {
+    fn default() -> Self {
+        Self {
+            sqp: SqpSettings::default()
+                .with_max_iter(15)
+                .with_max_time(0.02)
+                .with_tol(1e-5),
+            mode: SolveMode::Sqp,
+            margin: 0.1,
+            predict_time: 0.4,
+            predict_grow: 0.45,
+            max_violation: 1e-3,
+        }
+    }
+}
+
+/// One planning request.
+#[derive(Clone, Copy, Debug)]
+pub struct PlanRequest<'a> {
+    /// Stage.
+    pub stage: PlanStage,
+    /// Robot pose `(x, y, heading)`.
+    pub x0: [f64; 3],
+    /// Goal pose.
+    pub goal: [f64; 3],
+    /// Obstacles and people.
+    pub obstacles: &'a [ObstacleDisc],
+    /// Trolley point kept in view (dock only).
+    pub target: [f64; 2],
+}
+
+/// What the planner returned.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+pub struct Plan {
+    /// The command `(v, w)`.
+    pub cmd: [f64; 2],
+    /// Solver status.
+    pub status: SolveOutcome,
+    /// Whether the safe braking command replaced the solver's.
+    pub fallback: bool,
+    /// Wall time of the solve (s).
+    pub solve_time: f64,
+    /// SQP iterations.
+    pub iterations: u32,
+    /// Field-of-view slack of the first stage (dock only; 0 otherwise).
+    pub fov_slack: f64,
+}
+
+/// The solver status as recorded (a serialisable copy of [`SqpStatus`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, PartialOrd, Ord)]
+pub enum SolveOutcome {
+    /// Converged.
+    Converged,
+    /// Iteration limit, result applied.
+    MaxIterations,
+    /// Time limit, result applied.
+    TimeLimit,
+    /// One real-time iteration.
+    RealTimeStep,
+    /// The solver failed (QP failure, infeasible, non-finite, invalid input, or a result
+    /// violating the constraints): braking.
+    Failed,
+}
+
+/// The NMPC planner: one boxed solver per generated problem.
+pub struct Planner {
+    config: PlannerConfig,
+    approach: Box<generated::approach::Solver>,
+    dock: Box<generated::dock::Solver>,
+    ret: Box<generated::return_trolley_n20::Solver>,
+    last: Option<PlanStage>,
+    heading: Option<f64>,
+    failures: u32,
+}
+
+impl std::fmt::Debug for Planner {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Planner")
+            .field("config", &self.config)
+            .field("last", &self.last)
+            .field("failures", &self.failures)
+            .finish_non_exhaustive()
+    }
+}
+
+impl Planner {
+    /// A planner with `config`.
+    ///
+    /// # Errors
+    /// The solver settings are invalid.
+    pub fn new(config: PlannerConfig) -> Result<Self, SqpError> {
+        Ok(Self {
+            config,
+            approach: Box::new(Sqp::new(config.sqp)?),
+            dock: Box::new(Sqp::new(config.sqp)?),
+            ret: Box::new(Sqp::new(config.sqp)?),
+            last: None,
+            heading: None,
+            failures: 0,
+        })
+    }
+
+    /// The settings.
+    #[must_use]
+    pub fn config(&self) -> &PlannerConfig {
+        &self.config
+    }
+
+    /// Consecutive failed solves.
+    #[must_use]
+    pub fn consecutive_failures(&self) -> u32 {
+        self.failures
+    }
+
+    /// Forgets the warm start: the next solve starts cold.
+    pub fn reset(&mut self) {
+        self.last = None;
+    }
+
+    /// The obstacle slots of `request`: the [`OBSTACLES`] nearest (by surface distance to the
+    /// footprint), moving ones at their predicted position, radii grown by the footprint (except
+    /// for the return problem) and the margin; unused slots parked.
+    #[must_use]
+    pub fn obstacle_slots(&self, request: &PlanRequest<'_>) -> [[f64; 3]; OBSTACLES] {
+        let c = &self.config;
+        let [x, y, th] = request.x0;
+        let carried = [
+            x + CARRIED_TROLLEY_OFFSET * th.cos(),
+            y + CARRIED_TROLLEY_OFFSET * th.sin(),
+        ];
+        let grow = match request.stage {
+            PlanStage::Return => c.margin,
+            PlanStage::Approach | PlanStage::Dock => ROBOT_RADIUS + c.margin,
+        };
+        let mut slots: Vec<(f64, [f64; 3])> = request
+            .obstacles
+            .iter()
+            .filter(|o| o.centre.iter().chain(&o.velocity).all(|v| v.is_finite()))
+            .map(|o| {
+                let speed = o.velocity[0].hypot(o.velocity[1]);
+                let cx = o.centre[0] + o.velocity[0] * c.predict_time;
+                let cy = o.centre[1] + o.velocity[1] * c.predict_time;
+                let r = o.radius + speed * c.predict_grow;
+                let mut d = (cx - x).hypot(cy - y) - r - ROBOT_RADIUS;
+                if request.stage == PlanStage::Return {
+                    d = d
+                        .min((cx - carried[0]).hypot(cy - carried[1]) - r - CARRIED_TROLLEY_RADIUS);
+                }
+                (d, [cx, cy, r + grow])
+            })
+            .collect();
+        slots.sort_by(|a, b| a.0.total_cmp(&b.0));
+        let mut out = [PARKED_OBSTACLE; OBSTACLES];
+        for (slot, (_, o)) in out.iter_mut().zip(slots) {
+            *slot = o;
+        }
+        out
+    }
+
+    /// Plans one control step.
+    pub fn plan(&mut self, request: &PlanRequest<'_>) -> Plan {
+        // unwrap the heading so that x0 is continuous and the goal heading is the nearest one
+        let th = match self.heading {
+            Some(prev) if self.last.is_some() => prev + wrap_angle(request.x0[2] - prev),
+            _ => request.x0[2],
+        };
+        self.heading = Some(th);
+        let x0 = [request.x0[0], request.x0[1], th];
+        let goal = [
+            request.goal[0],
+            request.goal[1],
+            th + wrap_angle(request.goal[2] - th),
+        ];
+        let obstacles = self.obstacle_slots(request);
+        let start = if self.last == Some(request.stage) {
+            SqpStart::Shifted
+        } else {
+            SqpStart::Cold
+        };
+        let config = self.config;
+        let (status, cmd, iterations, violation, slack, time) = match request.stage {
+            PlanStage::Approach => {
+                let p = approach_parameters(goal, &obstacles);
+                run(&mut self.approach, &x0, &p, start, config.mode)
+            }
+            PlanStage::Dock => {
+                let p = dock_parameters(goal, &obstacles, request.target);
+                run(&mut self.dock, &x0, &p, start, config.mode)
+            }
+            PlanStage::Return => {
+                let p = approach_parameters(goal, &obstacles);
+                run(&mut self.ret, &x0, &p, start, config.mode)
+            }
+        };
+        let outcome = match status {
+            SqpStatus::Converged => SolveOutcome::Converged,
+            SqpStatus::MaxIterations => SolveOutcome::MaxIterations,
+            SqpStatus::TimeLimit => SolveOutcome::TimeLimit,
+            SqpStatus::RealTimeStep => SolveOutcome::RealTimeStep,
+            _ => SolveOutcome::Failed,
+        };
+        let usable = outcome != SolveOutcome::Failed
+            && violation <= config.max_violation
+            && cmd.iter().all(|c| c.is_finite());
+        if usable {
+            self.failures = 0;
+            self.last = Some(request.stage);
+            Plan {
+                cmd,
+                status: outcome,
+                fallback: false,
+                solve_time: time,
+                iterations,
+                fov_slack: slack,
+            }
+        } else {
+            // brake (the base ramps down at its deceleration limit) and retry cold next time
+            self.failures += 1;
+            self.last = None;
+            Plan {
+                cmd: [0.0, 0.0],
+                status: SolveOutcome::Failed,
+                fallback: true,
+                solve_time: time,
+                iterations,
+                fov_slack: 0.0,
+            }
+        }
+    }
+}
+
+type Outcome = (SqpStatus, [f64; 2], u32, f64, f64, f64);
+
+fn run<P: OcpProblem, const N: usize, const NU: usize, const NG: usize>(
+    sqp: &mut Sqp<P, N, 3, NU, NG, 0>,
+    x0: &[f64; 3],
+    p: &[f64],
+    start: SqpStart,
+    mode: SolveMode,
+) -> Outcome {
+    let t0 = Instant::now();
+    let mut clock = || t0.elapsed().as_secs_f64();
+    let status = match (mode, start) {
+        (SolveMode::Rti, SqpStart::Shifted) => match sqp.rti_preparation(p, true) {
+            SqpStatus::Unsolved => sqp.rti_feedback(x0),
+            failed => failed,
+        },
+        _ => sqp.solve_with_clock(x0, p, start, &mut clock),
+    };
+    let time = t0.elapsed().as_secs_f64();
+    let u = sqp.first_input();
+    let info = sqp.info();
+    let slack = if NU > 2 { u[NU - 1] } else { 0.0 };
+    let cmd = [
+        u.first().copied().unwrap_or(0.0),
+        u.get(1).copied().unwrap_or(0.0),
+    ];
+    (
+        status,
+        cmd,
+        info.iterations,
+        info.max_violation,
+        slack,
+        time,
+    )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn request(obstacles: &[ObstacleDisc]) -> PlanRequest<'_> {
+        PlanRequest {
+            stage: PlanStage::Approach,
+            x0: [0.0, 0.0, 0.0],
+            goal: [3.0, 0.0, 0.0],
+            obstacles,
+            target: [0.0, 0.0],
+        }
+    }
+
+    #[test]
+    fn nearest_obstacles_fill_the_slots_with_margin_and_prediction() {
+        let planner = Planner::new(PlannerConfig::default()).unwrap();
+        let mut obs: Vec<ObstacleDisc> = (0..12)
+            .map(|i| ObstacleDisc {
+                centre: [2.0 + f64::from(i), 3.0],
+                radius: 0.2,
+                velocity: [0.0, 0.0],
+            })
+            .collect();
+        obs.push(ObstacleDisc {
+            centre: [1.0, -1.0],
+            radius: 0.25,
+            velocity: [0.0, 1.0],
+        });
+        let slots = planner.obstacle_slots(&request(&obs));
+        // the person comes first, moved ahead 0.4 s and grown by 0.45 m
+        assert!((slots[0][1] - -0.6).abs() < 1e-12);
+        assert!((slots[0][2] - (0.25 + 0.45 + ROBOT_RADIUS + 0.1)).abs() < 1e-12);
+        assert!((slots[1][0] - 2.0).abs() < 1e-12);
+        assert!((slots[7][0] - 8.0).abs() < 1e-12);
+        let few = planner.obstacle_slots(&request(&obs[..1]));
+        assert_eq!(few[1], PARKED_OBSTACLE);
+    }
+
+    #[test]
+    fn solver_failure_gives_the_braking_command_then_retries_cold() {
+        let mut planner = Planner::new(PlannerConfig::default()).unwrap();
+        let mut bad = request(&[]);
+        bad.goal = [f64::NAN, 0.0, 0.0];
+        let plan = planner.plan(&bad);
+        assert!(plan.fallback);
+        assert_eq!(plan.status, SolveOutcome::Failed);
+        assert_eq!(plan.cmd, [0.0, 0.0]);
+        assert_eq!(planner.consecutive_failures(), 1);
+        let plan = planner.plan(&request(&[]));
+        assert!(!plan.fallback, "{plan:?}");
+        assert!(plan.cmd[0] > 0.1, "drives towards the goal: {plan:?}");
+        assert_eq!(planner.consecutive_failures(), 0);
+    }
+
+    #[test]
+    fn time_limit_is_enforced() {
+        let config = PlannerConfig {
+            sqp: SqpSettings::default().with_max_time(1e-9).with_max_iter(50),
+            ..PlannerConfig::default()
+        };
+        let mut planner = Planner::new(config).unwrap();
+        let plan = planner.plan(&request(&[]));
+        assert!(
+            matches!(plan.status, SolveOutcome::TimeLimit | SolveOutcome::Failed),
+            "{plan:?}"
+        );
+        assert!(plan.solve_time < 0.5);
+    }
+}

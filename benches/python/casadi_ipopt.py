@@ -12,12 +12,13 @@ step later on the exact model) is solved once more from there, warm-started with
 solution shifted by one stage, primal and multipliers (IPOPT's warm_start_init_point, a second
 solver object built once per stage); those records have mode "warm".
 
-    python3 casadi_ipopt.py --instances FILE [--horizon N] [--json OUT] [--limit K] [--warm]
+    python3 casadi_ipopt.py --instances FILE [--horizon N] [--json OUT] [--limit K] [--warm] [--repeat R]
 """
 
 import argparse
 import json
 import math
+import statistics
 import sys
 import time
 
@@ -145,8 +146,9 @@ class Problem:
         lxD = (lam_x[off + 2 * n + 1 :] + lam_x[-1:]) if nd else []
         return w_s, lxX + lxU + lxD, lg
 
-    def solve(self, inst, warm_from=None):
-        """Cold solve of `inst`, or with `warm_from` (a previous record) the warm-started step."""
+    def solve(self, inst, warm_from=None, repeat=1):
+        """Cold solve of `inst`, or with `warm_from` (a previous record) the warm-started step;
+        timed `repeat` times from the same start (median)."""
         n = self.n
         x0 = inst["warm_x0"] if warm_from else inst["x0"]
         p = list(x0) + list(inst["goal"]) + [v for o in inst["obstacles"] for v in o] + list(inst["target"])
@@ -157,10 +159,13 @@ class Problem:
             solver = self.solver
             w0 = list(x0) * (n + 1) + [0.0] * (2 * n) + [0.0] * self.nd
             lx0, lg0 = 0.0, 0.0
-        start = time.perf_counter()
-        sol = solver(x0=w0, p=p, lbx=self.lbw, ubx=self.ubw, lbg=self.lbg, ubg=self.ubg,
-                     lam_x0=lx0, lam_g0=lg0)
-        elapsed = time.perf_counter() - start
+        times = []
+        for _ in range(max(repeat, 1)):
+            start = time.perf_counter()
+            sol = solver(x0=w0, p=p, lbx=self.lbw, ubx=self.ubw, lbg=self.lbg, ubg=self.ubg,
+                         lam_x0=lx0, lam_g0=lg0)
+            times.append(time.perf_counter() - start)
+        elapsed = statistics.median(times)
         stats = solver.stats()
         w = sol["x"].full().flatten().tolist()
         g = sol["g"].full().flatten().tolist()
@@ -198,6 +203,7 @@ def main():
     ap.add_argument("--horizon", type=int, default=None, help="N (default: the file's N)")
     ap.add_argument("--json", default=None, help="write the records here")
     ap.add_argument("--limit", type=int, default=None, help="solve only the first K instances")
+    ap.add_argument("--repeat", type=int, default=1, help="time each solve R times (median)")
     ap.add_argument("--warm", action="store_true", help="also the warm-started step (instances with warm_x0)")
     args = ap.parse_args()
     with open(args.instances) as fh:
@@ -210,10 +216,10 @@ def main():
         stage = inst["stage"]
         if stage not in problems:
             problems[stage] = Problem(stage, n)
-        cold = problems[stage].solve(inst)
+        cold = problems[stage].solve(inst, repeat=args.repeat)
         records.append(cold)
         if args.warm and "warm_x0" in inst:
-            records.append(problems[stage].solve(inst, warm_from=cold))
+            records.append(problems[stage].solve(inst, warm_from=cold, repeat=args.repeat))
     for r in records:
         print(f"{r['name']:<14} {r['mode']:<4} {r['status']:<22} it {r['iterations']:>4}  obj {r['objective']:.10g}"
               f"  viol {r['max_violation']:.1e}  {r['solve_time_us'] / 1e3:8.2f} ms", file=sys.stderr)

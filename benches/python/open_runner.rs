@@ -13,7 +13,8 @@
 // where `p` starts with x0. For each job it solves from the reference cold start (u = 0, fresh
 // cache, multipliers explicitly zero), and when `warm` is 1 solves again from x0 = (wx, wy, wth)
 // with the controls and multipliers shifted by one stage. Prints one JSON record per solve;
-// the time is measured around the `solve` call only.
+// the time is measured around the `solve` call only. An optional second argument R repeats
+// every solve R times from the same start and reports the median time.
 
 use std::time::Instant;
 
@@ -44,6 +45,15 @@ fn record(name: &str, stage: &str, mode: &str, result: &Result<AlmOptimizerStatu
 fn main() {
     let path = std::env::args().nth(1).expect("usage: open_runner JOBS");
     let text = std::fs::read_to_string(&path).expect("cannot read the jobs file");
+    let repeat: usize = std::env::args()
+        .nth(2)
+        .map_or(1, |r| r.parse().expect("repeat count"))
+        .max(1);
+    let median = |t: &mut Vec<f64>| {
+        t.sort_by(f64::total_cmp);
+        let n = t.len();
+        if n % 2 == 1 { t[n / 2] } else { 0.5 * (t[n / 2 - 1] + t[n / 2]) }
+    };
     for line in text.lines().filter(|l| !l.trim().is_empty()) {
         let f: Vec<&str> = line.split_whitespace().collect();
         let (stage, name, warm) = (f[0], f[1], f[2] == "1");
@@ -56,12 +66,18 @@ fn main() {
         let (solve, init, n1) = (solver::solve, solver::initialize_solver, N1);
         let nu = 2;
         // cold start: fresh cache, u = 0, multipliers explicitly zero (never the last solve's)
-        let mut cache = init();
-        let mut u = vec![0.0; nu * N];
         let y0 = Some(vec![0.0; n1]);
-        let start = Instant::now();
-        let result = solve(&p, &mut cache, &mut u, &y0, &None);
-        let us = start.elapsed().as_secs_f64() * 1e6;
+        let mut times = Vec::new();
+        let (mut cache, mut u, mut result) = (init(), vec![0.0; nu * N], None);
+        for _ in 0..repeat {
+            cache = init();
+            u = vec![0.0; nu * N];
+            let start = Instant::now();
+            result = Some(solve(&p, &mut cache, &mut u, &y0, &None));
+            times.push(start.elapsed().as_secs_f64() * 1e6);
+        }
+        let result = result.expect("at least one solve");
+        let us = median(&mut times);
         println!("{}", record(name, stage, "cold", &result, us, &u));
         if !warm {
             continue;
@@ -81,10 +97,16 @@ fn main() {
                 s
             })
             .or(y0);
-        let mut u = us_shift;
-        let start = Instant::now();
-        let result = solve(&p, &mut cache, &mut u, &y, &None);
-        let us = start.elapsed().as_secs_f64() * 1e6;
+        times.clear();
+        let (mut u, mut result) = (us_shift.clone(), None);
+        for _ in 0..repeat {
+            u = us_shift.clone();
+            let start = Instant::now();
+            result = Some(solve(&p, &mut cache, &mut u, &y, &None));
+            times.push(start.elapsed().as_secs_f64() * 1e6);
+        }
+        let result = result.expect("at least one solve");
+        let us = median(&mut times);
         println!("{}", record(name, stage, "warm", &result, us, &u));
     }
 }

@@ -4,6 +4,7 @@ use std::time::Instant;
 
 use generated::{Approach, ApproachN20, Dock, DockN20, approach_parameters, dock_parameters};
 use robot::instances::{Instance, InstanceSet, Stage};
+use robot::solve::median;
 use runtime::OcpProblem;
 use runtime::sqp::{Sqp, SqpSettings, SqpStart};
 
@@ -83,32 +84,51 @@ fn record<P: OcpProblem, const N: usize, const NU: usize, const NG: usize>(
     }
 }
 
-/// Cold solve, one step on the exact model, warm-started (shifted) solve.
+/// Cold solve, one step on the exact model, warm-started (shifted) solve; each timed `repeat`
+/// times (median; the warm step restarts from the cold solution every time).
 fn solve_pair<P: OcpProblem, const N: usize, const NU: usize, const NG: usize>(
     sqp: &mut Sqp<P, N, 3, NU, NG, 0>,
     inst: &Instance,
+    repeat: usize,
     out: &mut OursOutput,
 ) {
     let p = parameters(inst);
-    let start = Instant::now();
-    sqp.solve(&inst.x0, &p, SqpStart::Cold);
-    let cold = start.elapsed().as_secs_f64();
+    let mut times = Vec::with_capacity(repeat);
+    for _ in 0..repeat.max(1) {
+        let start = Instant::now();
+        sqp.solve(&inst.x0, &p, SqpStart::Cold);
+        times.push(start.elapsed().as_secs_f64());
+    }
+    let cold = median(&mut times);
+    let cold_iterate = *sqp.iterate();
     out.records
         .push(record(sqp, inst, Mode::Cold, &inst.x0, &p, cold));
     let u0 = sqp.iterate().u[0];
     let x1 = step::<P>(&inst.x0, &u0, &p)
         .and_then(|x| <[f64; 3]>::try_from(x).ok())
         .unwrap_or(inst.x0);
-    let start = Instant::now();
-    sqp.solve(&x1, &p, SqpStart::Shifted);
-    let warm = start.elapsed().as_secs_f64();
+    times.clear();
+    for r in 0..repeat.max(1) {
+        if r > 0 {
+            *sqp.iterate_mut() = cold_iterate;
+        }
+        let start = Instant::now();
+        sqp.solve(&x1, &p, SqpStart::Shifted);
+        times.push(start.elapsed().as_secs_f64());
+    }
+    let warm = median(&mut times);
     out.records
         .push(record(sqp, inst, Mode::Warm, &x1, &p, warm));
     out.warm_x0.push(x1);
 }
 
-/// Runs this project's SQP (`settings`) on every instance of `set` for the file's horizon.
-pub fn run_ours(set: &InstanceSet, settings: SqpSettings) -> Result<OursOutput, CompareError> {
+/// Runs this project's SQP (`settings`) on every instance of `set` for the file's horizon, each
+/// solve timed `repeat` times (median).
+pub fn run_ours(
+    set: &InstanceSet,
+    settings: SqpSettings,
+    repeat: usize,
+) -> Result<OursOutput, CompareError> {
     let mut out = OursOutput {
         records: Vec::new(),
         warm_x0: Vec::new(),
@@ -122,8 +142,8 @@ pub fn run_ours(set: &InstanceSet, settings: SqpSettings) -> Result<OursOutput, 
                 Box::new(Sqp::<Dock, 40, 3, 3, 9, 0>::new(settings).map_err(CompareError::Sqp)?);
             for inst in &set.instances {
                 match inst.stage {
-                    Stage::Approach => solve_pair(&mut a, inst, &mut out),
-                    Stage::Dock => solve_pair(&mut d, inst, &mut out),
+                    Stage::Approach => solve_pair(&mut a, inst, repeat, &mut out),
+                    Stage::Dock => solve_pair(&mut d, inst, repeat, &mut out),
                 }
             }
         }
@@ -135,8 +155,8 @@ pub fn run_ours(set: &InstanceSet, settings: SqpSettings) -> Result<OursOutput, 
                 Box::new(Sqp::<DockN20, 20, 3, 3, 9, 0>::new(settings).map_err(CompareError::Sqp)?);
             for inst in &set.instances {
                 match inst.stage {
-                    Stage::Approach => solve_pair(&mut a, inst, &mut out),
-                    Stage::Dock => solve_pair(&mut d, inst, &mut out),
+                    Stage::Approach => solve_pair(&mut a, inst, repeat, &mut out),
+                    Stage::Dock => solve_pair(&mut d, inst, repeat, &mut out),
                 }
             }
         }

@@ -131,10 +131,12 @@ fn read_json<T: for<'de> Deserialize<'de>>(path: &Path) -> Result<T, CompareErro
 
 /// Runs CasADi + IPOPT on the peer instance file `instances` (cold and warm step); its raw
 /// output goes to `out_json`. The records' objective and violation are left to the caller.
+/// Each solve is timed `repeat` times (median).
 pub fn run_ipopt(
     python: &str,
     instances: &Path,
     out_json: &Path,
+    repeat: usize,
 ) -> Result<Vec<Record>, CompareError> {
     check_module(python, "casadi", Solver::Ipopt)?;
     let script = python_dir().join("casadi_ipopt.py");
@@ -146,7 +148,9 @@ pub fn run_ipopt(
             .arg(instances)
             .arg("--json")
             .arg(out_json)
-            .arg("--warm"),
+            .arg("--warm")
+            .arg("--repeat")
+            .arg(repeat.max(1).to_string()),
         "casadi_ipopt.py",
     )?;
     let file: IpoptFile = read_json(out_json)?;
@@ -206,6 +210,8 @@ pub struct OpenSettings {
     pub horizon: usize,
     /// PANOC tolerance and ALM infeasibility (delta) tolerance.
     pub tol: f64,
+    /// Times each solve is repeated (the median is reported).
+    pub repeat: usize,
 }
 
 /// Generates the OpEn solvers and runner into `build_dir` (unless the stamp there shows the same
@@ -294,7 +300,9 @@ pub fn run_open(
         let exe = target.join("release").join(stage);
         let stdout = run(
             Solver::Open,
-            Command::new(&exe).arg(&jobs_path),
+            Command::new(&exe)
+                .arg(&jobs_path)
+                .arg(settings.repeat.max(1).to_string()),
             "the OpEn runner",
         )?;
         text.push_str(&String::from_utf8_lossy(&stdout));

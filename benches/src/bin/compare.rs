@@ -43,6 +43,10 @@ struct Args {
     /// this executable.
     #[arg(long)]
     work_dir: Option<PathBuf>,
+    /// Time every solve of every solver this many times and report the median (the warm step
+    /// restarts from the cold solution each time).
+    #[arg(long, default_value_t = 1)]
+    repeat: usize,
     /// OpEn's tolerance (PANOC and ALM infeasibility).
     #[arg(long, default_value_t = 1e-6)]
     open_tol: f64,
@@ -97,7 +101,7 @@ fn run(args: &Args) -> Result<(), CompareError> {
         args.instances.display()
     );
 
-    let out = ours::run_ours(&set, SqpSettings::default())?;
+    let out = ours::run_ours(&set, SqpSettings::default(), args.repeat)?;
     let mut records = out.records;
     let peer_file = work.join("peer_instances.json");
     peers::write_peer_instances(&set, &out.warm_x0, &peer_file)?;
@@ -112,7 +116,12 @@ fn run(args: &Args) -> Result<(), CompareError> {
         }
         eprintln!("{}: running", solver.label());
         let rs = match solver {
-            Solver::Ipopt => peers::run_ipopt(&args.python, &peer_file, &work.join("ipopt.json"))?,
+            Solver::Ipopt => peers::run_ipopt(
+                &args.python,
+                &peer_file,
+                &work.join("ipopt.json"),
+                args.repeat,
+            )?,
             _ => peers::run_open(
                 &args.python,
                 &set,
@@ -121,6 +130,7 @@ fn run(args: &Args) -> Result<(), CompareError> {
                 OpenSettings {
                     horizon: set.n,
                     tol: args.open_tol,
+                    repeat: args.repeat,
                 },
             )?,
         };
@@ -162,6 +172,7 @@ fn run(args: &Args) -> Result<(), CompareError> {
             "instances": args.instances.file_name().map(|f| f.to_string_lossy().into_owned()),
             "N": set.n,
             "machine": machine(),
+            "repeat": args.repeat,
             "unix_time": std::time::SystemTime::now()
                 .duration_since(std::time::UNIX_EPOCH)
                 .map_or(0, |d| d.as_secs()),

@@ -86,7 +86,7 @@ impl Default for MissionConfig {
             dock_settle_speed: 0.01,
             dock_timeout: 30.0,
             return_tol: [0.25, 0.2],
-            lost_timeout: 20.0,
+            lost_timeout: 45.0,
             search_timeout: 60.0,
             replan_distance: 0.05,
             moved_far: 0.5,

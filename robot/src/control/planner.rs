@@ -23,6 +23,12 @@ pub const CARRIED_TROLLEY_OFFSET: f64 = 0.8;
 /// Radius of the carried trolley's disc (m).
 pub const CARRIED_TROLLEY_RADIUS: f64 = 0.55;
 
+/// Obstacles already closer than their grown radius are shrunk to this much short of the
+/// robot's current position (m).
+pub const FEASIBILITY_GAP: f64 = 0.005;
+/// The margin (m) that is never given up, even when the robot is already inside the full one.
+pub const HARD_MARGIN: f64 = 0.04;
+
 /// Which generated problem plans.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
 pub enum PlanStage {
@@ -57,7 +63,8 @@ pub struct ObstacleDisc {
 /// Planner settings.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct PlannerConfig {
-    /// SQP settings (`max_time` is enforced with the wall clock).
+    /// SQP settings (`max_time` is enforced with the wall clock; the default has none, so that
+    /// a run is deterministic for a seed, and caps the iterations instead).
     pub sqp: SqpSettings,
     /// Solve mode.
     pub mode: SolveMode,
@@ -74,10 +81,7 @@ pub struct PlannerConfig {
 impl Default for PlannerConfig {
     fn default() -> Self {
         Self {
-            sqp: SqpSettings::default()
-                .with_max_iter(15)
-                .with_max_time(0.02)
-                .with_tol(1e-5),
+            sqp: SqpSettings::default().with_max_iter(10).with_tol(1e-5),
             mode: SolveMode::Sqp,
             margin: 0.1,
             predict_time: 0.4,
@@ -117,6 +121,9 @@ pub struct Plan {
     pub iterations: u32,
     /// Field-of-view slack of the first stage (dock only; 0 otherwise).
     pub fov_slack: f64,
+    /// The solver's own status (`QpFailure`, `Infeasible`, ...), or `Violation` when a
+    /// returned iterate violates the constraints.
+    pub detail: &'static str,
 }
 
 /// The solver status as recorded (a serialisable copy of [`SqpStatus`]).
@@ -214,12 +221,22 @@ impl Planner {
                 let cx = o.centre[0] + o.velocity[0] * c.predict_time;
                 let cy = o.centre[1] + o.velocity[1] * c.predict_time;
                 let r = o.radius + speed * c.predict_grow;
-                let mut d = (cx - x).hypot(cy - y) - r - ROBOT_RADIUS;
+                let to_robot = (cx - x).hypot(cy - y);
+                let mut d = to_robot - r - ROBOT_RADIUS;
+                // inside the margin an obstacle is taken no closer than it is (h(x0) >= 0, so
+                // standing still stays feasible and the CBFs only forbid getting closer), but
+                // never closer than its own radius plus the hard margin
+                let mut r_max = to_robot - ROBOT_RADIUS - FEASIBILITY_GAP;
                 if request.stage == PlanStage::Return {
-                    d = d
-                        .min((cx - carried[0]).hypot(cy - carried[1]) - r - CARRIED_TROLLEY_RADIUS);
+                    let to_trolley = (cx - carried[0]).hypot(cy - carried[1]);
+                    d = d.min(to_trolley - r - CARRIED_TROLLEY_RADIUS);
+                    r_max = r_max.min(to_trolley - CARRIED_TROLLEY_RADIUS - FEASIBILITY_GAP);
+                    let hard = o.radius + HARD_MARGIN;
+                    (d, [cx, cy, (r + grow).min(r_max).max(hard)])
+                } else {
+                    let hard = o.radius + ROBOT_RADIUS + HARD_MARGIN;
+                    (d, [cx, cy, (r + grow).min(r_max + ROBOT_RADIUS).max(hard)])
                 }
-                (d, [cx, cy, r + grow])
             })
             .collect();
         slots.sort_by(|a, b| a.0.total_cmp(&b.0));
@@ -275,6 +292,18 @@ impl Planner {
         let usable = outcome != SolveOutcome::Failed
             && violation <= config.max_violation
             && cmd.iter().all(|c| c.is_finite());
+        let detail = match status {
+            _ if outcome != SolveOutcome::Failed && !usable => "Violation",
+            SqpStatus::Unsolved => "Unsolved",
+            SqpStatus::Converged => "Converged",
+            SqpStatus::MaxIterations => "MaxIterations",
+            SqpStatus::TimeLimit => "TimeLimit",
+            SqpStatus::QpFailure => "QpFailure",
+            SqpStatus::Infeasible => "Infeasible",
+            SqpStatus::NonFinite => "NonFinite",
+            SqpStatus::InvalidInput => "InvalidInput",
+            SqpStatus::RealTimeStep => "RealTimeStep",
+        };
         if usable {
             self.failures = 0;
             self.last = Some(request.stage);
@@ -285,6 +314,7 @@ impl Planner {
                 solve_time: time,
                 iterations,
                 fov_slack: slack,
+                detail,
             }
         } else {
             // brake (the base ramps down at its deceleration limit) and retry cold next time
@@ -297,6 +327,7 @@ impl Planner {
                 solve_time: time,
                 iterations,
                 fov_slack: 0.0,
+                detail,
             }
         }
     }

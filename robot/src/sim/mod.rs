@@ -403,7 +403,7 @@ impl Simulation {
         let robot = self.base.pose;
         let range = self.config.laser_range;
         let mut out = Vec::new();
-        let noise = 0.02;
+        let noise = 0.01;
         let mut jitter = || noise * standard_normal(&mut self.rng);
         for d in &self.world.discs {
             if (d.centre[0] - robot.x).hypot(d.centre[1] - robot.y) - d.radius < range {
@@ -414,14 +414,28 @@ impl Simulation {
                 });
             }
         }
+        // the nearest points of walls and counters, to the robot and to a carried trolley
+        let mut from = vec![[robot.x, robot.y]];
+        if self.attached {
+            from.push([
+                robot.x + CARRIED_TROLLEY_OFFSET * robot.theta.cos(),
+                robot.y + CARRIED_TROLLEY_OFFSET * robot.theta.sin(),
+            ]);
+        }
         for r in &self.world.rects {
             if r.distance(robot.x, robot.y) < range {
-                let n = r.nearest_point(robot.x, robot.y);
-                out.push(ObstacleDisc {
-                    centre: [n[0] + jitter(), n[1] + jitter()],
-                    radius: 0.02,
-                    velocity: [0.0, 0.0],
-                });
+                let mut seen: Vec<[f64; 2]> = Vec::new();
+                for f in &from {
+                    let n = r.nearest_point(f[0], f[1]);
+                    if seen.iter().all(|s| (s[0] - n[0]).hypot(s[1] - n[1]) > 0.1) {
+                        seen.push(n);
+                        out.push(ObstacleDisc {
+                            centre: [n[0] + jitter(), n[1] + jitter()],
+                            radius: 0.02,
+                            velocity: [0.0, 0.0],
+                        });
+                    }
+                }
             }
         }
         for p in &self.world.people {
@@ -468,7 +482,11 @@ impl Simulation {
             *self
                 .metrics
                 .solver_status
-                .entry(format!("{:?}", plan.status))
+                .entry(if plan.fallback {
+                    format!("Failed({})", plan.detail)
+                } else {
+                    format!("{:?}", plan.status)
+                })
                 .or_default() += 1;
         }
         if let Some(ev) = out.event {

@@ -9,27 +9,6 @@
 /// A row-major matrix with `R` rows and `C` columns.
 pub type Mat<const R: usize, const C: usize> = [[f64; C]; R];
 
-/// Square root for the kernels: `libm::sqrt` without its `arch` feature is a bit-by-bit
-/// software routine (it was a fifth of an SQP solve), so positive normal numbers take an
-/// inverse-square-root estimate from the exponent bits, four Newton steps (relative error
-/// below `1e-15`) and one correction of the root; zero, negative, subnormal and non-finite
-/// arguments go to `libm::sqrt`. Within 1 ulp of the correctly rounded root.
-#[inline]
-#[must_use]
-pub fn sqrt(x: f64) -> f64 {
-    if !(f64::MIN_POSITIVE..=f64::MAX).contains(&x) {
-        return libm::sqrt(x);
-    }
-    // Initial estimate of 1 / sqrt(x), relative error below 3.5 %.
-    let mut y = f64::from_bits(0x5fe6_eb50_c7b5_37a9 - (x.to_bits() >> 1));
-    let hx = 0.5 * x;
-    for _ in 0..4 {
-        y *= 1.5 - hx * y * y;
-    }
-    let r = x * y;
-    r + 0.5 * y * (x - r * r)
-}
-
 /// An `R x C` matrix of zeros.
 #[must_use]
 pub const fn zeros<const R: usize, const C: usize>() -> Mat<R, C> {
@@ -252,7 +231,7 @@ pub fn cholesky<const M: usize>(
         if d <= pivot_min * (1.0 + ajj.abs()) {
             return Err(CholeskyError::NotPositiveDefinite(d));
         }
-        let ljj = sqrt(d);
+        let ljj = libm::sqrt(d);
         let inv = 1.0 / ljj;
         a[j][j] = ljj;
         inv_diag[j] = inv;
@@ -370,23 +349,6 @@ pub fn symmetrize<const M: usize>(a: &mut Mat<M, M>) {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn sqrt_is_within_one_ulp_of_libm() {
-        let mut x = 1e-300_f64;
-        while x < 1e300 {
-            for f in [1.0, 1.1, 2.0, 3.7, 5.3, 7.9, 1.79] {
-                let v = x * f;
-                let (a, b) = (sqrt(v), libm::sqrt(v));
-                assert!(a.to_bits().abs_diff(b.to_bits()) <= 1, "{v}: {a} vs {b}");
-            }
-            x *= 1.37;
-        }
-        for v in [0.0, -0.0, -1.0, f64::INFINITY, f64::NAN, 1e-310] {
-            let (a, b) = (sqrt(v), libm::sqrt(v));
-            assert!(a == b || (a.is_nan() && b.is_nan()), "{v}: {a} vs {b}");
-        }
-    }
 
     #[test]
     fn cholesky_solves_spd_system() {

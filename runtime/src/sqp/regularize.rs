@@ -35,7 +35,7 @@ fn is_at_least(h: &Block, n: usize, eps: f64) -> bool {
         if !d.is_finite() || d <= 0.0 {
             return false;
         }
-        let ljj = crate::linalg::sqrt(d);
+        let ljj = libm::sqrt(d);
         l[j][j] = ljj;
         for i in (j + 1)..n {
             let mut v = h[i][j];
@@ -100,11 +100,11 @@ fn jacobi_body(a: &mut Block, n: usize, v: &mut Block) {
                 }
                 let theta = (a[q][q] - a[p][p]) / (2.0 * apq);
                 let t = if theta >= 0.0 {
-                    1.0 / (theta + crate::linalg::sqrt(theta * theta + 1.0))
+                    1.0 / (theta + libm::sqrt(theta * theta + 1.0))
                 } else {
-                    -1.0 / (-theta + crate::linalg::sqrt(theta * theta + 1.0))
+                    -1.0 / (-theta + libm::sqrt(theta * theta + 1.0))
                 };
-                let c = 1.0 / crate::linalg::sqrt(t * t + 1.0);
+                let c = 1.0 / libm::sqrt(t * t + 1.0);
                 let s = t * c;
                 for k in 0..n {
                     let akp = a[k][p];

@@ -19,6 +19,11 @@ fn compare_runs_on_two_instances() {
     let json = work.join("compare.json");
     let svg = work.join("compare.svg");
     let with_ipopt = importable("casadi");
+    // CI installs the Python peers (.ci/run), so there a missing CasADi is a failure, not a skip.
+    assert!(
+        with_ipopt || std::env::var_os("CI").is_none(),
+        "CI=true but python3 cannot import casadi: run benches/python/install.sh"
+    );
     let with_open = std::env::var("COMPARE_TEST_OPEN").is_ok_and(|v| v == "1")
         && importable("opengen")
         && with_ipopt;

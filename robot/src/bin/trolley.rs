@@ -37,6 +37,9 @@ enum Command {
         /// Write metrics.json and trajectory.svg here.
         #[arg(long)]
         out: Option<PathBuf>,
+        /// One real-time iteration per step instead of the iteration-capped SQP.
+        #[arg(long)]
+        rti: bool,
     },
     /// Monte Carlo over random scenarios: success rate, collisions, docking errors, solver times.
     Batch {
@@ -46,6 +49,9 @@ enum Command {
         /// Write every run's metrics as JSON here.
         #[arg(long)]
         json: Option<PathBuf>,
+        /// One real-time iteration per step instead of the iteration-capped SQP.
+        #[arg(long)]
+        rti: bool,
     },
     /// Run the simulated camera and LiDAR over random trolley poses and report the pose errors
     /// per range bin for both pipelines, with the time per estimate.
@@ -105,6 +111,7 @@ fn main() -> ExitCode {
         scenario: "airport_hall".to_owned(),
         seed: 1,
         out: None,
+        rti: false,
     });
     match run(command) {
         Ok(()) => ExitCode::SUCCESS,
@@ -121,8 +128,9 @@ fn run(command: Command) -> Result<(), String> {
             scenario,
             seed,
             out,
-        } => run_sim(&scenario, seed, out.as_deref()),
-        Command::Batch { seeds, json } => run_batch(&seeds, json.as_deref()),
+            rti,
+        } => run_sim(&scenario, seed, out.as_deref(), sim_config(rti)),
+        Command::Batch { seeds, json, rti } => run_batch(&seeds, json.as_deref(), sim_config(rti)),
         Command::EvalPerception {
             seed,
             trials,
@@ -366,10 +374,22 @@ fn progress_bar(len: u64, template: &str) -> indicatif::ProgressBar {
     bar
 }
 
-fn run_sim(name: &str, seed: u64, out: Option<&std::path::Path>) -> Result<(), String> {
+fn sim_config(rti: bool) -> SimConfig {
+    let mut config = SimConfig::default();
+    if rti {
+        config.planner.mode = robot::control::planner::SolveMode::Rti;
+    }
+    config
+}
+
+fn run_sim(
+    name: &str,
+    seed: u64,
+    out: Option<&std::path::Path>,
+    config: SimConfig,
+) -> Result<(), String> {
     let scenario = load_scenario(name, seed)?;
-    let mut sim =
-        Simulation::new(&scenario, SimConfig::default(), seed).map_err(|e| e.to_string())?;
+    let mut sim = Simulation::new(&scenario, config, seed).map_err(|e| e.to_string())?;
     let bar = progress_bar(
         (scenario.duration * 10.0) as u64,
         "{spinner} [{elapsed_precise}] {bar:40} sim {pos}/{len} ticks {msg}",
@@ -455,7 +475,7 @@ fn parse_seeds(s: &str) -> Result<std::ops::Range<u64>, String> {
     Ok(a..b)
 }
 
-fn run_batch(seeds: &str, json: Option<&std::path::Path>) -> Result<(), String> {
+fn run_batch(seeds: &str, json: Option<&std::path::Path>, config: SimConfig) -> Result<(), String> {
     let range = parse_seeds(seeds)?;
     let bar = progress_bar(
         range.end - range.start,
@@ -465,8 +485,7 @@ fn run_batch(seeds: &str, json: Option<&std::path::Path>) -> Result<(), String> 
     let mut all_times = Vec::new();
     for seed in range.clone() {
         let scenario = Scenario::random(seed);
-        let mut sim =
-            Simulation::new(&scenario, SimConfig::default(), seed).map_err(|e| e.to_string())?;
+        let mut sim = Simulation::new(&scenario, config, seed).map_err(|e| e.to_string())?;
         let m = sim.run(|_| {});
         all_times.extend(sim.solve_times().iter().map(|t| t * 1e3));
         bar.set_message(format!(

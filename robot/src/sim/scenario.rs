@@ -502,7 +502,7 @@ impl Scenario {
         }
         Scenario {
             name: format!("random-{seed}"),
-            duration: default_duration(),
+            duration: 240.0,
             robot,
             trolley,
             return_spot,

@@ -74,8 +74,11 @@ pub struct PlannerConfig {
     pub predict_time: f64,
     /// ... and grown by their speed times this time (s), so their current position stays covered.
     pub predict_grow: f64,
-    /// A result whose constraint violation exceeds this is not applied.
+    /// A result whose constraint violation exceeds this is not applied ...
     pub max_violation: f64,
+    /// ... unless it is below this and its first control passes [`first_step_safe`] (equal to
+    /// `max_violation` by default: the check is off).
+    pub max_violation_first_step_checked: f64,
 }
 
 impl Default for PlannerConfig {
@@ -87,6 +90,8 @@ impl Default for PlannerConfig {
             predict_time: 0.4,
             predict_grow: 0.45,
             max_violation: 1e-3,
+            // off by default: 0.05 gave 45/50 done but one run touched a person (seeds 1..50)
+            max_violation_first_step_checked: 1e-3,
         }
     }
 }
@@ -289,9 +294,13 @@ impl Planner {
             SqpStatus::RealTimeStep => SolveOutcome::RealTimeStep,
             _ => SolveOutcome::Failed,
         };
+        // an iterate that is not yet feasible over the whole horizon is still applied when its
+        // first control keeps every obstacle CBF of the first step (checked on the exact model)
         let usable = outcome != SolveOutcome::Failed
-            && violation <= config.max_violation
-            && cmd.iter().all(|c| c.is_finite());
+            && cmd.iter().all(|c| c.is_finite())
+            && (violation <= config.max_violation
+                || (violation <= config.max_violation_first_step_checked
+                    && first_step_safe(request.stage, &x0, cmd, &obstacles)));
         let detail = match status {
             _ if outcome != SolveOutcome::Failed && !usable => "Violation",
             SqpStatus::Unsolved => "Unsolved",
@@ -331,6 +340,49 @@ impl Planner {
             }
         }
     }
+}
+
+/// Whether the control `u` applied for one step from `x0` keeps the discrete obstacle CBF
+/// `h(x1) >= (1 - lambda) h(x0)` of every slot (both footprint discs for the return stage), on
+/// the exact unicycle model.
+#[must_use]
+pub fn first_step_safe(
+    stage: PlanStage,
+    x0: &[f64; 3],
+    u: [f64; 2],
+    slots: &[[f64; 3]; OBSTACLES],
+) -> bool {
+    const DT: f64 = 0.1;
+    const RATE: f64 = 0.3;
+    let [x, y, th] = *x0;
+    let [v, w] = u;
+    let x1 = if w.abs() < 1e-9 {
+        [x + v * DT * th.cos(), y + v * DT * th.sin(), th]
+    } else {
+        let r = v / w;
+        [
+            x + r * ((th + w * DT).sin() - th.sin()),
+            y - r * ((th + w * DT).cos() - th.cos()),
+            th + w * DT,
+        ]
+    };
+    let discs: &[(f64, f64)] = match stage {
+        PlanStage::Return => &[
+            (0.0, ROBOT_RADIUS),
+            (CARRIED_TROLLEY_OFFSET, CARRIED_TROLLEY_RADIUS),
+        ],
+        PlanStage::Approach | PlanStage::Dock => &[(0.0, 0.0)],
+    };
+    slots.iter().all(|o| {
+        discs.iter().all(|&(offset, extra)| {
+            let h = |s: &[f64; 3]| {
+                let px = s[0] + offset * s[2].cos();
+                let py = s[1] + offset * s[2].sin();
+                (px - o[0]).powi(2) + (py - o[1]).powi(2) - (o[2] + extra).powi(2)
+            };
+            h(&x1) >= (1.0 - RATE) * h(x0) - 1e-9
+        })
+    })
 }
 
 type Outcome = (SqpStatus, [f64; 2], u32, f64, f64, f64);
@@ -437,5 +489,42 @@ mod tests {
             "{plan:?}"
         );
         assert!(plan.solve_time < 0.5);
+    }
+}
+
+#[cfg(test)]
+mod first_step_tests {
+    use super::*;
+
+    #[test]
+    fn first_step_check_rejects_driving_into_an_obstacle() {
+        let mut slots = [PARKED_OBSTACLE; OBSTACLES];
+        slots[0] = [1.0, 0.0, 0.8];
+        assert!(first_step_safe(
+            PlanStage::Approach,
+            &[0.0, 0.0, 0.0],
+            [-0.2, 0.0],
+            &slots
+        ));
+        assert!(!first_step_safe(
+            PlanStage::Approach,
+            &[0.0, 0.0, 0.0],
+            [1.0, 0.0],
+            &slots
+        ));
+        // carrying: the trolley 0.8 m ahead meets it first
+        slots[0] = [1.6, 0.0, 0.1];
+        assert!(!first_step_safe(
+            PlanStage::Return,
+            &[0.0, 0.0, 0.0],
+            [0.6, 0.0],
+            &slots
+        ));
+        assert!(first_step_safe(
+            PlanStage::Approach,
+            &[0.0, 0.0, 0.0],
+            [0.6, 0.0],
+            &slots
+        ));
     }
 }

@@ -145,8 +145,19 @@ fn carried_obstacle(
     ])?;
     let h = cbf::obstacle_disc(robot[0], robot[1], &xo, &yo, &(&r + RETURN_ROBOT_RADIUS));
     b.cbf(&format!("obstacle_{i}"), &h, OBSTACLE_RATE, Softness::Hard)?;
-    let h = cbf::obstacle_disc(trolley[0], trolley[1], &xo, &yo, &(&r + RETURN_TROLLEY_RADIUS));
-    b.cbf(&format!("trolley_obstacle_{i}"), &h, OBSTACLE_RATE, Softness::Hard)?;
+    let h = cbf::obstacle_disc(
+        trolley[0],
+        trolley[1],
+        &xo,
+        &yo,
+        &(&r + RETURN_TROLLEY_RADIUS),
+    );
+    b.cbf(
+        &format!("trolley_obstacle_{i}"),
+        &h,
+        OBSTACLE_RATE,
+        Softness::Hard,
+    )?;
     Ok(())
 }
 

@@ -5,7 +5,7 @@ use std::time::Instant;
 
 use generated::{approach_parameters, dock_parameters};
 use runtime::OcpProblem;
-use runtime::sqp::{Sqp, SqpError, SqpSettings, SqpStart};
+use runtime::sqp::{Sqp, SqpError, SqpSettings, SqpStart, SqpStatus};
 use serde::Serialize;
 
 use crate::instances::{Instance, InstanceSet, Stage};
@@ -62,10 +62,16 @@ fn solve_one<P: OcpProblem, const N: usize, const NU: usize, const NG: usize>(
     p: &[f64],
     stage: &'static str,
     reference: Option<crate::instances::Reference>,
+    repeats: usize,
 ) -> SolveRecord {
-    let start = Instant::now();
-    let status = sqp.solve(&inst.x0, p, SqpStart::Cold);
-    let elapsed = start.elapsed();
+    // Every repetition is a full cold start; the fastest is kept (a loaded machine only adds time).
+    let mut best = f64::INFINITY;
+    let mut status = SqpStatus::Unsolved;
+    for _ in 0..repeats.max(1) {
+        let start = Instant::now();
+        status = sqp.solve(&inst.x0, p, SqpStart::Cold);
+        best = best.min(start.elapsed().as_secs_f64());
+    }
     let info = *sqp.info();
     let u = sqp.iterate().u.iter().map(|u| u.to_vec()).collect();
     SolveRecord {
@@ -77,18 +83,31 @@ fn solve_one<P: OcpProblem, const N: usize, const NU: usize, const NG: usize>(
         objective: info.objective,
         max_violation: info.max_violation,
         kkt_residual: info.residuals.max(),
-        solve_time_us: elapsed.as_secs_f64() * 1e6,
+        solve_time_us: best * 1e6,
         ipopt_objective: reference.map(|r| r.ipopt_objective),
         best_known_objective: reference.map(|r| r.best_known_objective),
         u,
     }
 }
 
-/// Solves every instance of `set` with the problems of `horizon` and `settings`.
+/// Bytes of the solver workspace of each generated problem: approach, dock (N = 40), approach,
+/// dock (N = 20).
+pub fn workspace_sizes() -> [usize; 4] {
+    [
+        std::mem::size_of::<generated::approach::Solver>(),
+        std::mem::size_of::<generated::dock::Solver>(),
+        std::mem::size_of::<generated::approach_n20::Solver>(),
+        std::mem::size_of::<generated::dock_n20::Solver>(),
+    ]
+}
+
+/// Solves every instance of `set` with the problems of `horizon` and `settings`, timing the
+/// fastest of `repeats` cold solves of each.
 pub fn solve_instances(
     set: &InstanceSet,
     horizon: Horizon,
     settings: SqpSettings,
+    repeats: usize,
 ) -> Result<Vec<SolveRecord>, SqpError> {
     let mut solvers = Solvers {
         approach: Box::new(Sqp::new(settings)?),
@@ -107,17 +126,27 @@ pub fn solve_instances(
             let pa = approach_parameters(inst.goal, &inst.obstacles);
             let pd = dock_parameters(inst.goal, &inst.obstacles, inst.target);
             match (inst.stage, horizon) {
-                (Stage::Approach, Horizon::N40) => {
-                    solve_one(&mut solvers.approach, inst, &pa, "approach", reference)
-                }
+                (Stage::Approach, Horizon::N40) => solve_one(
+                    &mut solvers.approach,
+                    inst,
+                    &pa,
+                    "approach",
+                    reference,
+                    repeats,
+                ),
                 (Stage::Dock, Horizon::N40) => {
-                    solve_one(&mut solvers.dock, inst, &pd, "dock", reference)
+                    solve_one(&mut solvers.dock, inst, &pd, "dock", reference, repeats)
                 }
-                (Stage::Approach, Horizon::N20) => {
-                    solve_one(&mut solvers.approach_n20, inst, &pa, "approach", reference)
-                }
+                (Stage::Approach, Horizon::N20) => solve_one(
+                    &mut solvers.approach_n20,
+                    inst,
+                    &pa,
+                    "approach",
+                    reference,
+                    repeats,
+                ),
                 (Stage::Dock, Horizon::N20) => {
-                    solve_one(&mut solvers.dock_n20, inst, &pd, "dock", reference)
+                    solve_one(&mut solvers.dock_n20, inst, &pd, "dock", reference, repeats)
                 }
             }
         })

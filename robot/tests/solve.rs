@@ -17,7 +17,7 @@ fn first_two() -> InstanceSet {
 fn first_approach_and_dock_instances_converge() {
     let set = first_two();
     for horizon in [Horizon::N40, Horizon::N20] {
-        let records = solve_instances(&set, horizon, SqpSettings::default()).unwrap();
+        let records = solve_instances(&set, horizon, SqpSettings::default(), 1).unwrap();
         assert_eq!(records.len(), 2);
         for r in &records {
             assert_eq!(r.status, "Converged", "{}", r.name);

@@ -11,8 +11,9 @@ use robot::eval::{
 };
 use robot::sim::scenario::Scenario;
 use robot::sim::{Metrics, SimConfig, Simulation};
-use robot::solve::{Horizon, SolveRecord, median, quantile, solve_instances};
-use runtime::sqp::SqpSettings;
+use robot::solve::{Horizon, SolveRecord, median, quantile, solve_instances, workspace_sizes};
+use runtime::qp::WarmStart;
+use runtime::sqp::{HessianApproximation, SqpSettings};
 
 /// The trolley-collection robot program.
 #[derive(Debug, Parser)]
@@ -90,6 +91,18 @@ enum Command {
         /// Write one record per instance (status, iterations, objective, violation, time, u) here.
         #[arg(long)]
         json: Option<PathBuf>,
+        /// Time the fastest of this many cold solves per instance.
+        #[arg(long, default_value_t = 1)]
+        repeats: usize,
+        /// Hessian of the SQP: `project` (exact, eigenvalues projected), `mirror`, `gauss-newton`.
+        #[arg(long, default_value = "project")]
+        hessian: String,
+        /// Full SQP steps (no line search).
+        #[arg(long)]
+        full_step: bool,
+        /// Start every QP cold instead of from the previous QP's solution.
+        #[arg(long)]
+        qp_cold: bool,
     },
     /// Run randomised lift trials (with and without a trolley) and jam trials on the simulated fork.
     EvalFork {
@@ -175,10 +188,30 @@ fn run(command: Command) -> Result<(), String> {
             instances,
             n20,
             json,
+            repeats,
+            hessian,
+            full_step,
+            qp_cold,
         } => {
             let set = robot::instances::load(&instances).map_err(|e| e.to_string())?;
             let horizon = if n20 { Horizon::N20 } else { Horizon::N40 };
-            let records = solve_instances(&set, horizon, SqpSettings::default())
+            let hessian = match hessian.as_str() {
+                "project" => HessianApproximation::ExactProject,
+                "mirror" => HessianApproximation::ExactMirror,
+                "gauss-newton" => HessianApproximation::GaussNewton,
+                other => {
+                    return Err(format!(
+                        "unknown --hessian `{other}` (project, mirror, gauss-newton)"
+                    ));
+                }
+            };
+            let mut settings = SqpSettings::default()
+                .with_hessian(hessian)
+                .with_line_search(!full_step);
+            if qp_cold {
+                settings = settings.with_qp_warm_start(WarmStart::Cold);
+            }
+            let records = solve_instances(&set, horizon, settings, repeats)
                 .map_err(|e| format!("solver setup: {e:?}"))?;
             print_solve(&records);
             if let Some(path) = json {
@@ -200,6 +233,10 @@ fn run(command: Command) -> Result<(), String> {
 }
 
 fn print_solve(records: &[SolveRecord]) {
+    let [a, d, a20, d20] = workspace_sizes();
+    println!(
+        "solver workspaces: approach {a} B, dock {d} B (N = 40); approach {a20} B, dock {d20} B (N = 20)"
+    );
     println!(
         "{:<14} {:<14} {:>4} {:>6} {:>14} {:>14} {:>9} {:>9} {:>10}",
         "instance", "status", "it", "qp_it", "objective", "ipopt", "viol", "kkt", "time us"

@@ -626,6 +626,28 @@ fn check_sparse(
     Ok(())
 }
 
+/// Writes the non-zeros of a stage Jacobian with respect to `[x; u]` (rows, columns, values
+/// in table order) into its state block `dx` and input block `du`, zeroing the rest. Indices
+/// were checked against the block sizes when the solver was built.
+fn scatter_stage_jacobian<const R: usize, const NX: usize, const NU: usize>(
+    rows: &[u16],
+    cols: &[u16],
+    values: &[f64],
+    dx: &mut [[f64; NX]; R],
+    du: &mut [[f64; NU]; R],
+) {
+    *dx = [[0.0; NX]; R];
+    *du = [[0.0; NU]; R];
+    for ((&r, &c), &v) in rows.iter().zip(cols).zip(values) {
+        let (r, c) = (usize::from(r), usize::from(c));
+        if c < NX {
+            dx[r][c] = v;
+        } else {
+            du[r][c - NX] = v;
+        }
+    }
+}
+
 fn all_finite(v: &[f64]) -> bool {
     v.iter().all(|x| x.is_finite())
 }
@@ -1342,20 +1364,13 @@ impl<
                 .get_mut(..P::JAC_DYNAMICS_ROWS.len())
                 .ok_or(SqpStatus::InvalidInput)?;
             P::dynamics_jacobian(xk, uk, p, jac).map_err(kernel)?;
-            st.A = [[0.0; NX]; NX];
-            st.B = [[0.0; NU]; NX];
-            for ((&r, &c), &v) in P::JAC_DYNAMICS_ROWS
-                .iter()
-                .zip(P::JAC_DYNAMICS_COLS)
-                .zip(jac.iter())
-            {
-                let (r, c) = (usize::from(r), usize::from(c));
-                if c < NX {
-                    st.A[r][c] = v;
-                } else {
-                    st.B[r][c - NX] = v;
-                }
-            }
+            scatter_stage_jacobian(
+                P::JAC_DYNAMICS_ROWS,
+                P::JAC_DYNAMICS_COLS,
+                jac,
+                &mut st.A,
+                &mut st.B,
+            );
 
             // Cost and gradient.
             objective += P::stage_cost(xk, uk, p).map_err(kernel)?;
@@ -1385,20 +1400,13 @@ impl<
                 .get_mut(..P::JAC_STAGE_CONSTRAINTS_ROWS.len())
                 .ok_or(SqpStatus::InvalidInput)?;
             P::stage_constraints_jacobian(xk, uk, p, jac).map_err(kernel)?;
-            st.C = [[0.0; NX]; NG];
-            st.D = [[0.0; NU]; NG];
-            for ((&r, &c), &v) in P::JAC_STAGE_CONSTRAINTS_ROWS
-                .iter()
-                .zip(P::JAC_STAGE_CONSTRAINTS_COLS)
-                .zip(jac.iter())
-            {
-                let (r, c) = (usize::from(r), usize::from(c));
-                if c < NX {
-                    st.C[r][c] = v;
-                } else {
-                    st.D[r][c - NX] = v;
-                }
-            }
+            scatter_stage_jacobian(
+                P::JAC_STAGE_CONSTRAINTS_ROWS,
+                P::JAC_STAGE_CONSTRAINTS_COLS,
+                jac,
+                &mut st.C,
+                &mut st.D,
+            );
 
             // Bounds, shifted to the step.
             for i in 0..NU {

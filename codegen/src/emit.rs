@@ -160,15 +160,25 @@ impl Emitter<'_> {
             (KernelOutput::Scalar(_), Some(&Operand::Temp(t))) if Some(t) == last => Some(t),
             _ => None,
         };
+        let pairs = sin_cos_pairs(&lowered.assignments, tail);
+        let math = &self.math;
         let body = lowered
             .assignments
             .iter()
             .enumerate()
             .filter(|&(i, _)| Some(i) != tail)
-            .map(|(i, &op)| {
-                let t = format_ident!("t{}", i);
-                let rhs = self.op(op);
-                quote!(let #t = #rhs;)
+            .filter_map(|(i, &op)| match pairs[i] {
+                Pairing::Alone => {
+                    let t = format_ident!("t{}", i);
+                    let rhs = self.op(op);
+                    Some(quote!(let #t = #rhs;))
+                }
+                Pairing::First { sin, cos, arg } => {
+                    let (s, c) = (format_ident!("t{}", sin), format_ident!("t{}", cos));
+                    let a = self.operand(arg);
+                    Some(quote!(let (#s, #c) = #math::sin_cos(#a);))
+                }
+                Pairing::Second => None,
             });
         match &kernel.output {
             KernelOutput::Scalar(_) => {
@@ -209,6 +219,46 @@ impl Emitter<'_> {
             }
         }
     }
+}
+
+/// How an assignment takes part in the fusion of `sin(a)` and `cos(a)` into one `sin_cos(a)`.
+#[derive(Clone, Copy)]
+enum Pairing {
+    /// Emitted on its own.
+    Alone,
+    /// The earlier of a `sin`/`cos` pair on the same operand: emits both temporaries.
+    First {
+        sin: usize,
+        cos: usize,
+        arg: Operand,
+    },
+    /// The later of a pair: already bound by its partner.
+    Second,
+}
+
+/// Finds the `sin(a)` / `cos(a)` pairs of a kernel (one argument reduction instead of two);
+/// the returned tail assignment, if any, is left alone.
+fn sin_cos_pairs(assignments: &[Op], tail: Option<usize>) -> Vec<Pairing> {
+    let mut pairs = vec![Pairing::Alone; assignments.len()];
+    let mut sines: Vec<(Operand, usize)> = Vec::new();
+    let mut cosines: Vec<(Operand, usize)> = Vec::new();
+    for (i, op) in assignments.iter().enumerate() {
+        if Some(i) == tail {
+            continue;
+        }
+        match *op {
+            Op::Unary(UnaryOp::Sin, a) => sines.push((a, i)),
+            Op::Unary(UnaryOp::Cos, a) => cosines.push((a, i)),
+            _ => {}
+        }
+    }
+    for &(arg, sin) in &sines {
+        if let Some(&(_, cos)) = cosines.iter().find(|(b, _)| *b == arg) {
+            pairs[sin.min(cos)] = Pairing::First { sin, cos, arg };
+            pairs[sin.max(cos)] = Pairing::Second;
+        }
+    }
+    pairs
 }
 
 /// The `OcpProblem` impl: slice-taking wrappers that check lengths and call the kernels.

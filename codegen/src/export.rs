@@ -32,6 +32,13 @@ const LIB_RS: &str = r#"//! Generated optimal-control problem "{problem}": kerne
 /// Elementary functions used by the kernels.
 pub mod math \{
     pub use libm::\{atan2, cos, exp, log, pow, sin, sqrt, tan, tanh};
+
+    /// `(sin x, cos x)` with one argument reduction.
+    #[inline]
+    #[must_use]
+    pub fn sin_cos(x: f64) -> (f64, f64) \{
+        libm::sincos(x)
+    }
 }
 
 /// The problem "{problem}".

@@ -4,3 +4,10 @@
 //! dependency.
 
 pub use libm::{atan2, cos, exp, log, pow, sin, sqrt, tan, tanh};
+
+/// `(sin x, cos x)` with one argument reduction; generated kernels use it wherever both appear.
+#[inline]
+#[must_use]
+pub fn sin_cos(x: f64) -> (f64, f64) {
+    libm::sincos(x)
+}

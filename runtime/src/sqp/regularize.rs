@@ -1,10 +1,12 @@
 //! Convexification of the small dense stage blocks of the Hessian of the Lagrangian.
 //!
-//! A block (at most [`MAX_BLOCK`] rows) is tested for `H >= eps I` by a Cholesky factorisation
-//! of `H - eps I`; only if that fails is it decomposed by cyclic Jacobi rotations
+//! A block (at most [`MAX_BLOCK`] rows) is tested for `H >= eps I / 2` by a Cholesky
+//! factorisation; blocks that pass are left exactly as they are, so the exact Hessian is used
+//! wherever it is usable. A block that is positive semidefinite up to `eps / 2` (no curvature
+//! in some directions, common when the cost does not weigh the states) is shifted by `eps I`.
+//! Only a block with negative curvature is decomposed by cyclic Jacobi rotations
 //! `H = V diag(lambda) V'` and rebuilt with the eigenvalues projected (`max(lambda, eps)`) or
-//! mirrored (`max(|lambda|, eps)`). Blocks that are already convex enough are left exactly as
-//! they are, so the exact Hessian is used wherever it is usable.
+//! mirrored (`max(|lambda|, eps)`).
 
 /// Largest block (`NX + NU`) the regularisation handles.
 pub const MAX_BLOCK: usize = 16;
@@ -89,7 +91,7 @@ fn jacobi_body(a: &mut Block, n: usize, v: &mut Block) {
                 off += a[p][q] * a[p][q];
             }
         }
-        if off.is_nan() || off <= 1e-32 * total {
+        if off.is_nan() || off <= 1e-24 * total {
             return;
         }
         for p in 0..n {
@@ -137,6 +139,15 @@ pub fn convexify(h: &mut Block, n: usize, eps: f64, fix: EigenFix) -> bool {
     let n = n.min(MAX_BLOCK);
     if is_at_least(h, n, eps * 0.5) {
         return false;
+    }
+    // Positive semidefinite up to `eps / 2` (typically a block without curvature in some
+    // directions): the shift `+ eps I` gives the same floor as the projection, without the
+    // eigen-decomposition.
+    if is_at_least(h, n, -eps * 0.5) {
+        for (i, row) in h.iter_mut().enumerate().take(n) {
+            row[i] += eps;
+        }
+        return true;
     }
     let mut v: Block = [[0.0; MAX_BLOCK]; MAX_BLOCK];
     jacobi_eigen(h, n, &mut v);

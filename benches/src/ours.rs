@@ -1,4 +1,5 @@
-//! This project's solver on every instance: the cold solve and the closed-loop warm-started step.
+//! This project's solver on every instance: the cold solve and the closed-loop warm-started step,
+//! on the Riccati interior point and on Clarabel's QP path.
 
 use std::time::Instant;
 
@@ -6,6 +7,8 @@ use generated::{Approach, ApproachN20, Dock, DockN20, approach_parameters, dock_
 use robot::instances::{Instance, InstanceSet, Stage};
 use robot::solve::median;
 use runtime::OcpProblem;
+use runtime::qp::QpBackend;
+use runtime::reference::ClarabelQp;
 use runtime::sqp::{Sqp, SqpSettings, SqpStart};
 
 use crate::eval::{Evaluation, evaluate, step};
@@ -55,19 +58,23 @@ pub fn evaluate_instance(
     })
 }
 
-fn record<P: OcpProblem, const N: usize, const NU: usize, const NG: usize>(
-    sqp: &Sqp<P, N, 3, NU, NG, 0>,
+fn record<P: OcpProblem, const N: usize, const NU: usize, const NG: usize, Q>(
+    sqp: &Sqp<P, N, 3, NU, NG, 0, Q>,
+    solver: Solver,
     inst: &Instance,
     mode: Mode,
     x0: &[f64],
     p: &[f64],
     seconds: f64,
-) -> Record {
+) -> Record
+where
+    Q: QpBackend<N, 3, NU, NG, 0>,
+{
     let info = *sqp.info();
     let u: Vec<Vec<f64>> = sqp.iterate().u.iter().map(|u| u.to_vec()).collect();
     let e = evaluate::<P>(x0, p, &u);
     Record {
-        solver: Solver::Ours,
+        solver,
         name: inst.name.clone(),
         stage: stage_name(inst.stage).to_owned(),
         mode,
@@ -86,12 +93,15 @@ fn record<P: OcpProblem, const N: usize, const NU: usize, const NG: usize>(
 
 /// Cold solve, one step on the exact model, warm-started (shifted) solve; each timed `repeat`
 /// times (median; the warm step restarts from the cold solution every time).
-fn solve_pair<P: OcpProblem, const N: usize, const NU: usize, const NG: usize>(
-    sqp: &mut Sqp<P, N, 3, NU, NG, 0>,
+fn solve_pair<P: OcpProblem, const N: usize, const NU: usize, const NG: usize, Q>(
+    sqp: &mut Sqp<P, N, 3, NU, NG, 0, Q>,
+    solver: Solver,
     inst: &Instance,
     repeat: usize,
     out: &mut OursOutput,
-) {
+) where
+    Q: QpBackend<N, 3, NU, NG, 0>,
+{
     let p = parameters(inst);
     let mut times = Vec::with_capacity(repeat);
     for _ in 0..repeat.max(1) {
@@ -102,7 +112,7 @@ fn solve_pair<P: OcpProblem, const N: usize, const NU: usize, const NG: usize>(
     let cold = median(&mut times);
     let cold_iterate = *sqp.iterate();
     out.records
-        .push(record(sqp, inst, Mode::Cold, &inst.x0, &p, cold));
+        .push(record(sqp, solver, inst, Mode::Cold, &inst.x0, &p, cold));
     let u0 = sqp.iterate().u[0];
     let x1 = step::<P>(&inst.x0, &u0, &p)
         .and_then(|x| <[f64; 3]>::try_from(x).ok())
@@ -118,48 +128,63 @@ fn solve_pair<P: OcpProblem, const N: usize, const NU: usize, const NG: usize>(
     }
     let warm = median(&mut times);
     out.records
-        .push(record(sqp, inst, Mode::Warm, &x1, &p, warm));
-    out.warm_x0.push(x1);
+        .push(record(sqp, solver, inst, Mode::Warm, &x1, &p, warm));
+    if solver == Solver::Ours {
+        out.warm_x0.push(x1);
+    }
+}
+
+/// Both of this project's solvers on every instance of one horizon: the SQP on the Riccati
+/// interior point and, with `clarabel`, the same SQP on Clarabel's QP path.
+fn run_horizon<A: OcpProblem, D: OcpProblem, const N: usize>(
+    set: &InstanceSet,
+    settings: SqpSettings,
+    repeat: usize,
+    clarabel: bool,
+    out: &mut OursOutput,
+) -> Result<(), CompareError> {
+    let mut a = Box::new(Sqp::<A, N, 3, 2, 8, 0>::new(settings).map_err(CompareError::Sqp)?);
+    let mut d = Box::new(Sqp::<D, N, 3, 3, 9, 0>::new(settings).map_err(CompareError::Sqp)?);
+    for inst in &set.instances {
+        match inst.stage {
+            Stage::Approach => solve_pair(&mut a, Solver::Ours, inst, repeat, out),
+            Stage::Dock => solve_pair(&mut d, Solver::Ours, inst, repeat, out),
+        }
+    }
+    if clarabel {
+        let mut a = Box::new(
+            Sqp::<A, N, 3, 2, 8, 0, ClarabelQp<N, 3, 2, 8, 0>>::new(settings)
+                .map_err(CompareError::Sqp)?,
+        );
+        let mut d = Box::new(
+            Sqp::<D, N, 3, 3, 9, 0, ClarabelQp<N, 3, 3, 9, 0>>::new(settings)
+                .map_err(CompareError::Sqp)?,
+        );
+        for inst in &set.instances {
+            match inst.stage {
+                Stage::Approach => solve_pair(&mut a, Solver::OursClarabel, inst, repeat, out),
+                Stage::Dock => solve_pair(&mut d, Solver::OursClarabel, inst, repeat, out),
+            }
+        }
+    }
+    Ok(())
 }
 
 /// Runs this project's SQP (`settings`) on every instance of `set` for the file's horizon, each
-/// solve timed `repeat` times (median).
+/// solve timed `repeat` times (median); with `clarabel` also the SQP on Clarabel's QP path.
 pub fn run_ours(
     set: &InstanceSet,
     settings: SqpSettings,
     repeat: usize,
+    clarabel: bool,
 ) -> Result<OursOutput, CompareError> {
     let mut out = OursOutput {
         records: Vec::new(),
         warm_x0: Vec::new(),
     };
     match set.n {
-        40 => {
-            let mut a = Box::new(
-                Sqp::<Approach, 40, 3, 2, 8, 0>::new(settings).map_err(CompareError::Sqp)?,
-            );
-            let mut d =
-                Box::new(Sqp::<Dock, 40, 3, 3, 9, 0>::new(settings).map_err(CompareError::Sqp)?);
-            for inst in &set.instances {
-                match inst.stage {
-                    Stage::Approach => solve_pair(&mut a, inst, repeat, &mut out),
-                    Stage::Dock => solve_pair(&mut d, inst, repeat, &mut out),
-                }
-            }
-        }
-        20 => {
-            let mut a = Box::new(
-                Sqp::<ApproachN20, 20, 3, 2, 8, 0>::new(settings).map_err(CompareError::Sqp)?,
-            );
-            let mut d =
-                Box::new(Sqp::<DockN20, 20, 3, 3, 9, 0>::new(settings).map_err(CompareError::Sqp)?);
-            for inst in &set.instances {
-                match inst.stage {
-                    Stage::Approach => solve_pair(&mut a, inst, repeat, &mut out),
-                    Stage::Dock => solve_pair(&mut d, inst, repeat, &mut out),
-                }
-            }
-        }
+        40 => run_horizon::<Approach, Dock, 40>(set, settings, repeat, clarabel, &mut out)?,
+        20 => run_horizon::<ApproachN20, DockN20, 20>(set, settings, repeat, clarabel, &mut out)?,
         n => return Err(CompareError::Horizon(n)),
     }
     Ok(out)

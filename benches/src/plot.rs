@@ -9,6 +9,7 @@ use crate::{CompareError, Mode, Record, Solver};
 fn short(solver: Solver, mode: Mode) -> String {
     let s = match solver {
         Solver::Ours => "ours",
+        Solver::OursClarabel => "ours+Clarabel",
         Solver::Ipopt => "IPOPT",
         Solver::Open => "OpEn",
     };

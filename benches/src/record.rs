@@ -8,6 +8,9 @@ use serde::{Deserialize, Serialize};
 pub enum Solver {
     /// This project's generated SQP on the Riccati interior-point QP.
     Ours,
+    /// The same SQP with its QP subproblems solved by Clarabel (no QP warm start).
+    #[serde(rename = "ours-clarabel")]
+    OursClarabel,
     /// CasADi + IPOPT (multiple shooting, exact Hessian, MUMPS).
     Ipopt,
     /// OpEn (single shooting, PANOC + augmented Lagrangian, generated Rust).
@@ -16,12 +19,18 @@ pub enum Solver {
 
 impl Solver {
     /// All solvers, in table order.
-    pub const ALL: [Solver; 3] = [Solver::Ours, Solver::Ipopt, Solver::Open];
+    pub const ALL: [Solver; 4] = [
+        Solver::Ours,
+        Solver::OursClarabel,
+        Solver::Ipopt,
+        Solver::Open,
+    ];
 
     /// Short label used in tables and plots.
     pub const fn label(self) -> &'static str {
         match self {
             Solver::Ours => "ours (SQP + Riccati IPM)",
+            Solver::OursClarabel => "ours (SQP + Clarabel QP)",
             Solver::Ipopt => "CasADi + IPOPT",
             Solver::Open => "OpEn (PANOC + ALM)",
         }
@@ -31,6 +40,7 @@ impl Solver {
     pub const fn key(self) -> &'static str {
         match self {
             Solver::Ours => "ours",
+            Solver::OursClarabel => "clarabel",
             Solver::Ipopt => "ipopt",
             Solver::Open => "open",
         }

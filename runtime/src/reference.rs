@@ -13,7 +13,10 @@ use std::vec::Vec;
 use clarabel::algebra::CscMatrix;
 use clarabel::solver::{DefaultSettings, DefaultSolver, IPSolver, SolverStatus, SupportedConeT};
 
-use crate::qp::{OcpQp, QpStatus};
+use crate::qp::{
+    IneqDuals, OcpQp, QpBackend, QpInfo, QpIterate, QpResiduals, QpSettings, QpSettingsError,
+    QpStatus, WarmStart,
+};
 
 /// Result of [`solve_reference`].
 #[derive(Clone, Debug)]
@@ -43,12 +46,36 @@ pub struct ReferenceSolution<const N: usize, const NX: usize, const NU: usize> {
 /// relative).
 pub const REFERENCE_TOL: f64 = 1e-10;
 
-/// One linear row `sum v_j z_j + offset` with its bounds.
+/// The inequality block a bounded row belongs to, and its index there.
+#[derive(Clone, Copy, Debug)]
+enum Slot {
+    /// `u_bounds[k][i]`.
+    U(usize, usize),
+    /// `x_bounds[k][i]`.
+    X(usize, usize),
+    /// `g[k][i]`.
+    G(usize, usize),
+    /// `x_n_bounds[i]`.
+    Xn(usize),
+    /// `g_n[i]`.
+    Gn(usize),
+}
+
+/// Which side of a bounded row a Clarabel row is.
+#[derive(Clone, Copy, Debug)]
+enum Side {
+    Lower,
+    Upper,
+    Equal,
+}
+
+/// One linear row `sum v_j z_j + offset` with its bounds (`slot` is `None` for the dynamics).
 struct Row {
     entries: Vec<(usize, f64)>,
     offset: f64,
     lb: f64,
     ub: f64,
+    slot: Option<Slot>,
 }
 
 /// Solves `qp` with Clarabel (tolerances [`REFERENCE_TOL`], at most 500 iterations).
@@ -81,6 +108,25 @@ pub fn solve_reference_with_tol<
 >(
     qp: &OcpQp<N, NX, NU, NG, NGN>,
     tol: f64,
+) -> ReferenceSolution<N, NX, NU> {
+    solve_clarabel(qp, tol, tol, 500, None)
+}
+
+/// The Clarabel solve behind [`solve_reference_with_tol`]; with `duals`, the inequality
+/// multipliers and slacks of the solution are written into it in the convention of
+/// [`IneqDuals`] (absent sides: multiplier 0, slack 1).
+fn solve_clarabel<
+    const N: usize,
+    const NX: usize,
+    const NU: usize,
+    const NG: usize,
+    const NGN: usize,
+>(
+    qp: &OcpQp<N, NX, NU, NG, NGN>,
+    tol_feas: f64,
+    tol_gap: f64,
+    max_iter: u32,
+    duals: Option<&mut QpIterate<N, NX, NU, NG, NGN>>,
 ) -> ReferenceSolution<N, NX, NU> {
     let mut out = ReferenceSolution {
         status: QpStatus::Unsolved,
@@ -176,6 +222,7 @@ pub fn solve_reference_with_tol<
                 offset: 0.0,
                 lb: rhs,
                 ub: rhs,
+                slot: None,
             });
         }
     }
@@ -188,6 +235,7 @@ pub fn solve_reference_with_tol<
                 offset: 0.0,
                 lb: st.u_lb[i],
                 ub: st.u_ub[i],
+                slot: Some(Slot::U(k, i)),
             });
         }
         if k > 0 {
@@ -197,6 +245,7 @@ pub fn solve_reference_with_tol<
                     offset: 0.0,
                     lb: st.x_lb[i],
                     ub: st.x_ub[i],
+                    slot: Some(Slot::X(k, i)),
                 });
             }
         }
@@ -218,6 +267,7 @@ pub fn solve_reference_with_tol<
                 offset,
                 lb: st.g_lb[i],
                 ub: st.g_ub[i],
+                slot: Some(Slot::G(k, i)),
             });
         }
     }
@@ -228,6 +278,7 @@ pub fn solve_reference_with_tol<
             offset: 0.0,
             lb: t.x_lb[i],
             ub: t.x_ub[i],
+            slot: Some(Slot::Xn(i)),
         });
     }
     for i in 0..NGN {
@@ -236,6 +287,7 @@ pub fn solve_reference_with_tol<
             offset: 0.0,
             lb: t.g_lb[i],
             ub: t.g_ub[i],
+            slot: Some(Slot::Gn(i)),
         });
     }
     for row in bounded {
@@ -253,6 +305,8 @@ pub fn solve_reference_with_tol<
     // A z + s = b: equalities (s = 0), then upper sides (row z + s = ub - offset) and lower
     // sides (-row z + s = offset - lb).
     let (mut ai, mut aj, mut av, mut rhs) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    // The bounded row and side behind each Clarabel row (`None`: dynamics).
+    let mut sides: Vec<Option<(Slot, Side)>> = Vec::new();
     let mut m = 0;
     for row in &eq {
         for &(j, v) in &row.entries {
@@ -261,6 +315,7 @@ pub fn solve_reference_with_tol<
             av.push(v);
         }
         rhs.push(row.lb - row.offset);
+        sides.push(row.slot.map(|s| (s, Side::Equal)));
         m += 1;
     }
     let n_eq = m;
@@ -272,6 +327,7 @@ pub fn solve_reference_with_tol<
                 av.push(v);
             }
             rhs.push(row.ub - row.offset);
+            sides.push(row.slot.map(|s| (s, Side::Upper)));
             m += 1;
         }
         if row.lb > f64::NEG_INFINITY {
@@ -281,6 +337,7 @@ pub fn solve_reference_with_tol<
                 av.push(-v);
             }
             rhs.push(row.offset - row.lb);
+            sides.push(row.slot.map(|s| (s, Side::Lower)));
             m += 1;
         }
     }
@@ -294,10 +351,10 @@ pub fn solve_reference_with_tol<
     }
     let settings = DefaultSettings::<f64> {
         verbose: false,
-        max_iter: 500,
-        tol_gap_abs: tol,
-        tol_gap_rel: tol,
-        tol_feas: tol,
+        max_iter,
+        tol_gap_abs: tol_gap,
+        tol_gap_rel: tol_gap,
+        tol_feas,
         tol_ktratio: 1e-8,
         ..DefaultSettings::default()
     };
@@ -337,5 +394,127 @@ pub fn solve_reference_with_tol<
         }
     }
     out.objective = qp.objective(&out.x, &out.x_n, &out.u);
+    if let Some(it) = duals {
+        write_duals(it, &out, &sides, &sol.z, &sol.s);
+    }
     out
+}
+
+/// Writes the primal solution and every multiplier of a Clarabel solution into `it`.
+fn write_duals<
+    const N: usize,
+    const NX: usize,
+    const NU: usize,
+    const NG: usize,
+    const NGN: usize,
+>(
+    it: &mut QpIterate<N, NX, NU, NG, NGN>,
+    out: &ReferenceSolution<N, NX, NU>,
+    sides: &[Option<(Slot, Side)>],
+    z: &[f64],
+    s: &[f64],
+) {
+    *it = QpIterate::new();
+    it.x = out.x;
+    it.x_n = out.x_n;
+    it.u = out.u;
+    it.pi = out.pi;
+    for ((row, &z), &s) in sides.iter().zip(z).zip(s) {
+        let Some((slot, side)) = *row else {
+            continue;
+        };
+        match slot {
+            Slot::U(k, i) => set_dual(&mut it.u_bounds[k], i, side, z, s),
+            Slot::X(k, i) => set_dual(&mut it.x_bounds[k], i, side, z, s),
+            Slot::G(k, i) => set_dual(&mut it.g[k], i, side, z, s),
+            Slot::Xn(i) => set_dual(&mut it.x_n_bounds, i, side, z, s),
+            Slot::Gn(i) => set_dual(&mut it.g_n, i, side, z, s),
+        }
+    }
+}
+
+/// One row's multiplier and slack. Clarabel's `P z + c + A' y = 0` with an upper row
+/// `v + s = ub` and a lower row `-v + s = -lb` gives `lam_u = y`, `lam_l = y`; an equality row
+/// `v = lb` enters `+ y v` where [`IneqDuals`] has `- y v`.
+fn set_dual<const M: usize>(d: &mut IneqDuals<M>, i: usize, side: Side, z: f64, s: f64) {
+    match side {
+        Side::Upper => {
+            d.lam_u[i] = z;
+            d.s_u[i] = s;
+        }
+        Side::Lower => {
+            d.lam_l[i] = z;
+            d.s_l[i] = s;
+        }
+        Side::Equal => d.y[i] = -z,
+    }
+}
+
+/// The SQP's QP subproblems solved by Clarabel: a [`QpBackend`] for
+/// `Sqp<P, N, NX, NU, NG, NGN, ClarabelQp<N, NX, NU, NG, NGN>>`, the comparison point of the
+/// benchmarks for the Riccati interior point. Clarabel has no warm start, so every solve is
+/// cold; it allocates, so it never enters the embedded build.
+///
+/// The tolerances: Clarabel's feasibility tolerance is the smallest of
+/// [`QpSettings::tol_stat`], [`QpSettings::tol_eq`] and [`QpSettings::tol_ineq`], its gap
+/// tolerances (absolute and relative) [`QpSettings::tol_comp`]; [`QpSettings::max_iter`] is its
+/// iteration limit.
+#[derive(Clone, Debug)]
+pub struct ClarabelQp<
+    const N: usize,
+    const NX: usize,
+    const NU: usize,
+    const NG: usize,
+    const NGN: usize,
+> {
+    settings: QpSettings,
+    iterate: QpIterate<N, NX, NU, NG, NGN>,
+    info: QpInfo,
+}
+
+impl<const N: usize, const NX: usize, const NU: usize, const NG: usize, const NGN: usize>
+    QpBackend<N, NX, NU, NG, NGN> for ClarabelQp<N, NX, NU, NG, NGN>
+{
+    fn new(settings: QpSettings) -> Result<Self, QpSettingsError> {
+        settings.validate()?;
+        Ok(Self {
+            settings,
+            iterate: QpIterate::new(),
+            info: QpInfo::default(),
+        })
+    }
+
+    fn set_settings(&mut self, settings: QpSettings) -> Result<(), QpSettingsError> {
+        settings.validate()?;
+        self.settings = settings;
+        Ok(())
+    }
+
+    fn solve(&mut self, qp: &OcpQp<N, NX, NU, NG, NGN>, _start: WarmStart) -> QpStatus {
+        let set = &self.settings;
+        let tol_feas = set.tol_stat.min(set.tol_eq).min(set.tol_ineq);
+        let mut iterate = QpIterate::new();
+        let sol = solve_clarabel(qp, tol_feas, set.tol_comp, set.max_iter, Some(&mut iterate));
+        self.iterate = iterate;
+        self.info = QpInfo {
+            status: sol.status,
+            iterations: sol.iterations,
+            objective: sol.objective,
+            residuals: QpResiduals::default(),
+            regularisation: 0.0,
+        };
+        sol.status
+    }
+
+    fn iterate(&self) -> &QpIterate<N, NX, NU, NG, NGN> {
+        &self.iterate
+    }
+
+    fn iterate_mut(&mut self) -> &mut QpIterate<N, NX, NU, NG, NGN> {
+        &mut self.iterate
+    }
+
+    fn info(&self) -> &QpInfo {
+        &self.info
+    }
 }

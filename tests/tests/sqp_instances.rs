@@ -8,6 +8,8 @@
 use generated::{Approach, Dock, approach_parameters, dock_parameters};
 use robot::instances::{Instance, Stage, load, reference_path};
 use runtime::OcpProblem;
+use runtime::qp::QpBackend;
+use runtime::reference::ClarabelQp;
 use runtime::sqp::{Sqp, SqpIterate, SqpSettings, SqpStart, SqpStatus};
 
 const TOL: f64 = 1e-6;
@@ -140,11 +142,14 @@ struct Outcome {
 }
 
 #[track_caller]
-fn check<P: OcpProblem, const N: usize, const NU: usize, const NG: usize>(
-    sqp: &mut Sqp<P, N, 3, NU, NG, 0>,
+fn check<P: OcpProblem, const N: usize, const NU: usize, const NG: usize, Q>(
+    sqp: &mut Sqp<P, N, 3, NU, NG, 0, Q>,
     inst: &Instance,
     p: &[f64],
-) -> Outcome {
+) -> Outcome
+where
+    Q: QpBackend<N, 3, NU, NG, 0>,
+{
     let status = sqp.solve(&inst.x0, p, SqpStart::Cold);
     let info = *sqp.info();
     assert_eq!(status, SqpStatus::Converged, "{}: {info:?}", inst.name);
@@ -219,6 +224,60 @@ fn sqp_reaches_a_kkt_point_on_every_reference_instance_from_the_cold_start() {
     assert!(
         as_good >= 13,
         "approach no worse than IPOPT on only {as_good} of 20: {approach:#?}"
+    );
+}
+
+/// The same SQP with its QP subproblems solved by Clarabel instead of the Riccati interior
+/// point reaches the same KKT points (the comparison path of the benchmarks).
+#[test]
+fn sqp_on_the_clarabel_qp_path_reaches_the_same_kkt_points() {
+    let set = load(&reference_path()).expect("reference instances");
+    let settings = SqpSettings::default();
+    let mut riccati = Box::new(Sqp::<Dock, 40, 3, 3, 9, 0>::new(settings).unwrap());
+    let mut clarabel =
+        Box::new(Sqp::<Dock, 40, 3, 3, 9, 0, ClarabelQp<40, 3, 3, 9, 0>>::new(settings).unwrap());
+    let mut riccati_a = Box::new(Sqp::<Approach, 40, 3, 2, 8, 0>::new(settings).unwrap());
+    let mut clarabel_a = Box::new(
+        Sqp::<Approach, 40, 3, 2, 8, 0, ClarabelQp<40, 3, 2, 8, 0>>::new(settings).unwrap(),
+    );
+    let mut compared = 0;
+    for inst in set
+        .instances
+        .iter()
+        .filter(|i| i.name.ends_with(['0', '1']))
+    {
+        let (ours, reference) = match inst.stage {
+            Stage::Dock => {
+                let p = dock_parameters(inst.goal, &inst.obstacles, inst.target);
+                (
+                    check(&mut riccati, inst, &p),
+                    check(&mut clarabel, inst, &p),
+                )
+            }
+            Stage::Approach => {
+                let p = approach_parameters(inst.goal, &inst.obstacles);
+                (
+                    check(&mut riccati_a, inst, &p),
+                    check(&mut clarabel_a, inst, &p),
+                )
+            }
+        };
+        if inst.stage == Stage::Approach && rel(ours.objective, reference.objective).abs() > 1e-4 {
+            // Another local minimum of the approach problem (both are verified KKT points).
+            continue;
+        }
+        assert!(
+            rel(ours.objective, reference.objective).abs() <= 1e-6,
+            "{}: {} (Riccati) vs {} (Clarabel)",
+            inst.name,
+            ours.objective,
+            reference.objective
+        );
+        compared += 1;
+    }
+    assert!(
+        compared >= 6,
+        "only {compared} instances ended at the same point"
     );
 }
 

@@ -2,7 +2,7 @@
 //!
 //! ```text
 //! cargo run --release -p benches --bin compare -- --instances FILE [--json OUT] [--plot OUT]
-//!     [--limit K] [--skip ipopt,open]
+//!     [--limit K] [--skip ipopt,open,clarabel]
 //! ```
 
 use std::collections::HashMap;
@@ -33,7 +33,8 @@ struct Args {
     /// Solve only the first K instances.
     #[arg(long)]
     limit: Option<usize>,
-    /// Peers to leave out (ipopt, open); a missing peer that is not skipped is an error.
+    /// Peers to leave out (ipopt, open, clarabel: the SQP on Clarabel's QP path); a missing
+    /// peer that is not skipped is an error.
     #[arg(long, value_delimiter = ',')]
     skip: Vec<String>,
     /// Python interpreter of the peers.
@@ -82,10 +83,10 @@ fn run(args: &Args) -> Result<(), CompareError> {
         set.instances.truncate(k);
     }
     for s in &args.skip {
-        if !["ipopt", "open"].contains(&s.as_str()) {
+        if !["ipopt", "open", "clarabel"].contains(&s.as_str()) {
             return Err(CompareError::Peer {
                 solver: "--skip",
-                message: format!("unknown peer `{s}` (use ipopt, open)"),
+                message: format!("unknown peer `{s}` (use ipopt, open, clarabel)"),
             });
         }
     }
@@ -101,7 +102,8 @@ fn run(args: &Args) -> Result<(), CompareError> {
         args.instances.display()
     );
 
-    let out = ours::run_ours(&set, SqpSettings::default(), args.repeat)?;
+    let clarabel = !args.skip.iter().any(|s| s == Solver::OursClarabel.key());
+    let out = ours::run_ours(&set, SqpSettings::default(), args.repeat, clarabel)?;
     let mut records = out.records;
     let peer_file = work.join("peer_instances.json");
     peers::write_peer_instances(&set, &out.warm_x0, &peer_file)?;

@@ -75,10 +75,12 @@
 #![allow(non_snake_case)]
 #![allow(clippy::needless_range_loop)]
 
+mod backend;
 mod ineq;
 mod ipm;
 mod riccati;
 
+pub use backend::QpBackend;
 pub use ineq::IneqDuals;
 pub use ipm::{QpIterate, QpSolver};
 

@@ -45,7 +45,7 @@ pub mod regularize;
 use core::marker::PhantomData;
 
 use crate::OcpProblem;
-use crate::qp::{OcpQp, QpSettings, QpSettingsError, QpSolver, QpStatus, WarmStart};
+use crate::qp::{OcpQp, QpBackend, QpSettings, QpSettingsError, QpSolver, QpStatus, WarmStart};
 use globalization::{MeritTerms, merit_terms};
 use regularize::{Block, EigenFix, MAX_BLOCK, convexify};
 
@@ -663,8 +663,10 @@ fn max_abs(v: &[f64], acc: f64) -> f64 {
 /// SQP solver for the problem `P` with all storage inline (see the [module documentation](self)).
 ///
 /// The const generics must equal `P::N`, `P::NX`, `P::NU`, `P::NG`, `P::NG_TERMINAL`
-/// ([`Sqp::new`] checks). The value is large (it holds an [`OcpQp`] and a [`QpSolver`]); build it
-/// once, in a long-lived frame or a `static`.
+/// ([`Sqp::new`] checks). `Q` solves the QP subproblems: the Riccati interior point
+/// [`QpSolver`] by default, any [`QpBackend`] otherwise (the Clarabel reference path,
+/// `reference::ClarabelQp`, with the feature `std`). The value is large (it holds an
+/// [`OcpQp`] and a [`QpSolver`]); build it once, in a long-lived frame or a `static`.
 pub struct Sqp<
     P: OcpProblem,
     const N: usize,
@@ -672,10 +674,11 @@ pub struct Sqp<
     const NU: usize,
     const NG: usize,
     const NGN: usize,
+    Q = QpSolver<N, NX, NU, NG, NGN>,
 > {
     settings: SqpSettings,
     qp: OcpQp<N, NX, NU, NG, NGN>,
-    qp_solver: QpSolver<N, NX, NU, NG, NGN>,
+    qp_solver: Q,
     iterate: SqpIterate<N, NX, NU, NG, NGN>,
     best: SqpIterate<N, NX, NU, NG, NGN>,
     trial_x: [[f64; NX]; N],
@@ -703,7 +706,8 @@ impl<
     const NU: usize,
     const NG: usize,
     const NGN: usize,
-> Sqp<P, N, NX, NU, NG, NGN>
+    Q: QpBackend<N, NX, NU, NG, NGN>,
+> Sqp<P, N, NX, NU, NG, NGN, Q>
 {
     /// A solver for `P` with validated settings.
     ///
@@ -798,7 +802,7 @@ impl<
             true,
         )?;
         settings.validate()?;
-        let qp_solver = QpSolver::new(settings.qp).map_err(SqpError::QpSettings)?;
+        let qp_solver = Q::new(settings.qp).map_err(SqpError::QpSettings)?;
         Ok(Self {
             settings,
             qp: OcpQp::new(),

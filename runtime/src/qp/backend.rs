@@ -1,0 +1,71 @@
+//! The interface through which the SQP solves its QP subproblems: the Riccati interior point
+//! ([`QpSolver`]) on the embedded path, Clarabel (`reference::ClarabelQp`, feature `std`) as
+//! the reference and comparison point.
+
+use super::{OcpQp, QpInfo, QpIterate, QpSettings, QpSettingsError, QpSolver, QpStatus, WarmStart};
+
+/// A solver for [`OcpQp`] that reports the primal-dual solution as a [`QpIterate`].
+///
+/// The SQP reads the step and every multiplier from [`QpBackend::iterate`] after a solve and
+/// may write a starting point into [`QpBackend::iterate_mut`] before one; a backend without
+/// warm starts treats every start as [`WarmStart::Cold`].
+pub trait QpBackend<
+    const N: usize,
+    const NX: usize,
+    const NU: usize,
+    const NG: usize,
+    const NGN: usize,
+>: Sized
+{
+    /// A backend with validated settings.
+    ///
+    /// # Errors
+    /// The first invalid settings field.
+    fn new(settings: QpSettings) -> Result<Self, QpSettingsError>;
+
+    /// Replaces the settings.
+    ///
+    /// # Errors
+    /// The first invalid field; the old settings stay.
+    fn set_settings(&mut self, settings: QpSettings) -> Result<(), QpSettingsError>;
+
+    /// Solves `qp` from `start`; the status is also in [`QpBackend::info`].
+    fn solve(&mut self, qp: &OcpQp<N, NX, NU, NG, NGN>, start: WarmStart) -> QpStatus;
+
+    /// The solution after [`QpStatus::Solved`] (otherwise the last iterate).
+    fn iterate(&self) -> &QpIterate<N, NX, NU, NG, NGN>;
+
+    /// The starting point of the next warm solve.
+    fn iterate_mut(&mut self) -> &mut QpIterate<N, NX, NU, NG, NGN>;
+
+    /// What the last solve reported.
+    fn info(&self) -> &QpInfo;
+}
+
+impl<const N: usize, const NX: usize, const NU: usize, const NG: usize, const NGN: usize>
+    QpBackend<N, NX, NU, NG, NGN> for QpSolver<N, NX, NU, NG, NGN>
+{
+    fn new(settings: QpSettings) -> Result<Self, QpSettingsError> {
+        QpSolver::new(settings)
+    }
+
+    fn set_settings(&mut self, settings: QpSettings) -> Result<(), QpSettingsError> {
+        QpSolver::set_settings(self, settings)
+    }
+
+    fn solve(&mut self, qp: &OcpQp<N, NX, NU, NG, NGN>, start: WarmStart) -> QpStatus {
+        QpSolver::solve(self, qp, start)
+    }
+
+    fn iterate(&self) -> &QpIterate<N, NX, NU, NG, NGN> {
+        QpSolver::iterate(self)
+    }
+
+    fn iterate_mut(&mut self) -> &mut QpIterate<N, NX, NU, NG, NGN> {
+        QpSolver::iterate_mut(self)
+    }
+
+    fn info(&self) -> &QpInfo {
+        QpSolver::info(self)
+    }
+}

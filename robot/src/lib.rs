@@ -16,8 +16,12 @@
 pub mod control;
 pub mod eval;
 pub mod instances;
+pub mod localization;
+pub mod mapping;
 pub mod perception;
+pub mod scan;
 pub mod sim;
 pub mod solve;
+pub mod tracking;
 
 mod noise;

@@ -9,6 +9,7 @@ use robot::eval::{
     BinStats, EstimatorStats, ForkReport, PerceptionEvalOptions, PerceptionReport, dump_json,
     eval_fork, eval_perception,
 };
+use robot::sim::estimation::LocalizationMode;
 use robot::sim::scenario::Scenario;
 use robot::sim::{Metrics, SimConfig, Simulation};
 use robot::solve::{Horizon, SolveRecord, median, quantile, solve_instances, workspace_sizes};
@@ -41,6 +42,14 @@ enum Command {
         /// One real-time iteration per step instead of the iteration-capped SQP.
         #[arg(long)]
         rti: bool,
+        /// Robot pose and obstacles from `truth` (noisy ground truth) or `amcl` (AMCL on the
+        /// surveyed map, tracked obstacles from the simulated laser).
+        #[arg(long, default_value = "truth")]
+        localization: String,
+        /// With `--localization amcl`: start AMCL from a uniform prior (global localisation;
+        /// the robot stays stopped until it is localised).
+        #[arg(long)]
+        global_start: bool,
     },
     /// Monte Carlo over random scenarios: success rate, collisions, docking errors, solver times.
     Batch {
@@ -53,6 +62,9 @@ enum Command {
         /// One real-time iteration per step instead of the iteration-capped SQP.
         #[arg(long)]
         rti: bool,
+        /// Robot pose and obstacles from `truth` or `amcl` (see `sim`).
+        #[arg(long, default_value = "truth")]
+        localization: String,
     },
     /// Run the simulated camera and LiDAR over random trolley poses and report the pose errors
     /// per range bin for both pipelines, with the time per estimate.
@@ -104,6 +116,20 @@ enum Command {
         #[arg(long)]
         qp_cold: bool,
     },
+    /// Drive a route through a scenario's world with noisy odometry and the simulated laser,
+    /// build the occupancy grid with scan matching and write it in the ROS map_server format
+    /// (PGM + YAML) with a PNG preview; print the IoU against the ground truth and the drift.
+    Map {
+        /// Scenario file or name (default: the airport hall).
+        #[arg(default_value = "airport_hall")]
+        scenario: String,
+        /// Write map.pgm, map.yaml and map.png here.
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Random seed (noise, odometry errors; with `random`, also the scenario).
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+    },
     /// Run randomised lift trials (with and without a trolley) and jam trials on the simulated fork.
     EvalFork {
         /// Random seed.
@@ -125,6 +151,8 @@ fn main() -> ExitCode {
         seed: 1,
         out: None,
         rti: false,
+        localization: "truth".to_owned(),
+        global_start: false,
     });
     match run(command) {
         Ok(()) => ExitCode::SUCCESS,
@@ -142,8 +170,24 @@ fn run(command: Command) -> Result<(), String> {
             seed,
             out,
             rti,
-        } => run_sim(&scenario, seed, out.as_deref(), sim_config(rti)),
-        Command::Batch { seeds, json, rti } => run_batch(&seeds, json.as_deref(), sim_config(rti)),
+            localization,
+            global_start,
+        } => {
+            let mut config = sim_config(rti, &localization)?;
+            config.estimation.global_start = global_start;
+            run_sim(&scenario, seed, out.as_deref(), config)
+        }
+        Command::Map {
+            scenario,
+            out,
+            seed,
+        } => run_map(&scenario, out.as_deref(), seed),
+        Command::Batch {
+            seeds,
+            json,
+            rti,
+            localization,
+        } => run_batch(&seeds, json.as_deref(), sim_config(rti, &localization)?),
         Command::EvalPerception {
             seed,
             trials,
@@ -385,6 +429,49 @@ fn print_fork(r: &ForkReport) {
     );
 }
 
+fn run_map(name: &str, out: Option<&std::path::Path>, seed: u64) -> Result<(), String> {
+    let scenario = load_scenario(name, seed)?;
+    let params = robot::mapping::survey::SurveyParams::default();
+    let t0 = std::time::Instant::now();
+    let s = robot::mapping::survey::survey(&scenario, &params, seed);
+    let g = s.map.geometry;
+    println!(
+        "map of {} (seed {seed}): {} x {} cells of {} m, {} scans over {:.1} m in {:.1} s{} ({:.1} s wall)",
+        scenario.name,
+        g.width,
+        g.height,
+        g.resolution,
+        s.scans,
+        s.distance,
+        s.time,
+        if s.completed {
+            ""
+        } else {
+            " (route not completed)"
+        },
+        t0.elapsed().as_secs_f64()
+    );
+    println!(
+        "  occupied-cell IoU against the ground truth: {:.3} ({} cells built, {} true)",
+        s.iou,
+        s.map.occupied_count(),
+        s.truth.occupied_count()
+    );
+    println!(
+        "  odometry drift corrected: {:.3} m at the end ({:.3} rad), {:.3} m at most",
+        s.odometry_error[0], s.odometry_yaw_error, s.odometry_error[1]
+    );
+    println!(
+        "  corrected pose error: {:.3} m at the end, {:.3} m at most; {} scans unmatched",
+        s.corrected_error[0], s.corrected_error[1], s.unmatched
+    );
+    if let Some(dir) = out {
+        let yaml = robot::mapping::io::save(&s.map, dir, "map").map_err(|e| e.to_string())?;
+        println!("wrote {} (+ map.pgm, map.png)", yaml.display());
+    }
+    Ok(())
+}
+
 fn load_scenario(name: &str, seed: u64) -> Result<Scenario, String> {
     if name == "random" {
         return Ok(Scenario::random(seed));
@@ -411,12 +498,42 @@ fn progress_bar(len: u64, template: &str) -> indicatif::ProgressBar {
     bar
 }
 
-fn sim_config(rti: bool) -> SimConfig {
+fn sim_config(rti: bool, localization: &str) -> Result<SimConfig, String> {
     let mut config = SimConfig::default();
     if rti {
         config.planner.mode = robot::control::planner::SolveMode::Rti;
     }
-    config
+    config.localization_mode = match localization {
+        "truth" => LocalizationMode::Truth,
+        "amcl" => LocalizationMode::Amcl,
+        other => return Err(format!("--localization: `truth` or `amcl`, got `{other}`")),
+    };
+    Ok(config)
+}
+
+fn print_estimation(e: &robot::sim::estimation::EstimationMetrics) {
+    println!(
+        "  AMCL: mean error {:.1} mm / {:.4} rad, max {:.1} mm, max while docking {:.1} mm; stopped (lost/blind) {} steps",
+        e.mean_position_error * 1e3,
+        e.mean_heading_error,
+        e.max_position_error * 1e3,
+        e.max_docking_error * 1e3,
+        e.lost_steps
+    );
+    if let (Some(t), Some(err)) = (e.localized_at, e.localized_error) {
+        println!(
+            "  localised (covariance below the lost thresholds) at t = {t:.1} s, error then {:.1} mm",
+            err * 1e3
+        );
+    }
+    println!(
+        "  people tracks >= 1 s old: {} samples, position error mean {:.1} mm (p95 {:.1}), velocity error mean {:.3} m/s (p95 {:.3})",
+        e.track_samples,
+        e.track_position_error * 1e3,
+        e.track_position_p95 * 1e3,
+        e.track_velocity_error,
+        e.track_velocity_p95
+    );
 }
 
 fn run_sim(
@@ -491,6 +608,9 @@ fn print_metrics(m: &Metrics) {
     );
     if !m.events.is_empty() {
         println!("  events {:?}", m.events);
+    }
+    if let Some(e) = &m.estimation {
+        print_estimation(e);
     }
 }
 
@@ -625,6 +745,39 @@ fn run_batch(seeds: &str, json: Option<&std::path::Path>, config: SimConfig) -> 
     }
     if !failures.is_empty() {
         println!("failures: {failures:?}");
+    }
+    let est: Vec<&robot::sim::estimation::EstimationMetrics> =
+        runs.iter().filter_map(|m| m.estimation.as_ref()).collect();
+    if !est.is_empty() {
+        let steps: usize = est.iter().map(|e| e.steps).sum();
+        let w = |f: fn(&robot::sim::estimation::EstimationMetrics) -> f64| {
+            est.iter().map(|e| f(e) * e.steps as f64).sum::<f64>() / steps.max(1) as f64
+        };
+        let samples: usize = est.iter().map(|e| e.track_samples).sum();
+        let tw = |f: fn(&robot::sim::estimation::EstimationMetrics) -> f64| {
+            est.iter()
+                .map(|e| f(e) * e.track_samples as f64)
+                .sum::<f64>()
+                / samples.max(1) as f64
+        };
+        let max = |f: fn(&robot::sim::estimation::EstimationMetrics) -> f64| {
+            est.iter().map(|e| f(e)).fold(0.0, f64::max)
+        };
+        println!(
+            "AMCL over {steps} steps: mean error {:.1} mm / {:.4} rad, max {:.1} mm, max while docking {:.1} mm; stopped (lost/blind) {} steps",
+            1e3 * w(|e| e.mean_position_error),
+            w(|e| e.mean_heading_error),
+            1e3 * max(|e| e.max_position_error),
+            1e3 * max(|e| e.max_docking_error),
+            est.iter().map(|e| e.lost_steps).sum::<usize>()
+        );
+        println!(
+            "people tracks >= 1 s old: {samples} samples, position error mean {:.1} mm (worst run p95 {:.1}), velocity error mean {:.3} m/s (worst run p95 {:.3})",
+            1e3 * tw(|e| e.track_position_error),
+            1e3 * max(|e| e.track_position_p95),
+            tw(|e| e.track_velocity_error),
+            max(|e| e.track_velocity_p95)
+        );
     }
     fov.clear();
     if let Some(path) = json {

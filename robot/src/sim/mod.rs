@@ -10,6 +10,8 @@
 //! - [`scenario`]: scenario files and the random generator.
 //! - [`plot`]: the SVG of a run.
 
+pub mod estimation;
+pub mod laser;
 pub mod model;
 pub mod plot;
 pub mod scenario;
@@ -40,6 +42,7 @@ use crate::perception::{
     KeypointNoise, MonoConfig, MonoEstimator, PinholeCamera, PlanarPose, SensorMount,
     SimulatedKeypoints,
 };
+use estimation::{EstimationConfig, EstimationMetrics, Estimator, LocalizationMode};
 use model::{Base, BaseParams, Localization, LocalizationParams};
 use scenario::Scenario;
 use world::{Contact, FootprintDisc, PERSON_RADIUS, TROLLEY_RADIUS, World};
@@ -65,6 +68,10 @@ pub struct SimConfig {
     pub base: BaseParams,
     /// Localisation noise.
     pub localization: LocalizationParams,
+    /// Where the mission's pose and obstacles come from (truth by default).
+    pub localization_mode: LocalizationMode,
+    /// The estimation chain of [`LocalizationMode::Amcl`].
+    pub estimation: EstimationConfig,
 }
 
 impl Default for SimConfig {
@@ -79,6 +86,8 @@ impl Default for SimConfig {
             mission: MissionConfig::default(),
             base: BaseParams::default(),
             localization: LocalizationParams::default(),
+            localization_mode: LocalizationMode::Truth,
+            estimation: EstimationConfig::default(),
         }
     }
 }
@@ -144,6 +153,8 @@ pub struct Metrics {
     pub dock_attempts: u32,
     /// Mission events by kind.
     pub events: BTreeMap<String, usize>,
+    /// Localisation and tracking figures (AMCL mode only).
+    pub estimation: Option<EstimationMetrics>,
 }
 
 /// A running simulation.
@@ -177,6 +188,9 @@ pub struct Simulation {
     solve_times: Vec<f64>,
     dock_ticks: usize,
     fov_ticks: usize,
+    estimator: Option<Box<Estimator>>,
+    stopped_since: Option<f64>,
+    localization_failed: bool,
 }
 
 impl std::fmt::Debug for Simulation {
@@ -215,6 +229,16 @@ impl Simulation {
             ..LidarModel::REFERENCE
         };
         let people = world.people.len();
+        let estimator = match config.localization_mode {
+            LocalizationMode::Truth => None,
+            LocalizationMode::Amcl => {
+                let map = crate::mapping::survey::rasterize(&world, [start.x, start.y], 0.05);
+                Some(Box::new(
+                    Estimator::new(config.estimation, &map, start, s(7))
+                        .map_err(|e| SimError::Settings(e.to_string()))?,
+                ))
+            }
+        };
         Ok(Self {
             scenario: scenario.clone(),
             world,
@@ -252,6 +276,9 @@ impl Simulation {
             solve_times: Vec::new(),
             dock_ticks: 0,
             fov_ticks: 0,
+            estimator,
+            stopped_since: None,
+            localization_failed: false,
         })
     }
 
@@ -265,6 +292,7 @@ impl Simulation {
     #[must_use]
     pub fn finished(&self) -> bool {
         matches!(self.mission.stage(), Stage::Done | Stage::Failed(_))
+            || self.localization_failed
             || self.world.time >= self.scenario.duration
     }
 
@@ -462,10 +490,31 @@ impl Simulation {
     pub fn step(&mut self) {
         let dt = self.config.control_dt;
         let t = self.world.time;
-        let loc = self.localization.read(&self.base.pose, dt);
+        let (loc, obstacles) = match self.estimator.as_mut() {
+            None => {
+                let loc = self.localization.read(&self.base.pose, dt);
+                (loc, self.laser())
+            }
+            Some(e) => {
+                let trolley = self.mission.trolley_estimate();
+                let s = e.sense(
+                    &self.world,
+                    &self.base.pose,
+                    t,
+                    self.attached,
+                    trolley,
+                    self.mission.stage(),
+                );
+                if s.stop {
+                    self.stopped_step(t, dt);
+                    return;
+                }
+                self.stopped_since = None;
+                (s.pose, s.obstacles)
+            }
+        };
         let camera = self.camera_sees(&loc);
         let lidar = self.lidar_sees(&loc);
-        let obstacles = self.laser();
         let input = MissionInput {
             t,
             pose: loc,
@@ -536,6 +585,41 @@ impl Simulation {
         });
         for (track, person) in self.people_tracks.iter_mut().zip(&self.world.people) {
             track.push(person.position);
+        }
+    }
+
+    /// A control step with the localisation lost or the scanner blind: the mission is held and
+    /// the base brakes; the run fails when it lasts too long.
+    fn stopped_step(&mut self, t: f64, dt: f64) {
+        let since = *self.stopped_since.get_or_insert(t);
+        if t - since >= self.config.estimation.lost_timeout {
+            self.localization_failed = true;
+        }
+        *self
+            .metrics
+            .events
+            .entry("LocalizationLost".to_owned())
+            .or_default() += 1;
+        self.physics([0.0, 0.0], dt);
+        let (clearance, _) = self.world.clearance(&self.footprint());
+        let p = self.base.pose;
+        self.log.push(LogEntry {
+            t,
+            pose: [p.x, p.y, p.theta],
+            stage: "stopped",
+            cmd: [0.0, 0.0],
+            clearance,
+        });
+        for (track, person) in self.people_tracks.iter_mut().zip(&self.world.people) {
+            track.push(person.position);
+        }
+    }
+
+    /// Makes AMCL forget the pose (particles uniform over the map: global localisation, as
+    /// after a kidnapping). No effect in the truth mode.
+    pub fn reset_localization(&mut self) {
+        if let Some(e) = self.estimator.as_mut() {
+            e.reset_global();
         }
     }
 
@@ -670,12 +754,14 @@ impl Simulation {
         m.failure = match stage {
             Stage::Failed(f) => Some(format!("{f:?}")),
             Stage::Done => None,
+            _ if self.localization_failed => Some("LocalizationLost".to_owned()),
             _ if self.world.time >= self.scenario.duration => Some("Timeout".to_owned()),
             _ => None,
         };
         m.time = self.world.time;
         m.success = stage == Stage::Done && m.collisions_static + m.collisions_person == 0;
         m.dock_attempts = self.mission.dock_attempts();
+        m.estimation = self.estimator.as_ref().map(|e| e.metrics());
         m.fov_kept = if self.dock_ticks > 0 {
             self.fov_ticks as f64 / self.dock_ticks as f64
         } else {

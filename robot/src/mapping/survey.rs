@@ -138,10 +138,11 @@ fn sdf(world: &World, x: f64, y: f64) -> f64 {
     static_clearance(world, x, y)
 }
 
-/// The ground-truth grid: the cells whose closed square the surface of the static world passes
-/// through (sampled at 5 x 5 points; a cell is taken when the signed distance changes sign or
-/// comes within a millimetre), restricted to what the route saw: cells within one cell of a
-/// noiseless beam end point from the true poses (`seen`).
+/// The ground-truth grid: the surface layer of the static world's rasterisation, i.e. the cells
+/// that contain obstacle material and touch free space (signed distance sampled at 5 x 5 points
+/// of the cell: below -1 mm somewhere and above -1 mm somewhere; a surface on a cell edge
+/// belongs to the cell on the obstacle side), restricted to what the route saw: cells within
+/// one cell of a noiseless beam end point from the true poses (`seen`).
 #[must_use]
 pub fn truth_map(world: &World, seen: &OccupancyGrid) -> OccupancyMap {
     let g = seen.geometry;
@@ -171,7 +172,7 @@ pub fn truth_map(world: &World, seen: &OccupancyGrid) -> OccupancyMap {
                     hi = hi.max(d);
                 }
             }
-            if lo <= 1e-3 && hi >= -1e-3 {
+            if lo < -1e-3 && hi >= -1e-3 {
                 cells[g.index(i, j)] = Cell::Occupied;
             }
         }

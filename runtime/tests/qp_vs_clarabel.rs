@@ -12,8 +12,8 @@ mod common;
 use common::{Shape, random_qp};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use runtime::qp::{OcpQp, QpSettings, QpSolver, QpStatus, WarmStart};
-use runtime::reference::solve_reference;
+use runtime::qp::{IneqDuals, OcpQp, QpBackend, QpSettings, QpSolver, QpStatus, WarmStart};
+use runtime::reference::{ClarabelQp, solve_reference};
 
 /// Settings for the comparisons: default, but complementarity `1e-11`. On degenerate QPs (an
 /// equality row written as two bounds, weakly active rows) the primal error decays only like
@@ -439,4 +439,54 @@ fn dock_shaped_qps_match_clarabel() {
         );
         assert!(primal_gap(&solver, &reference) <= 1e-5);
     }
+}
+
+/// Largest difference of the signed multipliers of two blocks, relative to `1 + |b|`.
+fn multiplier_gap<const M: usize>(a: &IneqDuals<M>, b: &IneqDuals<M>) -> f64 {
+    let (a, b) = (a.signed(), b.signed());
+    (0..M).fold(0.0, |g: f64, i| {
+        g.max((a[i] - b[i]).abs() / (1.0 + b[i].abs()))
+    })
+}
+
+/// The Clarabel backend of the SQP reports the same solution and the same multipliers of
+/// every bound and constraint (unique on nondegenerate problems) as the Riccati IPM: the SQP
+/// reads the Hessian's multipliers from either.
+#[test]
+fn clarabel_backend_reports_the_multipliers_of_the_riccati_ipm() {
+    let mut rng = ChaCha8Rng::seed_from_u64(2026);
+    let mut ipm = QpSolver::<12, 3, 2, 2, 1>::new(accurate()).expect("valid");
+    let mut clarabel =
+        <ClarabelQp<12, 3, 2, 2, 1> as QpBackend<12, 3, 2, 2, 1>>::new(accurate()).expect("valid");
+    let mut active = 0;
+    for case in 0..12 {
+        let qp: OcpQp<12, 3, 2, 2, 1> = random_qp(&mut rng, Shape::Plain);
+        assert_eq!(ipm.solve(&qp, WarmStart::Cold), QpStatus::Solved);
+        assert_eq!(
+            QpBackend::solve(&mut clarabel, &qp, WarmStart::Cold),
+            QpStatus::Solved
+        );
+        let (a, b) = (ipm.iterate(), QpBackend::iterate(&clarabel));
+        let mut gap: f64 = 0.0;
+        for k in 0..12 {
+            gap = gap
+                .max(multiplier_gap(&a.u_bounds[k], &b.u_bounds[k]))
+                .max(multiplier_gap(&a.g[k], &b.g[k]));
+            if k > 0 {
+                gap = gap.max(multiplier_gap(&a.x_bounds[k], &b.x_bounds[k]));
+            }
+            for i in 0..3 {
+                gap = gap.max((a.pi[k][i] - b.pi[k][i]).abs() / (1.0 + b.pi[k][i].abs()));
+            }
+            active += b.g[k].signed().iter().filter(|v| v.abs() > 1e-6).count();
+        }
+        gap = gap
+            .max(multiplier_gap(&a.x_n_bounds, &b.x_n_bounds))
+            .max(multiplier_gap(&a.g_n, &b.g_n));
+        assert!(gap <= 1e-4, "case {case}: multiplier gap {gap:e}");
+        let obj = QpBackend::info(&clarabel).objective;
+        assert!((ipm.info().objective - obj).abs() <= 1e-6 * obj.abs().max(1.0));
+    }
+    // The comparison covers active constraints, not only zero multipliers.
+    assert!(active > 0);
 }

@@ -31,6 +31,26 @@ pub const RETURN_TROLLEY_RADIUS: f64 = 0.55;
 /// Return stage: distance from the robot's centre to the carried trolley's centre, ahead (m).
 pub const RETURN_TROLLEY_OFFSET: f64 = 0.8;
 
+/// How the obstacle constraints of a problem are written.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Safety {
+    /// Discrete-time CBFs `h(x_{k+1}) >= (1 - OBSTACLE_RATE) h(x_k)`: the paper's formulation.
+    Cbf,
+    /// Plain distance constraints `h(x_{k+1}) >= 0` at every step (the baseline): the same
+    /// constraint with the rate 1, so that nothing limits how fast an obstacle is approached.
+    Distance,
+}
+
+impl Safety {
+    /// Decay rate of the obstacle constraints.
+    pub fn rate(self) -> f64 {
+        match self {
+            Safety::Cbf => OBSTACLE_RATE,
+            Safety::Distance => 1.0,
+        }
+    }
+}
+
 /// Which stage of the mission a problem plans.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Stage {
@@ -56,26 +76,43 @@ impl Stage {
 
     /// Name of the stage's problem for a horizon of `n` stages (`dock`, `dock_n20`).
     pub fn problem_name(self, n: usize) -> String {
+        self.variant_name(n, Safety::Cbf)
+    }
+
+    /// Name of the stage's problem for a horizon of `n` stages and the obstacle constraints
+    /// `safety` (`dock`, `dock_n20`, `dock_dist`, `return_trolley_dist_n20`).
+    pub fn variant_name(self, n: usize, safety: Safety) -> String {
         let stage = match self {
             Stage::Approach => "approach",
             Stage::Dock => "dock",
             Stage::Return => "return_trolley",
         };
+        let safety = match safety {
+            Safety::Cbf => "",
+            Safety::Distance => "_dist",
+        };
         if n == 40 {
-            stage.to_owned()
+            format!("{stage}{safety}")
         } else {
-            format!("{stage}_n{n}")
+            format!("{stage}{safety}_n{n}")
         }
     }
 }
 
-/// The problem of `stage` with horizon `n`.
+/// The problem of `stage` with horizon `n` and obstacle CBFs ([`Safety::Cbf`]).
+pub fn problem(stage: Stage, n: usize) -> Result<Ocp, OcpError> {
+    variant(stage, n, Safety::Cbf)
+}
+
+/// The problem of `stage` with horizon `n` and the obstacle constraints `safety` (the
+/// field-of-view CBF of the dock stage is the same for both).
 ///
 /// Parameters, in order: the goal `(xg, yg, thg)`, the obstacles `(xo_i, yo_i, r_i)` for
 /// `i < 8`, and for docking the trolley point `(xt, yt)`. The initial state is not a
 /// parameter: the solver fixes `x_0`.
-pub fn problem(stage: Stage, n: usize) -> Result<Ocp, OcpError> {
-    let mut b = Ocp::builder(&stage.problem_name(n));
+pub fn variant(stage: Stage, n: usize, safety: Safety) -> Result<Ocp, OcpError> {
+    let mut b = Ocp::builder(&stage.variant_name(n, safety));
+    let rate = safety.rate();
     let [px, py, th] = b.states(["px", "py", "th"])?;
     let [v, w] = b.controls(["v", "w"])?;
     let goal = b.parameters(["xg", "yg", "thg"])?;
@@ -98,11 +135,11 @@ pub fn problem(stage: Stage, n: usize) -> Result<Ocp, OcpError> {
         let tx = &px + RETURN_TROLLEY_OFFSET * c;
         let ty = &py + RETURN_TROLLEY_OFFSET * s;
         for i in 0..OBSTACLES {
-            carried_obstacle(&mut b, i, [&px, &py], [&tx, &ty])?;
+            carried_obstacle(&mut b, i, [&px, &py], [&tx, &ty], rate)?;
         }
     } else {
         for i in 0..OBSTACLES {
-            obstacle(&mut b, i, &px, &py)?;
+            obstacle(&mut b, i, &px, &py, rate)?;
         }
     }
     if stage == Stage::Dock {
@@ -120,14 +157,14 @@ pub fn problem(stage: Stage, n: usize) -> Result<Ocp, OcpError> {
     b.build()
 }
 
-fn obstacle(b: &mut OcpBuilder, i: usize, px: &Expr, py: &Expr) -> Result<(), OcpError> {
+fn obstacle(b: &mut OcpBuilder, i: usize, px: &Expr, py: &Expr, rate: f64) -> Result<(), OcpError> {
     let [xo, yo, r] = b.parameters([
         format!("xo_{i}").as_str(),
         format!("yo_{i}").as_str(),
         format!("r_{i}").as_str(),
     ])?;
     let h = cbf::obstacle_disc(px, py, &xo, &yo, &r);
-    b.cbf(&format!("obstacle_{i}"), &h, OBSTACLE_RATE, Softness::Hard)?;
+    b.cbf(&format!("obstacle_{i}"), &h, rate, Softness::Hard)?;
     Ok(())
 }
 
@@ -137,6 +174,7 @@ fn carried_obstacle(
     i: usize,
     robot: [&Expr; 2],
     trolley: [&Expr; 2],
+    rate: f64,
 ) -> Result<(), OcpError> {
     let [xo, yo, r] = b.parameters([
         format!("xo_{i}").as_str(),
@@ -144,7 +182,7 @@ fn carried_obstacle(
         format!("r_{i}").as_str(),
     ])?;
     let h = cbf::obstacle_disc(robot[0], robot[1], &xo, &yo, &(&r + RETURN_ROBOT_RADIUS));
-    b.cbf(&format!("obstacle_{i}"), &h, OBSTACLE_RATE, Softness::Hard)?;
+    b.cbf(&format!("obstacle_{i}"), &h, rate, Softness::Hard)?;
     let h = cbf::obstacle_disc(
         trolley[0],
         trolley[1],
@@ -152,29 +190,28 @@ fn carried_obstacle(
         &yo,
         &(&r + RETURN_TROLLEY_RADIUS),
     );
-    b.cbf(
-        &format!("trolley_obstacle_{i}"),
-        &h,
-        OBSTACLE_RATE,
-        Softness::Hard,
-    )?;
+    b.cbf(&format!("trolley_obstacle_{i}"), &h, rate, Softness::Hard)?;
     Ok(())
 }
 
 /// Every problem the robot uses: approach and dock for N = 40 and N = 20, and the return
-/// stage (trolley attached) for N = 20.
-pub const VARIANTS: [(Stage, usize); 5] = [
-    (Stage::Approach, 40),
-    (Stage::Dock, 40),
-    (Stage::Approach, 20),
-    (Stage::Dock, 20),
-    (Stage::Return, 20),
+/// stage (trolley attached) for N = 20, with obstacle CBFs; and the problems the planner uses
+/// (approach and dock N = 40, return N = 20) with plain distance constraints, for the baseline.
+pub const VARIANTS: [(Stage, usize, Safety); 8] = [
+    (Stage::Approach, 40, Safety::Cbf),
+    (Stage::Dock, 40, Safety::Cbf),
+    (Stage::Approach, 20, Safety::Cbf),
+    (Stage::Dock, 20, Safety::Cbf),
+    (Stage::Return, 20, Safety::Cbf),
+    (Stage::Approach, 40, Safety::Distance),
+    (Stage::Dock, 40, Safety::Distance),
+    (Stage::Return, 20, Safety::Distance),
 ];
 
 /// The problems of [`VARIANTS`], in order.
 pub fn all() -> Result<Vec<Ocp>, OcpError> {
     VARIANTS
         .iter()
-        .map(|&(stage, n)| problem(stage, n))
+        .map(|&(stage, n, safety)| variant(stage, n, safety))
         .collect()
 }

@@ -41,10 +41,29 @@ problem!(
     "Return, N = 20: carry the trolley to the return spot (two-disc footprint)."
 );
 
+problem!(
+    approach_dist,
+    "approach_dist.rs",
+    "Approach, N = 40, with plain distance constraints instead of the obstacle CBFs (baseline)."
+);
+problem!(
+    dock_dist,
+    "dock_dist.rs",
+    "Dock, N = 40, with plain distance constraints instead of the obstacle CBFs (baseline)."
+);
+problem!(
+    return_trolley_dist_n20,
+    "return_trolley_dist_n20.rs",
+    "Return, N = 20, with plain distance constraints instead of the obstacle CBFs (baseline)."
+);
+
 pub use approach::Approach;
+pub use approach_dist::ApproachDist;
 pub use approach_n20::ApproachN20;
 pub use dock::Dock;
+pub use dock_dist::DockDist;
 pub use dock_n20::DockN20;
+pub use return_trolley_dist_n20::ReturnTrolleyDistN20;
 pub use return_trolley_n20::ReturnTrolleyN20;
 
 /// Number of obstacle slots of every trolley problem (unused slots are parked far away).
@@ -56,6 +75,9 @@ const _: () = assert!(
     approach::NP == 3 + 3 * OBSTACLES
         && dock::NP == approach::NP + 2
         && return_trolley_n20::NP == approach::NP
+        && approach_dist::NP == approach::NP
+        && dock_dist::NP == dock::NP
+        && return_trolley_dist_n20::NP == approach::NP
 );
 
 /// An obstacle slot that no real obstacle uses: far away and tiny.

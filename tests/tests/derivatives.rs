@@ -244,6 +244,14 @@ fn dock_n20_kernels_match_interpreter_and_finite_differences() {
 }
 
 #[test]
+fn dock_distance_kernels_match_interpreter_and_finite_differences() {
+    check_problem::<generated::DockDist>(
+        &trolley::variant(trolley::Stage::Dock, 40, trolley::Safety::Distance).unwrap(),
+        5,
+    );
+}
+
+#[test]
 fn wrong_slice_length_is_an_error_not_a_panic() {
     let x = [0.0; 3];
     let u = [0.0; 3];

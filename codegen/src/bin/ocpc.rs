@@ -70,7 +70,7 @@ fn main() -> ExitCode {
 fn select(names: &[String]) -> Result<Vec<(Ocp, f64)>, String> {
     let known: Vec<String> = trolley::VARIANTS
         .iter()
-        .map(|&(stage, n)| stage.problem_name(n))
+        .map(|&(stage, n, safety)| stage.variant_name(n, safety))
         .collect();
     if let Some(unknown) = names.iter().find(|n| !known.contains(n)) {
         return Err(format!(
@@ -79,12 +79,13 @@ fn select(names: &[String]) -> Result<Vec<(Ocp, f64)>, String> {
         ));
     }
     let mut chosen = Vec::new();
-    for (&(stage, n), name) in trolley::VARIANTS.iter().zip(&known) {
+    for (&(stage, n, safety), name) in trolley::VARIANTS.iter().zip(&known) {
         if !names.is_empty() && !names.contains(name) {
             continue;
         }
         let start = Instant::now();
-        let ocp = trolley::problem(stage, n).map_err(|e| format!("problem `{name}`: {e}"))?;
+        let ocp =
+            trolley::variant(stage, n, safety).map_err(|e| format!("problem `{name}`: {e}"))?;
         chosen.push((ocp, start.elapsed().as_secs_f64() * 1e3));
     }
     Ok(chosen)

@@ -49,6 +49,16 @@ pub enum SolveMode {
     Rti,
 }
 
+/// How the generated problems keep the robot away from obstacles.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+pub enum Constraints {
+    /// Discrete-time obstacle CBFs `h(x_{k+1}) >= (1 - 0.3) h(x_k)` (`generated::approach`, ...).
+    Cbf,
+    /// Plain distance constraints `h(x_k) >= 0` at every step (`generated::approach_dist`, ...):
+    /// the baseline.
+    Distance,
+}
+
 /// An obstacle seen by the robot (world frame).
 #[derive(Clone, Copy, Debug, PartialEq, Serialize)]
 pub struct ObstacleDisc {
@@ -68,6 +78,8 @@ pub struct PlannerConfig {
     pub sqp: SqpSettings,
     /// Solve mode.
     pub mode: SolveMode,
+    /// Obstacle constraints of the generated problems.
+    pub constraints: Constraints,
     /// Safety margin added to every obstacle (m).
     pub margin: f64,
     /// Moving obstacles are placed where they will be after this time (s) ...
@@ -79,6 +91,10 @@ pub struct PlannerConfig {
     /// ... unless it is below this and its first control passes [`first_step_safe`] (equal to
     /// `max_violation` by default: the check is off).
     pub max_violation_first_step_checked: f64,
+    /// After a failed solve, the next (cold) solve may take this many times the SQP's
+    /// iteration limit: a cold start from standing still is feasible, but ten iterations may
+    /// not bring it back to feasibility, and the same cold solve would fail again.
+    pub retry_iterations_factor: u32,
 }
 
 impl Default for PlannerConfig {
@@ -86,12 +102,14 @@ impl Default for PlannerConfig {
         Self {
             sqp: SqpSettings::default().with_max_iter(10).with_tol(1e-5),
             mode: SolveMode::Sqp,
+            constraints: Constraints::Cbf,
             margin: 0.1,
             predict_time: 0.4,
             predict_grow: 0.45,
             max_violation: 1e-3,
             // off by default: 0.05 gave 45/50 done but one run touched a person (seeds 1..50)
             max_violation_first_step_checked: 1e-3,
+            retry_iterations_factor: 5,
         }
     }
 }
@@ -147,12 +165,24 @@ pub enum SolveOutcome {
     Failed,
 }
 
+/// The solvers of one set of generated problems.
+enum Solvers {
+    Cbf {
+        approach: Box<generated::approach::Solver>,
+        dock: Box<generated::dock::Solver>,
+        ret: Box<generated::return_trolley_n20::Solver>,
+    },
+    Distance {
+        approach: Box<generated::approach_dist::Solver>,
+        dock: Box<generated::dock_dist::Solver>,
+        ret: Box<generated::return_trolley_dist_n20::Solver>,
+    },
+}
+
 /// The NMPC planner: one boxed solver per generated problem.
 pub struct Planner {
     config: PlannerConfig,
-    approach: Box<generated::approach::Solver>,
-    dock: Box<generated::dock::Solver>,
-    ret: Box<generated::return_trolley_n20::Solver>,
+    solvers: Solvers,
     last: Option<PlanStage>,
     heading: Option<f64>,
     failures: u32,
@@ -174,11 +204,21 @@ impl Planner {
     /// # Errors
     /// The solver settings are invalid.
     pub fn new(config: PlannerConfig) -> Result<Self, SqpError> {
+        let solvers = match config.constraints {
+            Constraints::Cbf => Solvers::Cbf {
+                approach: Box::new(Sqp::new(config.sqp)?),
+                dock: Box::new(Sqp::new(config.sqp)?),
+                ret: Box::new(Sqp::new(config.sqp)?),
+            },
+            Constraints::Distance => Solvers::Distance {
+                approach: Box::new(Sqp::new(config.sqp)?),
+                dock: Box::new(Sqp::new(config.sqp)?),
+                ret: Box::new(Sqp::new(config.sqp)?),
+            },
+        };
         Ok(Self {
             config,
-            approach: Box::new(Sqp::new(config.sqp)?),
-            dock: Box::new(Sqp::new(config.sqp)?),
-            ret: Box::new(Sqp::new(config.sqp)?),
+            solvers,
             last: None,
             heading: None,
             failures: 0,
@@ -273,18 +313,33 @@ impl Planner {
             SqpStart::Cold
         };
         let config = self.config;
+        let mode = config.mode;
+        let sqp = if self.failures > 0 {
+            let max_iter = config
+                .sqp
+                .max_iter
+                .saturating_mul(config.retry_iterations_factor.max(1));
+            config.sqp.with_max_iter(max_iter)
+        } else {
+            config.sqp
+        };
         let (status, cmd, iterations, violation, slack, time) = match request.stage {
-            PlanStage::Approach => {
+            PlanStage::Approach | PlanStage::Return => {
                 let p = approach_parameters(goal, &obstacles);
-                run(&mut self.approach, &x0, &p, start, config.mode)
+                let ret = request.stage == PlanStage::Return;
+                match &mut self.solvers {
+                    Solvers::Cbf { ret: s, .. } if ret => run(s, &x0, &p, start, mode, &sqp),
+                    Solvers::Cbf { approach: s, .. } => run(s, &x0, &p, start, mode, &sqp),
+                    Solvers::Distance { ret: s, .. } if ret => run(s, &x0, &p, start, mode, &sqp),
+                    Solvers::Distance { approach: s, .. } => run(s, &x0, &p, start, mode, &sqp),
+                }
             }
             PlanStage::Dock => {
                 let p = dock_parameters(goal, &obstacles, request.target);
-                run(&mut self.dock, &x0, &p, start, config.mode)
-            }
-            PlanStage::Return => {
-                let p = approach_parameters(goal, &obstacles);
-                run(&mut self.ret, &x0, &p, start, config.mode)
+                match &mut self.solvers {
+                    Solvers::Cbf { dock, .. } => run(dock, &x0, &p, start, mode, &sqp),
+                    Solvers::Distance { dock, .. } => run(dock, &x0, &p, start, mode, &sqp),
+                }
             }
         };
         let outcome = match status {
@@ -300,7 +355,7 @@ impl Planner {
             && cmd.iter().all(|c| c.is_finite())
             && (violation <= config.max_violation
                 || (violation <= config.max_violation_first_step_checked
-                    && first_step_safe(request.stage, &x0, cmd, &obstacles)));
+                    && first_step_safe(request.stage, &x0, cmd, &obstacles, config.constraints)));
         let detail = match status {
             _ if outcome != SolveOutcome::Failed && !usable => "Violation",
             SqpStatus::Unsolved => "Unsolved",
@@ -344,16 +399,20 @@ impl Planner {
 
 /// Whether the control `u` applied for one step from `x0` keeps the discrete obstacle CBF
 /// `h(x1) >= (1 - lambda) h(x0)` of every slot (both footprint discs for the return stage), on
-/// the exact unicycle model.
+/// the exact unicycle model; with [`Constraints::Distance`], `h(x1) >= 0`.
 #[must_use]
 pub fn first_step_safe(
     stage: PlanStage,
     x0: &[f64; 3],
     u: [f64; 2],
     slots: &[[f64; 3]; OBSTACLES],
+    constraints: Constraints,
 ) -> bool {
     const DT: f64 = 0.1;
-    const RATE: f64 = 0.3;
+    let rate = match constraints {
+        Constraints::Cbf => 0.3,
+        Constraints::Distance => 1.0,
+    };
     let [x, y, th] = *x0;
     let [v, w] = u;
     let x1 = if w.abs() < 1e-9 {
@@ -380,7 +439,7 @@ pub fn first_step_safe(
                 let py = s[1] + offset * s[2].sin();
                 (px - o[0]).powi(2) + (py - o[1]).powi(2) - (o[2] + extra).powi(2)
             };
-            h(&x1) >= (1.0 - RATE) * h(x0) - 1e-9
+            h(&x1) >= (1.0 - rate) * h(x0) - 1e-9
         })
     })
 }
@@ -393,7 +452,12 @@ fn run<P: OcpProblem, const N: usize, const NU: usize, const NG: usize>(
     p: &[f64],
     start: SqpStart,
     mode: SolveMode,
+    settings: &SqpSettings,
 ) -> Outcome {
+    if sqp.settings() != settings {
+        // the settings were validated when the planner was made; only max_iter differs
+        let _ = sqp.set_settings(*settings);
+    }
     let t0 = Instant::now();
     let mut clock = || t0.elapsed().as_secs_f64();
     let status = match (mode, start) {
@@ -477,6 +541,31 @@ mod tests {
     }
 
     #[test]
+    fn distance_constraint_planner_plans_with_its_own_problems() {
+        let config = PlannerConfig {
+            constraints: Constraints::Distance,
+            ..PlannerConfig::default()
+        };
+        let mut planner = Planner::new(config).unwrap();
+        let obs = [ObstacleDisc {
+            centre: [1.5, 0.9],
+            radius: 0.3,
+            velocity: [0.0, 0.0],
+        }];
+        for stage in [PlanStage::Approach, PlanStage::Dock, PlanStage::Return] {
+            let mut r = request(&obs);
+            r.stage = stage;
+            r.target = [4.0, 0.0];
+            let plan = planner.plan(&r);
+            assert!(!plan.fallback, "{stage:?}: {plan:?}");
+            assert!(
+                plan.cmd[0] > 0.05,
+                "{stage:?} drives towards the goal: {plan:?}"
+            );
+        }
+    }
+
+    #[test]
     fn time_limit_is_enforced() {
         let config = PlannerConfig {
             sqp: SqpSettings::default().with_max_time(1e-9).with_max_iter(50),
@@ -504,13 +593,33 @@ mod first_step_tests {
             PlanStage::Approach,
             &[0.0, 0.0, 0.0],
             [-0.2, 0.0],
-            &slots
+            &slots,
+            Constraints::Cbf
         ));
         assert!(!first_step_safe(
             PlanStage::Approach,
             &[0.0, 0.0, 0.0],
             [1.0, 0.0],
-            &slots
+            &slots,
+            Constraints::Cbf
+        ));
+        // closing in at full speed breaks the CBF's decay rate but not the plain distance
+        let mut near = [PARKED_OBSTACLE; OBSTACLES];
+        near[0] = [1.0, 0.0, 0.8];
+        let (x0, u) = ([0.0, 0.0, 0.0], [1.0, 0.0]);
+        assert!(!first_step_safe(
+            PlanStage::Approach,
+            &x0,
+            u,
+            &near,
+            Constraints::Cbf
+        ));
+        assert!(first_step_safe(
+            PlanStage::Approach,
+            &x0,
+            u,
+            &near,
+            Constraints::Distance
         ));
         // carrying: the trolley 0.8 m ahead meets it first
         slots[0] = [1.6, 0.0, 0.1];
@@ -518,13 +627,15 @@ mod first_step_tests {
             PlanStage::Return,
             &[0.0, 0.0, 0.0],
             [0.6, 0.0],
-            &slots
+            &slots,
+            Constraints::Cbf
         ));
         assert!(first_step_safe(
             PlanStage::Approach,
             &[0.0, 0.0, 0.0],
             [0.6, 0.0],
-            &slots
+            &slots,
+            Constraints::Cbf
         ));
     }
 }

@@ -22,6 +22,7 @@ use serde::Serialize;
 
 use super::fork::{ForkCommand, ForkEvent, ForkFault, ForkTarget};
 use super::planner::{ObstacleDisc, Plan, PlanRequest, PlanStage, Planner, ROBOT_RADIUS};
+use super::servo::{ServoConfig, bearing_range, servo, turn_to};
 use crate::perception::PlanarPose;
 use crate::perception::filter::{
     FilterConfig, FilterError, FilterUpdate, PoseFilter, PoseMeasurement,
@@ -30,9 +31,23 @@ use crate::perception::handover::{HandoverConfig, SourceEstimate, fuse};
 use crate::perception::model::{BACK_PLANE_X, wrap_angle};
 use crate::perception::plane::EdgeState;
 
+/// What drives the base in the approach, dock and return stages.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+pub enum Controller {
+    /// The NMPC planner (goal poses from the trolley estimate, obstacles avoided).
+    Nmpc,
+    /// The visual-servoing baseline ([`super::servo`]): keep the trolley centred and drive at
+    /// it, stop at a distance; no obstacles, no trolley orientation.
+    VisualServo,
+}
+
 /// Mission settings.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize)]
 pub struct MissionConfig {
+    /// What drives the base.
+    pub controller: Controller,
+    /// Visual-servoing settings (with [`Controller::VisualServo`]).
+    pub servo: ServoConfig,
     /// Robot centre behind the trolley centre at the approach goal (m).
     pub approach_standoff: f64,
     /// Robot centre behind the trolley centre at the catch pose (m).
@@ -68,6 +83,11 @@ pub struct MissionConfig {
     pub progress: [f64; 2],
     /// Consecutive solver failures before the mission fails.
     pub max_solver_failures: u32,
+    /// A goal farther than this (m) is replaced, for the NMPC, by the point this far along the
+    /// straight line to it, with the heading of that line (approach, return and search): the
+    /// horizon cannot reach a far goal, and its terminal heading would otherwise turn the robot
+    /// away from the way (and the camera away from the trolley) long before it matters.
+    pub intermediate_goal: f64,
     /// Control period (s).
     pub dt: f64,
     /// Camera/LiDAR hand-over.
@@ -77,6 +97,8 @@ pub struct MissionConfig {
 impl Default for MissionConfig {
     fn default() -> Self {
         Self {
+            controller: Controller::Nmpc,
+            servo: ServoConfig::default(),
             approach_standoff: 2.0,
             catch_offset: 0.8,
             approach_tol_pos: 0.2,
@@ -92,8 +114,9 @@ impl Default for MissionConfig {
             moved_far: 0.5,
             backoff: [-0.15, 2.5],
             max_dock_attempts: 3,
-            progress: [30.0, 0.3],
+            progress: [60.0, 0.3],
             max_solver_failures: 30,
+            intermediate_goal: 3.0,
             dt: 0.1,
             handover: HandoverConfig::default(),
         }
@@ -404,6 +427,11 @@ impl Mission {
         goal: &PlanarPose,
         target: [f64; 2],
     ) -> ([f64; 2], Option<Plan>) {
+        let goal = &if stage == PlanStage::Dock {
+            *goal
+        } else {
+            intermediate_goal(&input.pose, goal, self.config.intermediate_goal)
+        };
         let plan = self.planner.plan(&PlanRequest {
             stage,
             x0: [input.pose.x, input.pose.y, input.pose.theta],
@@ -457,6 +485,9 @@ impl Mission {
                             PlanarPose::new(input.pose.x + s * dx, input.pose.y + s * dy, th);
                         if d < 3.5 && wrap_angle(th - input.pose.theta).abs() < 0.2 {
                             cmd = [0.0, 0.5];
+                        } else if c.controller == Controller::VisualServo {
+                            cmd =
+                                servo(&c.servo, &input.pose, [h.x, h.y], [3.0, c.servo.speed, 1.0]);
                         } else {
                             (cmd, plan) = self.drive(PlanStage::Approach, input, &goal, [0.0, 0.0]);
                         }
@@ -467,6 +498,25 @@ impl Mission {
             Stage::Approach => match estimate {
                 None => self.enter(Stage::Search, t),
                 Some(_) if lost => self.enter(Stage::Failed(Failure::TargetLost), t),
+                Some(e) if c.controller == Controller::VisualServo => {
+                    // keep the trolley centred, stop at the stand-off distance from it
+                    let centre = [e.pose.x, e.pose.y];
+                    let (bearing, range) = bearing_range(&input.pose, centre);
+                    let d = (range - c.approach_standoff).abs();
+                    if d < c.approach_tol_pos && bearing.abs() < c.approach_tol_yaw {
+                        self.enter(Stage::Dock, t);
+                    } else if self.stalled(t, d) {
+                        self.enter(Stage::Failed(Failure::GoalUnreachable), t);
+                    } else {
+                        let s = &c.servo;
+                        cmd = servo(
+                            s,
+                            &input.pose,
+                            centre,
+                            [c.approach_standoff, s.speed, s.slow_down],
+                        );
+                    }
+                }
                 Some(e) => {
                     let goal = self.approach_goal(&e.pose);
                     let d = (goal.x - input.pose.x).hypot(goal.y - input.pose.y);
@@ -498,8 +548,18 @@ impl Mission {
                             self.event = Some(MissionEvent::TrolleyMoved);
                         }
                         let goal = self.catch_pose(&e.pose);
-                        let d = goal.distance(&input.pose);
-                        let yaw = goal.heading_error(&input.pose).abs();
+                        let back = e.pose.compose(&PlanarPose::new(BACK_PLANE_X, 0.0, 0.0));
+                        // the servo's own errors: the back plane centred, at the catch range
+                        let servo_stop = c.catch_offset + BACK_PLANE_X;
+                        let (d, yaw) = if c.controller == Controller::VisualServo {
+                            let (bearing, range) = bearing_range(&input.pose, [back.x, back.y]);
+                            ((range - servo_stop).abs(), bearing.abs())
+                        } else {
+                            (
+                                goal.distance(&input.pose),
+                                goal.heading_error(&input.pose).abs(),
+                            )
+                        };
                         let inside = d < c.dock_tol_pos && yaw < c.dock_tol_yaw;
                         let settled = inside && input.speed.abs() < c.dock_settle_speed;
                         let late = t - self.stage_since > c.dock_timeout;
@@ -519,9 +579,14 @@ impl Mission {
                             }
                         }
                         if self.stage == Stage::Dock {
-                            let back = e.pose.compose(&PlanarPose::new(BACK_PLANE_X, 0.0, 0.0));
-                            (cmd, plan) =
-                                self.drive(PlanStage::Dock, input, &goal, [back.x, back.y]);
+                            if c.controller == Controller::VisualServo {
+                                let s = &c.servo;
+                                let how = [servo_stop, s.dock_speed, s.dock_slow_down];
+                                cmd = servo(s, &input.pose, [back.x, back.y], how);
+                            } else {
+                                (cmd, plan) =
+                                    self.drive(PlanStage::Dock, input, &goal, [back.x, back.y]);
+                            }
                         }
                     }
                 }
@@ -565,6 +630,16 @@ impl Mission {
                 let yaw = goal.heading_error(&input.pose).abs();
                 if d < c.return_tol[0] && yaw < c.return_tol[1] {
                     self.enter(Stage::Release, t);
+                } else if c.controller == Controller::VisualServo {
+                    // straight to the spot, then turn in place; no obstacles
+                    if self.stalled(t, d) {
+                        self.enter(Stage::Failed(Failure::GoalUnreachable), t);
+                    } else if d < c.return_tol[0] {
+                        cmd = turn_to(&c.servo, &input.pose, goal.theta);
+                    } else {
+                        let speed = c.servo.speed.min(0.6);
+                        cmd = servo(&c.servo, &input.pose, [goal.x, goal.y], [0.0, speed, 1.0]);
+                    }
                 } else if self.goal_blocked(&goal, input.obstacles) || self.stalled(t, d) {
                     self.enter(Stage::Failed(Failure::GoalUnreachable), t);
                 } else {
@@ -601,6 +676,19 @@ impl Mission {
             ForkCommand::Lower
         });
     }
+}
+
+/// The NMPC's goal on the way from `pose` to `goal`: `goal` itself within `reach` metres,
+/// otherwise the point `reach` metres along the straight line to it, heading along the line.
+#[must_use]
+pub fn intermediate_goal(pose: &PlanarPose, goal: &PlanarPose, reach: f64) -> PlanarPose {
+    let (dx, dy) = (goal.x - pose.x, goal.y - pose.y);
+    let d = dx.hypot(dy);
+    if !(d > reach && reach > 0.0) {
+        return *goal;
+    }
+    let s = reach / d;
+    PlanarPose::new(pose.x + s * dx, pose.y + s * dy, dy.atan2(dx))
 }
 
 #[cfg(test)]
@@ -760,6 +848,53 @@ mod tests {
         i.t = 0.1;
         m.step(&i);
         assert_eq!(m.stage(), Stage::Failed(Failure::GoalUnreachable));
+    }
+
+    #[test]
+    fn far_goals_are_replaced_by_a_reachable_one_on_the_way() {
+        let pose = PlanarPose::new(0.0, 0.0, 0.0);
+        let far = PlanarPose::new(0.0, 10.0, -2.0);
+        let g = intermediate_goal(&pose, &far, 3.0);
+        assert!(g.x.abs() < 1e-12 && (g.y - 3.0).abs() < 1e-12, "{g:?}");
+        assert!((g.theta - std::f64::consts::FRAC_PI_2).abs() < 1e-12);
+        let near = PlanarPose::new(1.0, 2.0, -2.0);
+        assert_eq!(intermediate_goal(&pose, &near, 3.0), near);
+        let bad = PlanarPose::new(f64::NAN, 0.0, 0.0);
+        assert!(intermediate_goal(&pose, &bad, 3.0).x.is_nan());
+        // the mission drives forward towards a far trolley (not backwards into its heading)
+        let mut m = mission(MissionConfig::default());
+        let trolley = PlanarPose::new(12.0, 0.0, std::f64::consts::PI);
+        m.step(&input(0.0, pose, Some(trolley)));
+        let out = m.step(&input(0.1, pose, Some(trolley)));
+        assert_eq!(out.stage, Stage::Approach);
+        assert!(out.cmd[0] > 0.5, "{out:?}");
+    }
+
+    #[test]
+    fn visual_servoing_drives_at_the_trolley_ignoring_obstacles() {
+        let config = MissionConfig {
+            controller: Controller::VisualServo,
+            ..MissionConfig::default()
+        };
+        let mut m = mission(config);
+        let start = PlanarPose::new(0.0, 0.0, 0.0);
+        let blocking = [ObstacleDisc {
+            centre: [2.0, 0.0],
+            radius: 0.4,
+            velocity: [0.0, 0.0],
+        }];
+        let mut i = input(0.0, start, Some(TROLLEY));
+        i.obstacles = &blocking;
+        m.step(&i);
+        i.t = 0.1;
+        let out = m.step(&i);
+        assert_eq!(out.stage, Stage::Approach);
+        assert!(out.plan.is_none(), "no NMPC: {out:?}");
+        assert!(out.cmd[0] > 0.5 && out.cmd[1].abs() < 0.05, "{out:?}");
+        // at the stand-off distance, facing the trolley: docking starts
+        let standoff = PlanarPose::new(TROLLEY.x - 2.0, 0.0, 0.0);
+        let out = m.step(&input(0.2, standoff, Some(TROLLEY)));
+        assert_eq!(out.stage, Stage::Dock);
     }
 
     #[test]

@@ -1,9 +1,10 @@
-//! Control: the fork controller and its simulated plant, the mission state machine and the
-//! NMPC planner.
+//! Control: the fork controller and its simulated plant, the mission state machine, the
+//! NMPC planner and the visual-servoing baseline.
 
 pub mod fork;
 pub mod mission;
 pub mod planner;
+pub mod servo;
 
 pub use fork::{
     ForkCommand, ForkConfig, ForkConfigError, ForkController, ForkEvent, ForkFault, ForkGeometry,

@@ -9,6 +9,7 @@ use robot::eval::{
     BinStats, EstimatorStats, ForkReport, PerceptionEvalOptions, PerceptionReport, dump_json,
     eval_fork, eval_perception,
 };
+use robot::sim::method::Method;
 use robot::sim::scenario::Scenario;
 use robot::sim::{Metrics, SimConfig, Simulation};
 use robot::solve::{Horizon, SolveRecord, median, quantile, solve_instances, workspace_sizes};
@@ -41,6 +42,10 @@ enum Command {
         /// One real-time iteration per step instead of the iteration-capped SQP.
         #[arg(long)]
         rti: bool,
+        /// Method: `cbf` (NMPC with obstacle CBFs), `distance` (NMPC with plain distance
+        /// constraints) or `servo` (visual servoing, no obstacle model).
+        #[arg(long, default_value = "cbf")]
+        method: String,
     },
     /// Monte Carlo over random scenarios: success rate, collisions, docking errors, solver times.
     Batch {
@@ -53,6 +58,13 @@ enum Command {
         /// One real-time iteration per step instead of the iteration-capped SQP.
         #[arg(long)]
         rti: bool,
+        /// Also run the baselines (NMPC with distance constraints, visual servoing) on the same
+        /// scenarios and seeds, and print the comparison.
+        #[arg(long)]
+        baselines: bool,
+        /// Run only this method (`cbf`, `distance`, `servo`) instead.
+        #[arg(long, conflicts_with = "baselines")]
+        method: Option<String>,
     },
     /// Run the simulated camera and LiDAR over random trolley poses and report the pose errors
     /// per range bin for both pipelines, with the time per estimate.
@@ -125,6 +137,7 @@ fn main() -> ExitCode {
         seed: 1,
         out: None,
         rti: false,
+        method: "cbf".to_owned(),
     });
     match run(command) {
         Ok(()) => ExitCode::SUCCESS,
@@ -142,8 +155,25 @@ fn run(command: Command) -> Result<(), String> {
             seed,
             out,
             rti,
-        } => run_sim(&scenario, seed, out.as_deref(), sim_config(rti)),
-        Command::Batch { seeds, json, rti } => run_batch(&seeds, json.as_deref(), sim_config(rti)),
+            method,
+        } => {
+            let config = Method::parse(&method)?.configure(sim_config(rti));
+            run_sim(&scenario, seed, out.as_deref(), config)
+        }
+        Command::Batch {
+            seeds,
+            json,
+            rti,
+            baselines,
+            method,
+        } => {
+            let methods = match (baselines, method) {
+                (_, Some(m)) => vec![Method::parse(&m)?],
+                (true, None) => Method::ALL.to_vec(),
+                (false, None) => vec![Method::Cbf],
+            };
+            run_batch(&seeds, json.as_deref(), sim_config(rti), &methods)
+        }
         Command::EvalPerception {
             seed,
             trials,
@@ -512,28 +542,118 @@ fn parse_seeds(s: &str) -> Result<std::ops::Range<u64>, String> {
     Ok(a..b)
 }
 
-fn run_batch(seeds: &str, json: Option<&std::path::Path>, config: SimConfig) -> Result<(), String> {
+fn run_batch(
+    seeds: &str,
+    json: Option<&std::path::Path>,
+    config: SimConfig,
+    methods: &[Method],
+) -> Result<(), String> {
     let range = parse_seeds(seeds)?;
-    let bar = progress_bar(
-        range.end - range.start,
-        "{spinner} [{elapsed_precise}] {bar:40} {pos}/{len} runs {msg}",
-    );
-    let mut runs = Vec::new();
-    let mut all_times = Vec::new();
-    for seed in range.clone() {
-        let scenario = Scenario::random(seed);
-        let mut sim = Simulation::new(&scenario, config, seed).map_err(|e| e.to_string())?;
-        let m = sim.run(|_| {});
-        all_times.extend(sim.solve_times().iter().map(|t| t * 1e3));
-        bar.set_message(format!(
-            "last: {} {}",
-            m.scenario,
-            if m.success { "ok" } else { "FAILED" }
-        ));
-        bar.inc(1);
-        runs.push(m);
+    let mut results = Vec::new();
+    for &method in methods {
+        let config = method.configure(config);
+        let bar = progress_bar(
+            range.end - range.start,
+            "{spinner} [{elapsed_precise}] {bar:40} {pos}/{len} runs {msg}",
+        );
+        let mut runs = Vec::new();
+        let mut all_times = Vec::new();
+        for seed in range.clone() {
+            let scenario = Scenario::random(seed);
+            let mut sim = Simulation::new(&scenario, config, seed).map_err(|e| e.to_string())?;
+            let m = sim.run(|_| {});
+            all_times.extend(sim.solve_times().iter().map(|t| t * 1e3));
+            bar.set_message(format!(
+                "{}: last {} {}",
+                method.name(),
+                m.scenario,
+                if m.success { "ok" } else { "FAILED" }
+            ));
+            bar.inc(1);
+            runs.push(m);
+        }
+        bar.finish_and_clear();
+        println!("== method {}", method.name());
+        print_batch(seeds, &runs, &mut all_times);
+        results.push((method, runs));
     }
-    bar.finish_and_clear();
+    if results.len() > 1 {
+        println!();
+        print_comparison(&results);
+    }
+    if let Some(path) = json {
+        let text = if let [(_, runs)] = results.as_slice() {
+            serde_json::to_string_pretty(runs)
+        } else {
+            let by_method: std::collections::BTreeMap<&str, &Vec<Metrics>> =
+                results.iter().map(|(m, r)| (m.name(), r)).collect();
+            serde_json::to_string_pretty(&by_method)
+        }
+        .map_err(|e| e.to_string())?;
+        fs::write(path, text).map_err(|e| format!("{}: {e}", path.display()))?;
+    }
+    Ok(())
+}
+
+/// One row per method: success, collisions, clearance, docking error, mean time per stage.
+fn print_comparison(results: &[(Method, Vec<Metrics>)]) {
+    println!(
+        "| method | success | runs with a collision | min clearance m (worst / median) | docking error mm, rad (median / max) | mean s: approach / dock / return (runs reaching it) |"
+    );
+    println!("|---|---|---|---|---|---|");
+    for (method, runs) in results {
+        let n = runs.len();
+        let ok = runs.iter().filter(|m| m.success).count();
+        let collided = runs
+            .iter()
+            .filter(|m| m.collisions_static + m.collisions_person > 0)
+            .count();
+        let mut clear: Vec<f64> = runs.iter().map(|m| m.min_clearance).collect();
+        let mut dock_p: Vec<f64> = runs
+            .iter()
+            .filter_map(|m| m.docking_error.map(|d| d[0] * 1e3))
+            .collect();
+        let mut dock_y: Vec<f64> = runs
+            .iter()
+            .filter_map(|m| m.docking_error.map(|d| d[1]))
+            .collect();
+        let stage = |name: &str| {
+            let t: Vec<f64> = runs
+                .iter()
+                .filter_map(|m| m.stage_time.get(name).copied())
+                .collect();
+            if t.is_empty() {
+                "-".to_owned()
+            } else {
+                format!("{:.1}", t.iter().sum::<f64>() / t.len() as f64)
+            }
+        };
+        let dock = if dock_p.is_empty() {
+            "- (no catch)".to_owned()
+        } else {
+            format!(
+                "{:.1} / {:.1}, {:.4} / {:.4} ({} catches)",
+                median(&mut dock_p),
+                quantile(&mut dock_p, 1.0),
+                median(&mut dock_y),
+                quantile(&mut dock_y, 1.0),
+                dock_p.len()
+            )
+        };
+        println!(
+            "| {} | {ok}/{n} ({:.0} %) | {collided} | {:.3} / {:.3} | {dock} | {} / {} / {} |",
+            method.name(),
+            100.0 * ok as f64 / n.max(1) as f64,
+            quantile(&mut clear, 0.0),
+            median(&mut clear),
+            stage("approach"),
+            stage("dock"),
+            stage("return"),
+        );
+    }
+}
+
+fn print_batch(seeds: &str, runs: &[Metrics], all_times: &mut [f64]) {
     println!(
         "{:<12} {:>7} {:>8} {:>6} {:>9} {:>9} {:>7} {:>8} {:>8}  failure",
         "scenario",
@@ -546,7 +666,7 @@ fn run_batch(seeds: &str, json: Option<&std::path::Path>, config: SimConfig) -> 
         "clear m",
         "p99 ms"
     );
-    for m in &runs {
+    for m in runs {
         let (p, y) = m
             .docking_error
             .map_or((f64::NAN, f64::NAN), |[p, y]| (p * 1e3, y));
@@ -582,7 +702,7 @@ fn run_batch(seeds: &str, json: Option<&std::path::Path>, config: SimConfig) -> 
         .iter()
         .filter(|m| m.docking_error.is_some_and(|[p, y]| p <= 0.02 && y <= 0.02))
         .count();
-    let mut fov: Vec<f64> = runs
+    let fov: Vec<f64> = runs
         .iter()
         .map(|m| m.fov_kept)
         .filter(|f| f.is_finite())
@@ -613,12 +733,12 @@ fn run_batch(seeds: &str, json: Option<&std::path::Path>, config: SimConfig) -> 
     );
     println!(
         "solver time over all steps: median {:.2} ms, p99 {:.2} ms, max {:.2} ms (control period 100 ms)",
-        median(&mut all_times),
-        quantile(&mut all_times, 0.99),
-        quantile(&mut all_times, 1.0)
+        median(all_times),
+        quantile(all_times, 0.99),
+        quantile(all_times, 1.0)
     );
     let mut failures: std::collections::BTreeMap<String, usize> = std::collections::BTreeMap::new();
-    for m in &runs {
+    for m in runs {
         if let Some(f) = &m.failure {
             *failures.entry(f.clone()).or_default() += 1;
         }
@@ -626,10 +746,4 @@ fn run_batch(seeds: &str, json: Option<&std::path::Path>, config: SimConfig) -> 
     if !failures.is_empty() {
         println!("failures: {failures:?}");
     }
-    fov.clear();
-    if let Some(path) = json {
-        let text = serde_json::to_string_pretty(&runs).map_err(|e| e.to_string())?;
-        fs::write(path, text).map_err(|e| format!("{}: {e}", path.display()))?;
-    }
-    Ok(())
 }

@@ -9,7 +9,9 @@
 //! - [`model`]: the base and the localisation.
 //! - [`scenario`]: scenario files and the random generator.
 //! - [`plot`]: the SVG of a run.
+//! - [`method`]: the compared methods (CBF NMPC, distance-constraint NMPC, visual servoing).
 
+pub mod method;
 pub mod model;
 pub mod plot;
 pub mod scenario;

@@ -204,16 +204,17 @@ impl Planner {
     /// # Errors
     /// The solver settings are invalid.
     pub fn new(config: PlannerConfig) -> Result<Self, SqpError> {
+        let s = config.sqp;
         let solvers = match config.constraints {
             Constraints::Cbf => Solvers::Cbf {
-                approach: Box::new(Sqp::new(config.sqp)?),
-                dock: Box::new(Sqp::new(config.sqp)?),
-                ret: Box::new(Sqp::new(config.sqp)?),
+                approach: boxed(|| Sqp::new(s))?,
+                dock: boxed(|| Sqp::new(s))?,
+                ret: boxed(|| Sqp::new(s))?,
             },
             Constraints::Distance => Solvers::Distance {
-                approach: Box::new(Sqp::new(config.sqp)?),
-                dock: Box::new(Sqp::new(config.sqp)?),
-                ret: Box::new(Sqp::new(config.sqp)?),
+                approach: boxed(|| Sqp::new(s))?,
+                dock: boxed(|| Sqp::new(s))?,
+                ret: boxed(|| Sqp::new(s))?,
             },
         };
         Ok(Self {
@@ -442,6 +443,13 @@ pub fn first_step_safe(
             h(&x1) >= (1.0 - rate) * h(x0) - 1e-9
         })
     })
+}
+
+/// A solver made in its own stack frame and moved to the heap: the solvers are a few hundred
+/// kilobytes each, and six temporaries in one frame overflow a test thread's stack.
+#[inline(never)]
+fn boxed<T>(make: impl FnOnce() -> Result<T, SqpError>) -> Result<Box<T>, SqpError> {
+    Ok(Box::new(make()?))
 }
 
 type Outcome = (SqpStatus, [f64; 2], u32, f64, f64, f64);

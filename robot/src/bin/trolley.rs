@@ -41,6 +41,10 @@ enum Command {
         /// One real-time iteration per step instead of the iteration-capped SQP.
         #[arg(long)]
         rti: bool,
+        /// The camera's keypoint source: `geometric` (projected model + noise) or `learned`
+        /// (rendered images through the shipped networks).
+        #[arg(long, default_value = "geometric")]
+        keypoints: String,
     },
     /// Monte Carlo over random scenarios: success rate, collisions, docking errors, solver times.
     Batch {
@@ -53,6 +57,10 @@ enum Command {
         /// One real-time iteration per step instead of the iteration-capped SQP.
         #[arg(long)]
         rti: bool,
+        /// The camera's keypoint source: `geometric` (projected model + noise) or `learned`
+        /// (rendered images through the shipped networks).
+        #[arg(long, default_value = "geometric")]
+        keypoints: String,
     },
     /// Run the simulated camera and LiDAR over random trolley poses and report the pose errors
     /// per range bin for both pipelines, with the time per estimate.
@@ -78,6 +86,10 @@ enum Command {
         /// Write every monocular case (inputs, truth, estimates) as JSON here.
         #[arg(long)]
         dump: Option<PathBuf>,
+        /// Rendered scenes (3-8 m) for the learned-versus-geometric mono chain, and the size of
+        /// the held-out detector and keypoint sets (0: skip; feature `learned`).
+        #[arg(long, default_value_t = 200)]
+        learned_trials: usize,
     },
     /// Solve every instance of an instance file (the format of `shared/bench/instances.json`)
     /// with the generated NMPC solvers from the reference cold start.
@@ -104,6 +116,34 @@ enum Command {
         #[arg(long)]
         qp_cold: bool,
     },
+    /// Train the learned detector or keypoint network on freshly rendered synthetic images
+    /// (feature `learned`); prints the held-out validation as it goes.
+    #[cfg(feature = "learned")]
+    Train {
+        /// `detector` or `keypoints`.
+        network: String,
+        /// Optimiser steps (default: 800 for the detector, 900 for the keypoints).
+        #[arg(long)]
+        steps: Option<usize>,
+        /// Seed of the training images and batches.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Rendered training samples (default: 1200 images / 1500 crops).
+        #[arg(long)]
+        samples: Option<usize>,
+        /// Samples per step (default: 8 images / 12 crops).
+        #[arg(long)]
+        batch: Option<usize>,
+        /// Held-out samples validated during training.
+        #[arg(long)]
+        validation: Option<usize>,
+        /// Start from these weights instead of a random initialisation.
+        #[arg(long)]
+        init: Option<PathBuf>,
+        /// Write `detector.safetensors` / `keypoints.safetensors` here.
+        #[arg(long, default_value = "robot/weights")]
+        out: PathBuf,
+    },
     /// Run randomised lift trials (with and without a trolley) and jam trials on the simulated fork.
     EvalFork {
         /// Random seed.
@@ -125,6 +165,7 @@ fn main() -> ExitCode {
         seed: 1,
         out: None,
         rti: false,
+        keypoints: "geometric".to_owned(),
     });
     match run(command) {
         Ok(()) => ExitCode::SUCCESS,
@@ -142,8 +183,19 @@ fn run(command: Command) -> Result<(), String> {
             seed,
             out,
             rti,
-        } => run_sim(&scenario, seed, out.as_deref(), sim_config(rti)),
-        Command::Batch { seeds, json, rti } => run_batch(&seeds, json.as_deref(), sim_config(rti)),
+            keypoints,
+        } => run_sim(
+            &scenario,
+            seed,
+            out.as_deref(),
+            sim_config(rti, &keypoints)?,
+        ),
+        Command::Batch {
+            seeds,
+            json,
+            rti,
+            keypoints,
+        } => run_batch(&seeds, json.as_deref(), sim_config(rti, &keypoints)?),
         Command::EvalPerception {
             seed,
             trials,
@@ -152,6 +204,7 @@ fn run(command: Command) -> Result<(), String> {
             lidar_trials,
             json,
             dump,
+            learned_trials,
         } => {
             if !(sigma.is_finite() && sigma >= 0.0) {
                 return Err(format!(
@@ -173,6 +226,12 @@ fn run(command: Command) -> Result<(), String> {
             let mut cases = Vec::new();
             let report = eval_perception(&opts, &mut cases);
             print_perception(&report);
+            #[cfg(feature = "learned")]
+            if learned_trials > 0 {
+                print_learned(seed, learned_trials)?;
+            }
+            #[cfg(not(feature = "learned"))]
+            let _ = learned_trials;
             if let Some(path) = json {
                 let text = serde_json::to_string_pretty(&report).map_err(|e| e.to_string())?;
                 fs::write(&path, text).map_err(|e| format!("{}: {e}", path.display()))?;
@@ -220,6 +279,28 @@ fn run(command: Command) -> Result<(), String> {
             }
             Ok(())
         }
+        #[cfg(feature = "learned")]
+        Command::Train {
+            network,
+            steps,
+            seed,
+            samples,
+            batch,
+            validation,
+            init,
+            out,
+        } => run_train(
+            &network,
+            &TrainArgs {
+                steps,
+                seed,
+                samples,
+                batch,
+                validation,
+                init,
+            },
+            &out,
+        ),
         Command::EvalFork { seed, trials, json } => {
             let report = eval_fork(seed, trials);
             print_fork(&report);
@@ -411,12 +492,181 @@ fn progress_bar(len: u64, template: &str) -> indicatif::ProgressBar {
     bar
 }
 
-fn sim_config(rti: bool) -> SimConfig {
-    let mut config = SimConfig::default();
+#[cfg(feature = "learned")]
+fn print_learned(seed: u64, trials: usize) -> Result<(), String> {
+    use robot::perception::learned::{LearnedChain, eval::compare_sources, train};
+    use robot::perception::render::SceneSampler;
+    let chain = LearnedChain::shipped().map_err(|e| e.to_string())?;
+    let det_set =
+        train::detector_samples(&SceneSampler::default(), train::HELD_OUT_SEED, trials, 2);
+    let det = train::evaluate_detector(
+        &chain.detector,
+        &det_set,
+        [1.0, 8.0],
+        chain.config.min_detection,
+    )
+    .map_err(|e| e.to_string())?;
+    let kp_sampler = SceneSampler {
+        range: [1.5, 10.0],
+        ..SceneSampler::default()
+    };
+    let kp_set = train::keypoint_samples(&kp_sampler, train::HELD_OUT_SEED, trials, true, 2);
+    let kp = train::evaluate_keypoints(&chain.keypoints, &kp_set).map_err(|e| e.to_string())?;
+    println!();
+    println!(
+        "LEARNED, held-out synthetic sets of {trials} | detector recall@IoU0.5 (1-8 m) {:.3} over {} images, mean IoU {:.3}, false positives {:.3} over {} empty images",
+        det.recall, det.positives, det.mean_iou, det.false_positive_rate, det.empties
+    );
+    println!(
+        " keypoints (crops 64x64): mean error {:.2} px, {:.1} % within 3 px, visible only {:.2} px, {:.1} full-image px over {} keypoints",
+        kp.mean_px,
+        100.0 * kp.within_3px,
+        kp.mean_visible_px,
+        kp.mean_full_px,
+        kp.keypoints
+    );
+    let both = compare_sources(&chain, seed, trials, [3.0, 8.0]).map_err(|e| e.to_string())?;
+    println!(
+        "MONO CHAIN on rendered scenes, 3-8 m, random yaw, people and boxes | {trials} scenes"
+    );
+    for s in &both {
+        println!(
+            " {:<42} mean {:.3} m / {:.3} rad, median {:.3} m / {:.3} rad, failures {} ({:.1} %), {:.1} keypoints used{}",
+            s.name,
+            s.mean_pos,
+            s.mean_yaw,
+            s.median_pos,
+            s.median_yaw,
+            s.failures,
+            100.0 * s.failures as f64 / s.trials.max(1) as f64,
+            s.mean_keypoints,
+            if s.mean_ms > 0.0 {
+                format!(", inference {:.1} ms per frame", s.mean_ms)
+            } else {
+                String::new()
+            }
+        );
+    }
+    Ok(())
+}
+
+#[cfg(feature = "learned")]
+struct BarMonitor(indicatif::ProgressBar);
+
+#[cfg(feature = "learned")]
+impl robot::perception::learned::train::TrainMonitor for BarMonitor {
+    fn message(&mut self, text: &str) {
+        if self.0.is_hidden() {
+            eprintln!("{text}");
+        } else {
+            self.0.println(text);
+        }
+    }
+    fn step(&mut self, _step: usize, loss: f64) {
+        self.0.set_message(format!("loss {loss:.4}"));
+        self.0.inc(1);
+    }
+}
+
+#[cfg(feature = "learned")]
+#[cfg(feature = "learned")]
+struct TrainArgs {
+    steps: Option<usize>,
+    seed: u64,
+    samples: Option<usize>,
+    batch: Option<usize>,
+    validation: Option<usize>,
+    init: Option<PathBuf>,
+}
+
+#[cfg(feature = "learned")]
+fn run_train(network: &str, args: &TrainArgs, out: &std::path::Path) -> Result<(), String> {
+    let TrainArgs {
+        steps,
+        seed,
+        samples,
+        batch,
+        validation,
+        ref init,
+    } = *args;
+    use robot::perception::learned::{DETECTOR_FILE, KEYPOINTS_FILE, train};
+    let mut cfg = match network {
+        "detector" => train::TrainConfig::detector(),
+        "keypoints" => train::TrainConfig::keypoints(),
+        other => {
+            return Err(format!(
+                "train: unknown network `{other}` (detector or keypoints)"
+            ));
+        }
+    };
+    cfg.seed = seed;
+    if let Some(s) = steps {
+        cfg.steps = s;
+    }
+    if let Some(s) = samples {
+        cfg.samples = s;
+    }
+    if let Some(b) = batch {
+        cfg.batch = b;
+    }
+    if let Some(v) = validation {
+        cfg.validation = v;
+    }
+    if cfg.steps == 0 || cfg.samples == 0 || cfg.batch == 0 {
+        return Err("train: --steps, --samples and --batch must be positive".into());
+    }
+    cfg.validate_every = cfg.validate_every.min(cfg.steps);
+    let bar = progress_bar(
+        cfg.steps as u64,
+        "{elapsed_precise} [{bar:40}] {pos}/{len} steps, {msg} (eta {eta})",
+    );
+    let mut monitor = BarMonitor(bar.clone());
+    let start = std::time::Instant::now();
+    if network == "detector" {
+        let path = out.join(DETECTOR_FILE);
+        let m = train::train_detector(&cfg, init.as_deref(), &path, &mut monitor)
+            .map_err(|e| e.to_string())?;
+        bar.finish();
+        println!(
+            "detector: {} steps in {:.0} s, held-out recall@IoU0.5 (1-8 m) {:.3} over {} images, mean IoU {:.3}, false positives {:.3} over {} empty images -> {}",
+            cfg.steps,
+            start.elapsed().as_secs_f64(),
+            m.recall,
+            m.positives,
+            m.mean_iou,
+            m.false_positive_rate,
+            m.empties,
+            path.display()
+        );
+    } else {
+        let path = out.join(KEYPOINTS_FILE);
+        let m = train::train_keypoints(&cfg, init.as_deref(), &path, &mut monitor)
+            .map_err(|e| e.to_string())?;
+        bar.finish();
+        println!(
+            "keypoints: {} steps in {:.0} s, held-out mean error {:.2} crop px ({:.2} visible only, {:.1} full-image px), {:.1} % within 3 px over {} keypoints -> {}",
+            cfg.steps,
+            start.elapsed().as_secs_f64(),
+            m.mean_px,
+            m.mean_visible_px,
+            m.mean_full_px,
+            100.0 * m.within_3px,
+            m.keypoints,
+            path.display()
+        );
+    }
+    Ok(())
+}
+
+fn sim_config(rti: bool, keypoints: &str) -> Result<SimConfig, String> {
+    let mut config = SimConfig {
+        keypoints: keypoints.parse()?,
+        ..SimConfig::default()
+    };
     if rti {
         config.planner.mode = robot::control::planner::SolveMode::Rti;
     }
-    config
+    Ok(config)
 }
 
 fn run_sim(

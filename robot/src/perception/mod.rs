@@ -8,10 +8,13 @@ pub mod camera;
 pub mod epnp;
 pub mod filter;
 pub mod handover;
+#[cfg(feature = "learned")]
+pub mod learned;
 pub mod lidar;
 pub mod model;
 pub mod mono;
 pub mod plane;
+pub mod render;
 
 pub use camera::{
     BoundingBox, CameraError, Keypoint, KeypointFrame, KeypointNoise, KeypointSource,

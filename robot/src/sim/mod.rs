@@ -44,9 +44,35 @@ use model::{Base, BaseParams, Localization, LocalizationParams};
 use scenario::Scenario;
 use world::{Contact, FootprintDisc, PERSON_RADIUS, TROLLEY_RADIUS, World};
 
+/// Which keypoint source the simulated camera runs.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum KeypointMode {
+    /// The projected trolley model with pixel noise and occlusion ([`SimulatedKeypoints`]).
+    #[default]
+    Geometric,
+    /// Rendered images through the learned detector and keypoint network (feature `learned`,
+    /// the shipped weights).
+    Learned,
+}
+
+impl std::str::FromStr for KeypointMode {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s {
+            "geometric" => Ok(Self::Geometric),
+            "learned" => Ok(Self::Learned),
+            other => Err(format!(
+                "unknown keypoint source `{other}` (geometric or learned)"
+            )),
+        }
+    }
+}
+
 /// Simulator settings.
 #[derive(Clone, Copy, Debug)]
 pub struct SimConfig {
+    /// The camera's keypoint source.
+    pub keypoints: KeypointMode,
     /// Control period (s).
     pub control_dt: f64,
     /// Physics steps per control period.
@@ -70,6 +96,7 @@ pub struct SimConfig {
 impl Default for SimConfig {
     fn default() -> Self {
         Self {
+            keypoints: KeypointMode::Geometric,
             control_dt: 0.1,
             substeps: 10,
             laser_range: 8.0,
@@ -158,6 +185,12 @@ pub struct Simulation {
     pub config: SimConfig,
     localization: Localization,
     camera: SimulatedKeypoints,
+    #[cfg(feature = "learned")]
+    learned: Option<(
+        crate::perception::learned::LearnedKeypoints,
+        crate::perception::render::Look,
+    )>,
+    camera_frames: u64,
     mono: MonoEstimator,
     lidar: SimulatedLidar,
     fork: ForkController,
@@ -215,6 +248,28 @@ impl Simulation {
             ..LidarModel::REFERENCE
         };
         let people = world.people.len();
+        #[cfg(feature = "learned")]
+        let learned = match config.keypoints {
+            KeypointMode::Geometric => None,
+            KeypointMode::Learned => {
+                let chain = crate::perception::learned::LearnedChain::shipped()
+                    .map_err(|e| SimError::Settings(e.to_string()))?;
+                // the hall's look (floor, backdrop, light) is fixed for the run
+                let look = crate::perception::render::SceneSampler::default()
+                    .sample(s(7))
+                    .look;
+                Some((
+                    crate::perception::learned::LearnedKeypoints::new(chain),
+                    look,
+                ))
+            }
+        };
+        #[cfg(not(feature = "learned"))]
+        if config.keypoints == KeypointMode::Learned {
+            return Err(SimError::Settings(
+                "the learned keypoint source needs the `learned` feature".into(),
+            ));
+        }
         Ok(Self {
             scenario: scenario.clone(),
             world,
@@ -226,6 +281,9 @@ impl Simulation {
                 KeypointNoise::default(),
                 s(3),
             ),
+            #[cfg(feature = "learned")]
+            learned,
+            camera_frames: 0,
             mono: MonoEstimator::new(
                 PinholeCamera::REFERENCE,
                 SensorMount::CAMERA,
@@ -319,6 +377,37 @@ impl Simulation {
                 .any(|d| blocked_by(d.centre[0], d.centre[1], d.radius))
         {
             return None;
+        }
+        self.camera_frames += 1;
+        #[cfg(feature = "learned")]
+        if let Some((source, look)) = &mut self.learned {
+            use crate::perception::render::{Distractor, Scene};
+            let inv = robot.inverse();
+            let people = self
+                .world
+                .people
+                .iter()
+                .map(|p| {
+                    let (x, y) = inv.transform_point(p.position[0], p.position[1]);
+                    Distractor::Person {
+                        at: [x, y],
+                        radius: PERSON_RADIUS,
+                        height: 1.75,
+                        colour: [0.25, 0.3, 0.45],
+                    }
+                })
+                .collect();
+            let scene = Scene::new(
+                Some(rel),
+                *look,
+                people,
+                PinholeCamera::REFERENCE,
+                SensorMount::CAMERA,
+                self.metrics.seed ^ self.camera_frames.wrapping_mul(0x9e37_79b9_7f4a_7c15),
+            );
+            let frame = source.observe(&scene)?;
+            let est = self.mono.estimate(&frame).ok()?;
+            return Some(est.in_world(loc));
         }
         let obs = self
             .camera

@@ -1,0 +1,335 @@
+//! The learned long-range chain (feature `learned`): a grid detector on the downsampled image,
+//! a crop of the full-resolution image around its box, a hourglass keypoint network on the crop,
+//! the keypoints back in full-image coordinates. Networks run on the CPU with candle.
+//!
+//! - [`nets`]: the networks, their decoders and the heatmap loss.
+//! - [`train`]: data sets rendered by [`crate::perception::render`], augmentation, the training
+//!   loops behind `trolley train` and the held-out evaluation.
+//! - [`LearnedChain`]: the trained pair, loaded from safetensors; [`LearnedKeypoints`], the
+//!   [`KeypointSource`] that renders the simulated scene and runs the chain.
+
+pub mod eval;
+/// The tensor library, for callers that pick a device.
+pub use candle_core;
+pub mod nets;
+pub mod train;
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+use candle_core::{DType, Device, Tensor};
+use candle_nn::VarBuilder;
+use thiserror::Error;
+
+use super::camera::{BoundingBox, Keypoint, KeypointFrame, KeypointSource};
+use super::model::KEYPOINT_COUNT;
+pub use super::render::{CROP_MARGIN, DETECTOR_VIEWPORT, crop_viewport};
+use super::render::{Image, Scene, Viewport};
+use nets::{DetectorNet, KeypointNet, decode_detections, decode_keypoints};
+
+/// Errors of the learned chain.
+#[derive(Debug, Error)]
+pub enum LearnedError {
+    /// A weights file could not be read.
+    #[error("cannot read weights {path}: {source}")]
+    Io {
+        /// The file.
+        path: PathBuf,
+        /// The cause.
+        source: std::io::Error,
+    },
+    /// The weights are corrupt or do not fit the network.
+    #[error("invalid weights {path}: {message}")]
+    Weights {
+        /// The file.
+        path: PathBuf,
+        /// What went wrong.
+        message: String,
+    },
+    /// A bad input (empty batch, image of the wrong size, ...).
+    #[error("invalid input: {0}")]
+    Input(String),
+    /// A tensor operation failed.
+    #[error("tensor: {0}")]
+    Candle(#[from] candle_core::Error),
+    /// Writing an output failed.
+    #[error("cannot write {path}: {message}")]
+    Write {
+        /// The file.
+        path: PathBuf,
+        /// What went wrong.
+        message: String,
+    },
+}
+
+/// File name of the detector weights.
+pub const DETECTOR_FILE: &str = "detector.safetensors";
+/// File name of the keypoint network weights.
+pub const KEYPOINTS_FILE: &str = "keypoints.safetensors";
+
+/// The directory of the shipped weights (`robot/weights`).
+#[must_use]
+pub fn shipped_weights_dir() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("weights")
+}
+
+fn load_tensors(path: &Path, device: &Device) -> Result<HashMap<String, Tensor>, LearnedError> {
+    let bytes = std::fs::read(path).map_err(|source| LearnedError::Io {
+        path: path.to_owned(),
+        source,
+    })?;
+    candle_core::safetensors::load_buffer(&bytes, device).map_err(|e| LearnedError::Weights {
+        path: path.to_owned(),
+        message: e.to_string(),
+    })
+}
+
+/// Loads a detector from a safetensors file.
+///
+/// # Errors
+/// [`LearnedError::Io`] for a missing file, [`LearnedError::Weights`] for a corrupt one or one
+/// whose tensors do not fit the network.
+pub fn load_detector(path: &Path, device: &Device) -> Result<DetectorNet, LearnedError> {
+    let ts = load_tensors(path, device)?;
+    let vb = VarBuilder::from_tensors(ts, DType::F32, device);
+    DetectorNet::new(&vb).map_err(|e| LearnedError::Weights {
+        path: path.to_owned(),
+        message: e.to_string(),
+    })
+}
+
+/// Loads a keypoint network from a safetensors file.
+///
+/// # Errors
+/// As [`load_detector`].
+pub fn load_keypoint_net(path: &Path, device: &Device) -> Result<KeypointNet, LearnedError> {
+    let ts = load_tensors(path, device)?;
+    let vb = VarBuilder::from_tensors(ts, DType::F32, device);
+    KeypointNet::new(&vb).map_err(|e| LearnedError::Weights {
+        path: path.to_owned(),
+        message: e.to_string(),
+    })
+}
+
+/// Settings of the learned chain.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct ChainConfig {
+    /// Below this detector confidence the answer is "no trolley".
+    pub min_detection: f64,
+    /// Keypoints with a lower confidence are dropped before PnP.
+    pub min_keypoint: f64,
+    /// Crop side relative to the box's larger side.
+    pub crop_margin: f64,
+    /// Rays per axis and crop pixel at most (box filter of the full-resolution image).
+    pub crop_samples: usize,
+    /// Rays per axis and detector pixel.
+    pub detector_samples: usize,
+}
+
+impl Default for ChainConfig {
+    fn default() -> Self {
+        Self {
+            min_detection: 0.5,
+            min_keypoint: 0.35,
+            crop_margin: CROP_MARGIN,
+            crop_samples: 2,
+            detector_samples: 2,
+        }
+    }
+}
+
+/// What the chain found in one image, before the confidence cut of the keypoints.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct ChainOutput {
+    /// The detection.
+    pub detection: nets::Detection,
+    /// The crop's viewport.
+    pub crop: Viewport,
+    /// All six keypoints in full-image pixels with their confidences.
+    pub keypoints: [Keypoint; KEYPOINT_COUNT],
+}
+
+impl ChainOutput {
+    /// The frame for the pose pipeline: keypoints below `min_confidence` dropped.
+    #[must_use]
+    pub fn frame(&self, min_confidence: f64) -> KeypointFrame {
+        KeypointFrame {
+            bbox: self.detection.bbox,
+            keypoints: self
+                .keypoints
+                .map(|k| (k.confidence >= min_confidence).then_some(k)),
+        }
+    }
+}
+
+/// The trained detector and keypoint network.
+#[derive(Debug)]
+pub struct LearnedChain {
+    /// The detector.
+    pub detector: DetectorNet,
+    /// The keypoint network.
+    pub keypoints: KeypointNet,
+    /// Settings.
+    pub config: ChainConfig,
+    device: Device,
+}
+
+impl LearnedChain {
+    /// Loads `detector.safetensors` and `keypoints.safetensors` from `dir`.
+    ///
+    /// # Errors
+    /// A missing or invalid weights file.
+    pub fn load(dir: &Path, config: ChainConfig) -> Result<Self, LearnedError> {
+        let device = Device::Cpu;
+        Ok(Self {
+            detector: load_detector(&dir.join(DETECTOR_FILE), &device)?,
+            keypoints: load_keypoint_net(&dir.join(KEYPOINTS_FILE), &device)?,
+            config,
+            device,
+        })
+    }
+
+    /// The shipped weights.
+    ///
+    /// # Errors
+    /// As [`LearnedChain::load`].
+    pub fn shipped() -> Result<Self, LearnedError> {
+        Self::load(&shipped_weights_dir(), ChainConfig::default())
+    }
+
+    /// Runs the detector on a 160 x 96 downsampled image.
+    ///
+    /// # Errors
+    /// An image of the wrong size.
+    pub fn detect(&self, image: &Image) -> Result<nets::Detection, LearnedError> {
+        if image.width != DETECTOR_VIEWPORT.width || image.height != DETECTOR_VIEWPORT.height {
+            return Err(LearnedError::Input(format!(
+                "detector image must be {}x{}, got {}x{}",
+                DETECTOR_VIEWPORT.width, DETECTOR_VIEWPORT.height, image.width, image.height
+            )));
+        }
+        let x = nets::batch(&[image], &self.device)?;
+        let out = self.detector.forward(&x)?;
+        decode_detections(&out)?
+            .into_iter()
+            .next()
+            .ok_or_else(|| LearnedError::Input("no output".into()))
+    }
+
+    /// Runs the keypoint network on a 64 x 64 crop taken through `crop`, returning full-image
+    /// keypoints.
+    ///
+    /// # Errors
+    /// An image of the wrong size.
+    pub fn keypoints_in(
+        &self,
+        image: &Image,
+        crop: &Viewport,
+    ) -> Result<[Keypoint; KEYPOINT_COUNT], LearnedError> {
+        if image.width != super::render::CROP_SIZE || image.height != super::render::CROP_SIZE {
+            return Err(LearnedError::Input(format!(
+                "crop must be {0}x{0}, got {1}x{2}",
+                super::render::CROP_SIZE,
+                image.width,
+                image.height
+            )));
+        }
+        let x = nets::batch(&[image], &self.device)?;
+        let out = self.keypoints.forward(&x)?;
+        let kps = decode_keypoints(&out)?
+            .into_iter()
+            .next()
+            .ok_or_else(|| LearnedError::Input("no output".into()))?;
+        Ok(kps.map(|k| Keypoint {
+            uv: crop.to_full(k.xy),
+            confidence: k.confidence,
+        }))
+    }
+
+    /// The whole chain on a simulated scene: render the downsampled image, detect, render the
+    /// crop around the box from the full-resolution image, keypoints, back to full-image pixels.
+    /// `None` when the detector answers "no trolley" (or its box is degenerate).
+    ///
+    /// # Errors
+    /// A tensor error.
+    pub fn run(&self, scene: &Scene) -> Result<Option<ChainOutput>, LearnedError> {
+        let small = scene.render(&DETECTOR_VIEWPORT, self.config.detector_samples);
+        let detection = self.detect(&small)?;
+        if detection.confidence < self.config.min_detection
+            || detection.bbox.width() < 2.0
+            || detection.bbox.height() < 2.0
+        {
+            return Ok(None);
+        }
+        let crop = crop_viewport(&detection.bbox, self.config.crop_margin);
+        let image = scene.render(&crop, crop.samples(self.config.crop_samples));
+        let keypoints = self.keypoints_in(&image, &crop)?;
+        Ok(Some(ChainOutput {
+            detection,
+            crop,
+            keypoints,
+        }))
+    }
+}
+
+/// The learned [`KeypointSource`]: renders the scene it is given and runs the [`LearnedChain`].
+#[derive(Debug)]
+pub struct LearnedKeypoints {
+    chain: LearnedChain,
+    scene: Option<Scene>,
+    /// Tensor errors seen so far (each one answered "no trolley").
+    pub errors: usize,
+}
+
+impl LearnedKeypoints {
+    /// A source running `chain`.
+    #[must_use]
+    pub fn new(chain: LearnedChain) -> Self {
+        Self {
+            chain,
+            scene: None,
+            errors: 0,
+        }
+    }
+
+    /// The scene seen by the next [`KeypointSource::next_frame`].
+    pub fn set_scene(&mut self, scene: Option<Scene>) {
+        self.scene = scene;
+    }
+
+    /// The chain.
+    #[must_use]
+    pub fn chain(&self) -> &LearnedChain {
+        &self.chain
+    }
+
+    /// Runs the chain on `scene`: the frame with low-confidence keypoints dropped.
+    pub fn observe(&mut self, scene: &Scene) -> Option<KeypointFrame> {
+        match self.chain.run(scene) {
+            Ok(out) => out.map(|o| o.frame(self.chain.config.min_keypoint)),
+            Err(_) => {
+                self.errors += 1;
+                None
+            }
+        }
+    }
+}
+
+impl KeypointSource for LearnedKeypoints {
+    fn next_frame(&mut self) -> Option<KeypointFrame> {
+        let scene = self.scene.take()?;
+        let frame = self.observe(&scene);
+        self.scene = Some(scene);
+        frame
+    }
+}
+
+/// Intersection over union of two boxes.
+#[must_use]
+pub fn iou(a: &BoundingBox, b: &BoundingBox) -> f64 {
+    let w = (a.u_max.min(b.u_max) - a.u_min.max(b.u_min)).max(0.0);
+    let h = (a.v_max.min(b.v_max) - a.v_min.max(b.v_min)).max(0.0);
+    let inter = w * h;
+    let union = a.width() * a.height() + b.width() * b.height() - inter;
+    if union > 0.0 { inter / union } else { 0.0 }
+}

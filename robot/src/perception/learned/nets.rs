@@ -1,0 +1,362 @@
+//! The two networks (candle, CPU, f32) and their decoders.
+//!
+//! - [`DetectorNet`]: a small single-class YOLO-style grid detector on the 160 x 96 downsampled
+//!   image. Stride-8 grid of 20 x 12 cells fed by stride-8 and stride-16 features and a global
+//!   context vector; per cell an objectness logit, the centre offset in the cell and the log box
+//!   size. The answer is the most confident cell, or "no trolley" below a threshold.
+//! - [`KeypointNet`]: a one-stack hourglass on the 64 x 64 crop predicting six 32 x 32 heatmap
+//!   logits; a spatial softmax turns each into a distribution, decoded by a local soft-argmax
+//!   (sub-pixel) with the probability mass around the peak as the keypoint's confidence.
+
+use candle_core::{D, DType, Device, Module, Tensor};
+use candle_nn::{Conv2d, Conv2dConfig, VarBuilder, conv2d};
+
+use super::LearnedError;
+use crate::perception::camera::BoundingBox;
+use crate::perception::model::KEYPOINT_COUNT;
+use crate::perception::render::{CROP_SIZE, DETECTOR_VIEWPORT, Image};
+
+/// Detector grid stride (detector-image px).
+pub const GRID_STRIDE: usize = 8;
+/// Detector grid width (cells).
+pub const GRID_W: usize = DETECTOR_VIEWPORT.width / GRID_STRIDE;
+/// Detector grid height (cells).
+pub const GRID_H: usize = DETECTOR_VIEWPORT.height / GRID_STRIDE;
+/// Reference box size of the log-size encoding (detector-image px).
+pub const BOX_REF: f64 = 32.0;
+/// Heatmap side (px); one heatmap pixel is two crop pixels.
+pub const HEATMAP: usize = CROP_SIZE / 2;
+
+fn conv(
+    vb: VarBuilder<'_>,
+    cin: usize,
+    cout: usize,
+    k: usize,
+    stride: usize,
+) -> candle_core::Result<Conv2d> {
+    conv2d(
+        cin,
+        cout,
+        k,
+        Conv2dConfig {
+            padding: k / 2,
+            stride,
+            ..Conv2dConfig::default()
+        },
+        vb,
+    )
+}
+
+/// Stacks images into a `[B, 3, H, W]` tensor.
+///
+/// # Errors
+/// Images of different sizes, or a candle error.
+pub fn batch(images: &[&Image], device: &Device) -> Result<Tensor, LearnedError> {
+    let Some(first) = images.first() else {
+        return Err(LearnedError::Input("empty batch".into()));
+    };
+    let (w, h) = (first.width, first.height);
+    let mut data = Vec::with_capacity(images.len() * 3 * w * h);
+    for im in images {
+        if im.width != w || im.height != h {
+            return Err(LearnedError::Input(
+                "images of different sizes in one batch".into(),
+            ));
+        }
+        data.extend(im.data.iter().map(|v| v - 0.5));
+    }
+    Ok(Tensor::from_vec(data, (images.len(), 3, h, w), device)?)
+}
+
+/// Detector width at strides 8 and 16 (channels).
+const DET_CH: usize = 32;
+
+/// The single-class grid detector.
+#[derive(Debug)]
+pub struct DetectorNet {
+    c1: Conv2d,
+    c2: Conv2d,
+    c3: Conv2d,
+    c4: Conv2d,
+    c5: Conv2d,
+    c6: Conv2d,
+    c7: Conv2d,
+    ctx: Conv2d,
+    lat: Conv2d,
+    c8: Conv2d,
+    head: Conv2d,
+}
+
+impl DetectorNet {
+    /// The network with its parameters taken from (or created in) `vb`.
+    ///
+    /// # Errors
+    /// A missing or mis-shaped parameter.
+    pub fn new(vb: &VarBuilder<'_>) -> candle_core::Result<Self> {
+        Ok(Self {
+            c1: conv(vb.pp("c1"), 3, 8, 3, 2)?,
+            c2: conv(vb.pp("c2"), 8, 16, 3, 2)?,
+            c3: conv(vb.pp("c3"), 16, 16, 3, 1)?,
+            c4: conv(vb.pp("c4"), 16, DET_CH, 3, 2)?,
+            c5: conv(vb.pp("c5"), DET_CH, DET_CH, 3, 1)?,
+            c6: conv(vb.pp("c6"), DET_CH, DET_CH, 3, 2)?,
+            c7: conv(vb.pp("c7"), DET_CH, DET_CH, 3, 1)?,
+            ctx: conv(vb.pp("ctx"), DET_CH, DET_CH, 1, 1)?,
+            lat: conv(vb.pp("lat"), DET_CH, DET_CH, 1, 1)?,
+            c8: conv(vb.pp("c8"), DET_CH, DET_CH, 3, 1)?,
+            head: conv(vb.pp("head"), DET_CH, 5, 1, 1)?,
+        })
+    }
+
+    /// `[B, 3, 96, 160]` → `[B, 5, 12, 20]`: objectness logit, centre offsets (logits), log sizes.
+    ///
+    /// # Errors
+    /// A candle error (wrong input shape).
+    pub fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        let x = self.c1.forward(x)?.relu()?;
+        let x = self.c2.forward(&x)?.relu()?;
+        let x = self.c3.forward(&x)?.relu()?;
+        let f8 = self.c4.forward(&x)?.relu()?;
+        let f8 = self.c5.forward(&f8)?.relu()?;
+        let f16 = self.c6.forward(&f8)?.relu()?;
+        let f16 = self.c7.forward(&f16)?.relu()?;
+        let g = self
+            .ctx
+            .forward(&f16.mean_keepdim(3)?.mean_keepdim(2)?)?
+            .relu()?;
+        let up = f16.upsample_nearest2d(GRID_H, GRID_W)?;
+        let y = (self.lat.forward(&f8)? + up)?.broadcast_add(&g)?;
+        let y = self.c8.forward(&y.relu()?)?.relu()?;
+        self.head.forward(&y)
+    }
+}
+
+/// One detection (full-image pixels).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Detection {
+    /// The box, clipped to the image.
+    pub bbox: BoundingBox,
+    /// Confidence in `[0, 1]` (sigmoid of the best cell's objectness).
+    pub confidence: f64,
+}
+
+fn sigmoid(x: f64) -> f64 {
+    1.0 / (1.0 + (-x).exp())
+}
+
+/// Decodes the detector output `[B, 5, 12, 20]` into the best cell's box per image.
+///
+/// # Errors
+/// A candle error (wrong shape).
+pub fn decode_detections(out: &Tensor) -> Result<Vec<Detection>, LearnedError> {
+    let v: Vec<Vec<Vec<f32>>> = out.flatten_from(2)?.to_vec3()?;
+    let scale = DETECTOR_VIEWPORT.scale;
+    let (wmax, hmax) = (1280.0, 720.0);
+    let mut dets = Vec::with_capacity(v.len());
+    for img in &v {
+        let obj = &img[0];
+        let mut best = 0;
+        for (i, o) in obj.iter().enumerate() {
+            if *o > obj[best] {
+                best = i;
+            }
+        }
+        let (gx, gy) = ((best % GRID_W) as f64, (best / GRID_W) as f64);
+        let s = GRID_STRIDE as f64;
+        let cx = (gx + sigmoid(f64::from(img[1][best]))) * s;
+        let cy = (gy + sigmoid(f64::from(img[2][best]))) * s;
+        let w = BOX_REF * f64::from(img[3][best]).clamp(-6.0, 6.0).exp();
+        let h = BOX_REF * f64::from(img[4][best]).clamp(-6.0, 6.0).exp();
+        let bbox = BoundingBox {
+            u_min: ((cx - 0.5 * w) * scale).clamp(0.0, wmax),
+            v_min: ((cy - 0.5 * h) * scale).clamp(0.0, hmax),
+            u_max: ((cx + 0.5 * w) * scale).clamp(0.0, wmax),
+            v_max: ((cy + 0.5 * h) * scale).clamp(0.0, hmax),
+        };
+        dets.push(Detection {
+            bbox,
+            confidence: sigmoid(f64::from(obj[best])),
+        });
+    }
+    Ok(dets)
+}
+
+/// A residual block: two 3x3 convolutions and the identity.
+#[derive(Debug)]
+struct Res {
+    a: Conv2d,
+    b: Conv2d,
+}
+
+impl Res {
+    fn new(vb: &VarBuilder<'_>, c: usize) -> candle_core::Result<Self> {
+        Ok(Self {
+            a: conv(vb.pp("a"), c, c, 3, 1)?,
+            b: conv(vb.pp("b"), c, c, 3, 1)?,
+        })
+    }
+    fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        let y = self.a.forward(x)?.relu()?;
+        (self.b.forward(&y)? + x)?.relu()
+    }
+}
+
+/// Hourglass depth (resolutions 32, 16, 8, 4).
+const HG_DEPTH: usize = 3;
+/// Hourglass width (channels).
+const HG_CH: usize = 16;
+
+/// The one-stack hourglass keypoint network.
+#[derive(Debug)]
+pub struct KeypointNet {
+    s1: Conv2d,
+    s2: Conv2d,
+    up: Vec<Res>,
+    low1: Vec<Res>,
+    low3: Vec<Res>,
+    mid: Res,
+    h1: Conv2d,
+    h2: Conv2d,
+}
+
+impl KeypointNet {
+    /// The network with its parameters taken from (or created in) `vb`.
+    ///
+    /// # Errors
+    /// A missing or mis-shaped parameter.
+    pub fn new(vb: &VarBuilder<'_>) -> candle_core::Result<Self> {
+        let mut up = Vec::new();
+        let mut low1 = Vec::new();
+        let mut low3 = Vec::new();
+        for l in 0..HG_DEPTH {
+            up.push(Res::new(&vb.pp(format!("up{l}")), HG_CH)?);
+            low1.push(Res::new(&vb.pp(format!("low1_{l}")), HG_CH)?);
+            low3.push(Res::new(&vb.pp(format!("low3_{l}")), HG_CH)?);
+        }
+        Ok(Self {
+            s1: conv(vb.pp("s1"), 3, 8, 3, 1)?,
+            s2: conv(vb.pp("s2"), 8, HG_CH, 3, 2)?,
+            up,
+            low1,
+            low3,
+            mid: Res::new(&vb.pp("mid"), HG_CH)?,
+            h1: conv(vb.pp("h1"), HG_CH, HG_CH, 1, 1)?,
+            h2: conv(vb.pp("h2"), HG_CH, KEYPOINT_COUNT, 1, 1)?,
+        })
+    }
+
+    fn hourglass(&self, x: &Tensor, level: usize) -> candle_core::Result<Tensor> {
+        let up = self.up[level].forward(x)?;
+        let low = self.low1[level].forward(&x.max_pool2d(2)?)?;
+        let low = if level + 1 < HG_DEPTH {
+            self.hourglass(&low, level + 1)?
+        } else {
+            self.mid.forward(&low)?
+        };
+        let low = self.low3[level].forward(&low)?;
+        let (_, _, h, w) = x.dims4()?;
+        up + low.upsample_nearest2d(h, w)?
+    }
+
+    /// `[B, 3, 64, 64]` → heatmap logits `[B, 6, 32, 32]`.
+    ///
+    /// # Errors
+    /// A candle error (wrong input shape).
+    pub fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        let x = self.s1.forward(x)?.relu()?;
+        let x = self.s2.forward(&x)?.relu()?;
+        let x = self.hourglass(&x, 0)?;
+        let x = self.h1.forward(&x)?.relu()?;
+        self.h2.forward(&x)
+    }
+}
+
+/// One decoded keypoint in crop pixels (continuous, pixel edges at integers).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct CropKeypoint {
+    /// Position in the crop `[x, y]`.
+    pub xy: [f64; 2],
+    /// Probability mass of the spatial softmax within 2 heatmap pixels of the peak.
+    pub confidence: f64,
+}
+
+/// Heatmap coordinate (cell index units, cell centres at integers) to crop pixels.
+#[must_use]
+pub fn heatmap_to_crop(h: f64) -> f64 {
+    (h + 0.5) * (CROP_SIZE / HEATMAP) as f64
+}
+
+/// Crop pixels to heatmap coordinates.
+#[must_use]
+pub fn crop_to_heatmap(c: f64) -> f64 {
+    c / (CROP_SIZE / HEATMAP) as f64 - 0.5
+}
+
+/// Decodes heatmap logits `[B, 6, 32, 32]`: spatial softmax per keypoint, the peak, then the
+/// probability-weighted mean over the 5 x 5 window around it.
+///
+/// # Errors
+/// A candle error (wrong shape).
+pub fn decode_keypoints(
+    logits: &Tensor,
+) -> Result<Vec<[CropKeypoint; KEYPOINT_COUNT]>, LearnedError> {
+    let probs = candle_nn::ops::softmax_last_dim(&logits.flatten_from(2)?)?;
+    let v: Vec<Vec<Vec<f32>>> = probs.to_dtype(DType::F32)?.to_vec3()?;
+    let n = HEATMAP as i64;
+    let mut out = Vec::with_capacity(v.len());
+    for img in &v {
+        let mut kps = [CropKeypoint {
+            xy: [0.0; 2],
+            confidence: 0.0,
+        }; KEYPOINT_COUNT];
+        for (k, p) in img.iter().enumerate().take(KEYPOINT_COUNT) {
+            let mut best = 0;
+            for (i, q) in p.iter().enumerate() {
+                if *q > p[best] {
+                    best = i;
+                }
+            }
+            let (bx, by) = ((best % HEATMAP) as i64, (best / HEATMAP) as i64);
+            let (mut sx, mut sy, mut sw) = (0.0, 0.0, 0.0);
+            for dy in -2..=2 {
+                for dx in -2..=2 {
+                    let (x, y) = (bx + dx, by + dy);
+                    if x < 0 || y < 0 || x >= n || y >= n {
+                        continue;
+                    }
+                    let w = f64::from(p[(y * n + x) as usize]);
+                    sx += w * x as f64;
+                    sy += w * y as f64;
+                    sw += w;
+                }
+            }
+            let (hx, hy) = if sw > 0.0 {
+                (sx / sw, sy / sw)
+            } else {
+                (bx as f64, by as f64)
+            };
+            kps[k] = CropKeypoint {
+                xy: [heatmap_to_crop(hx), heatmap_to_crop(hy)],
+                confidence: sw.clamp(0.0, 1.0),
+            };
+        }
+        out.push(kps);
+    }
+    Ok(out)
+}
+
+/// Mean over `[B, K]` of the spatial-softmax cross-entropy between the heatmap logits
+/// `[B, K, H, W]` and the target distributions `[B, K, H * W]`, weighted by `mask` `[B, K]`.
+///
+/// # Errors
+/// A candle error (mismatched shapes).
+pub fn spatial_softmax_loss(
+    logits: &Tensor,
+    target: &Tensor,
+    mask: &Tensor,
+) -> candle_core::Result<Tensor> {
+    let logp = candle_nn::ops::log_softmax(&logits.flatten_from(2)?, D::Minus1)?;
+    let ce = (target * logp)?.sum(D::Minus1)?.neg()?;
+    let total = mask.sum_all()?.maximum(1.0)?;
+    (ce * mask)?.sum_all()?.div(&total)
+}

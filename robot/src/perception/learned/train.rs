@@ -1,0 +1,701 @@
+//! Data sets, augmentation, training and held-out evaluation of the two networks.
+//!
+//! Every sample is rendered from a seeded [`Scene`]; the held-out sets use seeds of their own
+//! ([`HELD_OUT_SEED`]), disjoint from any training seed below 2^40.
+
+use candle_core::{D, DType, Device, Tensor};
+use candle_nn::{AdamW, Optimizer, ParamsAdamW, VarBuilder, VarMap};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+use super::nets::{
+    self, BOX_REF, DetectorNet, GRID_H, GRID_STRIDE, GRID_W, HEATMAP, KeypointNet, crop_to_heatmap,
+    decode_detections, decode_keypoints, spatial_softmax_loss,
+};
+use super::{LearnedError, iou};
+use crate::noise::uniform;
+use crate::perception::camera::BoundingBox;
+use crate::perception::model::KEYPOINT_COUNT;
+use crate::perception::render::{
+    CROP_MARGIN, CROP_SIZE, DETECTOR_VIEWPORT, Image, SceneSampler, Viewport, crop_viewport,
+};
+
+/// Base seed of the held-out sets.
+pub const HELD_OUT_SEED: u64 = 1 << 41;
+
+/// Left/right partner of each keypoint (for the horizontal flip).
+pub const FLIP_PARTNER: [usize; KEYPOINT_COUNT] = [1, 0, 3, 2, 5, 4];
+
+/// A detector sample: the downsampled image and the true box (full-image pixels).
+#[derive(Clone, Debug)]
+pub struct DetectorSample {
+    /// The 160 x 96 image.
+    pub image: Image,
+    /// The true box, `None` without a trolley in view.
+    pub bbox: Option<BoundingBox>,
+    /// Camera-to-trolley distance (m), 0 without a trolley.
+    pub range: f64,
+}
+
+/// A keypoint sample: the crop and the true keypoints in crop pixels.
+#[derive(Clone, Debug)]
+pub struct KeypointSample {
+    /// The 64 x 64 crop.
+    pub image: Image,
+    /// Where the crop lies in the full image.
+    pub crop: Viewport,
+    /// True keypoints (crop pixels).
+    pub keypoints: [[f64; 2]; KEYPOINT_COUNT],
+    /// Per keypoint: inside the crop.
+    pub in_crop: [bool; KEYPOINT_COUNT],
+    /// Per keypoint: not hidden by a solid object.
+    pub visible: [bool; KEYPOINT_COUNT],
+    /// Camera-to-trolley distance (m).
+    pub range: f64,
+}
+
+fn scene_seed(base: u64, i: u64) -> u64 {
+    base.wrapping_mul(0x9e37_79b9_7f4a_7c15)
+        .wrapping_add(i.wrapping_mul(0x2545_f491_4f6c_dd1d))
+}
+
+/// Runs `f(i)` for `i` in `0..n` on two threads, in order.
+fn par_map<T: Send, F: Fn(u64) -> T + Sync>(n: usize, f: F) -> Vec<T> {
+    let threads = 2usize;
+    let mut parts: Vec<Vec<(usize, T)>> = Vec::new();
+    std::thread::scope(|s| {
+        let handles: Vec<_> = (0..threads)
+            .map(|t| {
+                let f = &f;
+                s.spawn(move || {
+                    (t..n)
+                        .step_by(threads)
+                        .map(|i| (i, f(i as u64)))
+                        .collect::<Vec<_>>()
+                })
+            })
+            .collect();
+        for h in handles {
+            if let Ok(p) = h.join() {
+                parts.push(p);
+            }
+        }
+    });
+    let mut all: Vec<(usize, T)> = parts.into_iter().flatten().collect();
+    all.sort_by_key(|(i, _)| *i);
+    all.into_iter().map(|(_, t)| t).collect()
+}
+
+fn range_of(scene: &crate::perception::render::Scene) -> f64 {
+    scene
+        .trolley
+        .map_or(0.0, |t| (t.x - scene.mount.x).hypot(t.y - scene.mount.y))
+}
+
+/// `n` detector samples from the scenes of `sampler` seeded by `base`.
+#[must_use]
+pub fn detector_samples(
+    sampler: &SceneSampler,
+    base: u64,
+    n: usize,
+    samples: usize,
+) -> Vec<DetectorSample> {
+    par_map(n, |i| {
+        let scene = sampler.sample(scene_seed(base, i));
+        let ann = scene.annotate();
+        DetectorSample {
+            image: scene.render(&DETECTOR_VIEWPORT, samples),
+            bbox: ann.bbox,
+            range: if ann.bbox.is_some() {
+                range_of(&scene)
+            } else {
+                0.0
+            },
+        }
+    })
+}
+
+/// `n` keypoint samples: scenes of `sampler` with a trolley in view, the crop around the true
+/// box; with `jitter` the crop's centre and size are perturbed as a detector would (scale and
+/// crop augmentation).
+#[must_use]
+pub fn keypoint_samples(
+    sampler: &SceneSampler,
+    base: u64,
+    n: usize,
+    jitter: bool,
+    cap: usize,
+) -> Vec<KeypointSample> {
+    let sampler = SceneSampler {
+        empty_rate: 0.0,
+        ..*sampler
+    };
+    par_map(n, |i| {
+        let mut k = 0u64;
+        loop {
+            let seed = scene_seed(base, i).wrapping_add(k << 48);
+            k += 1;
+            let scene = sampler.sample(seed);
+            let ann = scene.annotate();
+            let Some(bbox) = ann.bbox else { continue };
+            let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5eed);
+            let (margin, bbox) = if jitter {
+                let side = bbox.width().max(bbox.height());
+                let (du, dv) = (
+                    0.06 * side * uniform(&mut rng, -1.0, 1.0),
+                    0.06 * side * uniform(&mut rng, -1.0, 1.0),
+                );
+                let s = uniform(&mut rng, 0.9, 1.1);
+                let (cu, cv) = (
+                    0.5 * (bbox.u_min + bbox.u_max) + du,
+                    0.5 * (bbox.v_min + bbox.v_max) + dv,
+                );
+                let (hw, hh) = (0.5 * bbox.width() * s, 0.5 * bbox.height() * s);
+                (
+                    CROP_MARGIN * uniform(&mut rng, 0.9, 1.2),
+                    BoundingBox {
+                        u_min: cu - hw,
+                        v_min: cv - hh,
+                        u_max: cu + hw,
+                        v_max: cv + hh,
+                    },
+                )
+            } else {
+                (CROP_MARGIN, bbox)
+            };
+            let crop = crop_viewport(&bbox, margin);
+            let keypoints = ann.keypoints.map(|p| crop.from_full(p));
+            let size = CROP_SIZE as f64;
+            let in_crop = std::array::from_fn(|j| {
+                ann.in_image[j]
+                    && (0.0..size).contains(&keypoints[j][0])
+                    && (0.0..size).contains(&keypoints[j][1])
+            });
+            return KeypointSample {
+                image: scene.render(&crop, crop.samples(cap)),
+                crop,
+                keypoints,
+                in_crop,
+                visible: ann.visible,
+                range: range_of(&scene),
+            };
+        }
+    })
+}
+
+/// Random colour change: contrast, brightness, per-channel gain and a little noise.
+fn colour_jitter(data: &mut [f32], plane: usize, rng: &mut ChaCha8Rng) {
+    let contrast = uniform(rng, 0.7, 1.3) as f32;
+    let bright = uniform(rng, -0.12, 0.12) as f32;
+    for c in 0..3 {
+        let gain = uniform(rng, 0.8, 1.2) as f32;
+        for v in &mut data[c * plane..(c + 1) * plane] {
+            *v = (((*v - 0.5) * contrast + 0.5) * gain + bright).clamp(0.0, 1.0);
+        }
+    }
+}
+
+/// Training settings.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct TrainConfig {
+    /// Optimiser steps.
+    pub steps: usize,
+    /// Samples per step.
+    pub batch: usize,
+    /// Rendered training samples (reused across steps with augmentation).
+    pub samples: usize,
+    /// Held-out samples for the validation printed during training.
+    pub validation: usize,
+    /// Peak learning rate (cosine decay to a twentieth of it).
+    pub learning_rate: f64,
+    /// Seed of the training data and the batches.
+    pub seed: u64,
+    /// Validate every this many steps.
+    pub validate_every: usize,
+}
+
+impl TrainConfig {
+    /// Defaults for the detector.
+    #[must_use]
+    pub fn detector() -> Self {
+        Self {
+            steps: 800,
+            batch: 8,
+            samples: 1200,
+            validation: 200,
+            learning_rate: 2e-3,
+            seed: 1,
+            validate_every: 150,
+        }
+    }
+
+    /// Defaults for the keypoint network.
+    #[must_use]
+    pub fn keypoints() -> Self {
+        Self {
+            steps: 900,
+            batch: 12,
+            samples: 1500,
+            validation: 200,
+            learning_rate: 2e-3,
+            seed: 1,
+            validate_every: 150,
+        }
+    }
+}
+
+/// What training reports to its caller (progress bar, log).
+pub trait TrainMonitor {
+    /// Phase messages (rendering, validation results).
+    fn message(&mut self, text: &str);
+    /// After each step: the step index and the loss.
+    fn step(&mut self, step: usize, loss: f64);
+}
+
+fn learning_rate(cfg: &TrainConfig, step: usize) -> f64 {
+    let warm = 50.min(cfg.steps / 10).max(1);
+    if step < warm {
+        return cfg.learning_rate * (step + 1) as f64 / warm as f64;
+    }
+    let p = (step - warm) as f64 / (cfg.steps - warm).max(1) as f64;
+    let lo = cfg.learning_rate / 20.0;
+    lo + 0.5 * (cfg.learning_rate - lo) * (1.0 + (std::f64::consts::PI * p).cos())
+}
+
+fn adamw(varmap: &VarMap, lr: f64) -> Result<AdamW, LearnedError> {
+    Ok(AdamW::new(
+        varmap.all_vars(),
+        ParamsAdamW {
+            lr,
+            weight_decay: 1e-4,
+            ..ParamsAdamW::default()
+        },
+    )?)
+}
+
+fn save(varmap: &VarMap, path: &std::path::Path) -> Result<(), LearnedError> {
+    if let Some(dir) = path.parent() {
+        std::fs::create_dir_all(dir).map_err(|e| LearnedError::Write {
+            path: dir.to_owned(),
+            message: e.to_string(),
+        })?;
+    }
+    varmap.save(path).map_err(|e| LearnedError::Write {
+        path: path.to_owned(),
+        message: e.to_string(),
+    })
+}
+
+/// Held-out detector figures.
+#[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize)]
+pub struct DetectorMetrics {
+    /// Images with a trolley in view in the range.
+    pub positives: usize,
+    /// Share of those detected (confidence above the threshold) with IoU >= 0.5.
+    pub recall: f64,
+    /// Mean IoU of the detections over the positives (0 for a miss).
+    pub mean_iou: f64,
+    /// Images without a trolley in view.
+    pub empties: usize,
+    /// Share of those with a detection above the threshold.
+    pub false_positive_rate: f64,
+}
+
+/// Evaluates the detector on `samples`: recall at IoU >= 0.5 for trolleys at `range`, false
+/// positives on empty images.
+///
+/// # Errors
+/// A tensor error.
+pub fn evaluate_detector(
+    net: &DetectorNet,
+    samples: &[DetectorSample],
+    range: [f64; 2],
+    threshold: f64,
+) -> Result<DetectorMetrics, LearnedError> {
+    let device = Device::Cpu;
+    let mut m = DetectorMetrics::default();
+    let (mut hits, mut iou_sum, mut fp) = (0usize, 0.0, 0usize);
+    for chunk in samples.chunks(32) {
+        let imgs: Vec<&Image> = chunk.iter().map(|s| &s.image).collect();
+        let dets = decode_detections(&net.forward(&nets::batch(&imgs, &device)?)?)?;
+        for (s, d) in chunk.iter().zip(&dets) {
+            match s.bbox {
+                Some(b) if s.range >= range[0] && s.range <= range[1] => {
+                    m.positives += 1;
+                    if d.confidence >= threshold {
+                        let q = iou(&b, &d.bbox);
+                        iou_sum += q;
+                        if q >= 0.5 {
+                            hits += 1;
+                        }
+                    }
+                }
+                Some(_) => {}
+                None => {
+                    m.empties += 1;
+                    if d.confidence >= threshold {
+                        fp += 1;
+                    }
+                }
+            }
+        }
+    }
+    m.recall = hits as f64 / m.positives.max(1) as f64;
+    m.mean_iou = iou_sum / m.positives.max(1) as f64;
+    m.false_positive_rate = fp as f64 / m.empties.max(1) as f64;
+    Ok(m)
+}
+
+/// Held-out keypoint figures (over the keypoints inside their crops).
+#[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize)]
+pub struct KeypointMetrics {
+    /// Keypoints evaluated.
+    pub keypoints: usize,
+    /// Mean error (crop px).
+    pub mean_px: f64,
+    /// Share within 3 crop px.
+    pub within_3px: f64,
+    /// Mean error over the visible keypoints only (crop px).
+    pub mean_visible_px: f64,
+    /// Mean error in full-image pixels.
+    pub mean_full_px: f64,
+    /// Mean confidence of the keypoints within 3 px / farther off.
+    pub confidence: [f64; 2],
+}
+
+/// Evaluates the keypoint network on `samples`.
+///
+/// # Errors
+/// A tensor error.
+pub fn evaluate_keypoints(
+    net: &KeypointNet,
+    samples: &[KeypointSample],
+) -> Result<KeypointMetrics, LearnedError> {
+    let device = Device::Cpu;
+    let mut m = KeypointMetrics::default();
+    let (mut sum, mut within, mut vis_sum, mut vis_n, mut full) = (0.0, 0usize, 0.0, 0usize, 0.0);
+    let mut conf = [(0.0, 0usize); 2];
+    for chunk in samples.chunks(32) {
+        let imgs: Vec<&Image> = chunk.iter().map(|s| &s.image).collect();
+        let kps = decode_keypoints(&net.forward(&nets::batch(&imgs, &device)?)?)?;
+        for (s, k) in chunk.iter().zip(&kps) {
+            for (j, kj) in k.iter().enumerate() {
+                if !s.in_crop[j] {
+                    continue;
+                }
+                let e = (kj.xy[0] - s.keypoints[j][0]).hypot(kj.xy[1] - s.keypoints[j][1]);
+                m.keypoints += 1;
+                sum += e;
+                full += e * s.crop.scale;
+                let near = usize::from(e > 3.0);
+                conf[near].0 += kj.confidence;
+                conf[near].1 += 1;
+                if e <= 3.0 {
+                    within += 1;
+                }
+                if s.visible[j] {
+                    vis_sum += e;
+                    vis_n += 1;
+                }
+            }
+        }
+    }
+    let n = m.keypoints.max(1) as f64;
+    m.mean_px = sum / n;
+    m.within_3px = within as f64 / n;
+    m.mean_visible_px = vis_sum / vis_n.max(1) as f64;
+    m.mean_full_px = full / n;
+    m.confidence = conf.map(|(s, c)| s / c.max(1) as f64);
+    Ok(m)
+}
+
+/// The detector's training batch: images (augmented), objectness targets and weights, the box
+/// targets and the one-hot of the responsible cell.
+fn detector_batch(
+    samples: &[DetectorSample],
+    rng: &mut ChaCha8Rng,
+    batch: usize,
+    device: &Device,
+) -> Result<[Tensor; 5], LearnedError> {
+    let (w, h) = (DETECTOR_VIEWPORT.width, DETECTOR_VIEWPORT.height);
+    let plane = w * h;
+    let cells = GRID_W * GRID_H;
+    let mut x = Vec::with_capacity(batch * 3 * plane);
+    let mut obj = vec![0f32; batch * cells];
+    let mut weight = vec![0f32; batch * cells];
+    let mut onehot = vec![0f32; batch * cells];
+    let mut target = vec![0f32; batch * 4];
+    for b in 0..batch {
+        let s = &samples[rng.random_range(0..samples.len())];
+        let flip = rng.random::<bool>();
+        let img = if flip {
+            s.image.flipped()
+        } else {
+            s.image.clone()
+        };
+        let mut data = img.data;
+        colour_jitter(&mut data, plane, rng);
+        // the rows below the image stay black
+        for c in 0..3 {
+            for y in 90..h {
+                for xx in 0..w {
+                    data[c * plane + y * w + xx] = 0.0;
+                }
+            }
+        }
+        x.extend(data.iter().map(|v| v - 0.5));
+        for i in 0..cells {
+            weight[b * cells + i] = 0.05;
+        }
+        if let Some(bb) = s.bbox {
+            let sc = DETECTOR_VIEWPORT.scale;
+            let (mut u0, mut u1) = (bb.u_min / sc, bb.u_max / sc);
+            if flip {
+                (u0, u1) = (w as f64 - u1, w as f64 - u0);
+            }
+            let (v0, v1) = (bb.v_min / sc, bb.v_max / sc);
+            let g = GRID_STRIDE as f64;
+            let (cx, cy) = (0.5 * (u0 + u1) / g, 0.5 * (v0 + v1) / g);
+            let gx = (cx.floor() as usize).min(GRID_W - 1);
+            let gy = (cy.floor() as usize).min(GRID_H - 1);
+            for j in 0..GRID_H {
+                for i in 0..GRID_W {
+                    let d2 = (i as f64 + 0.5 - cx).powi(2) + (j as f64 + 0.5 - cy).powi(2);
+                    let t = (-d2 / (2.0 * 0.6 * 0.6)).exp();
+                    obj[b * cells + j * GRID_W + i] = t as f32;
+                }
+            }
+            let c = gy * GRID_W + gx;
+            obj[b * cells + c] = 1.0;
+            weight[b * cells + c] = 1.0;
+            onehot[b * cells + c] = 1.0;
+            target[b * 4] = (cx - gx as f64).clamp(0.0, 1.0) as f32;
+            target[b * 4 + 1] = (cy - gy as f64).clamp(0.0, 1.0) as f32;
+            target[b * 4 + 2] = ((u1 - u0).max(0.5) / BOX_REF).ln() as f32;
+            target[b * 4 + 3] = ((v1 - v0).max(0.5) / BOX_REF).ln() as f32;
+        }
+    }
+    Ok([
+        Tensor::from_vec(x, (batch, 3, h, w), device)?,
+        Tensor::from_vec(obj, (batch, cells), device)?,
+        Tensor::from_vec(weight, (batch, cells), device)?,
+        Tensor::from_vec(onehot, (batch, 1, cells), device)?,
+        Tensor::from_vec(target, (batch, 4), device)?,
+    ])
+}
+
+fn detector_loss(net: &DetectorNet, t: &[Tensor; 5]) -> candle_core::Result<Tensor> {
+    let [x, obj, weight, onehot, target] = t;
+    let out = net.forward(x)?.flatten_from(2)?; // [B, 5, cells]
+    let logit = out.narrow(1, 0, 1)?.squeeze(1)?;
+    // binary cross-entropy with logits, weighted
+    let bce = ((logit.relu()? - (&logit * obj)?)? + (logit.abs()?.neg()?.exp()? + 1.0)?.log()?)?;
+    let b = logit.dim(0)? as f64;
+    let obj_loss = ((bce * weight)?.sum_all()? / b)?;
+    let reg = out.narrow(1, 1, 4)?.broadcast_mul(onehot)?.sum(D::Minus1)?; // [B, 4]
+    let has = onehot.sum(D::Minus1)?; // [B, 1]
+    let off = candle_nn::ops::sigmoid(&reg.narrow(1, 0, 2)?)?;
+    let pred = Tensor::cat(&[off, reg.narrow(1, 2, 2)?], 1)?;
+    let l1 = (pred - target)?.abs()?.broadcast_mul(&has)?;
+    let npos = has.sum_all()?.maximum(1.0)?;
+    let reg_loss = (l1.sum_all()? * 2.0)?.div(&npos)?;
+    obj_loss + reg_loss
+}
+
+/// Trains the detector (from `init`'s weights when given); saves the weights to `out` and returns the held-out figures (1-8 m).
+///
+/// # Errors
+/// A tensor error or an unwritable output.
+pub fn train_detector(
+    cfg: &TrainConfig,
+    init: Option<&std::path::Path>,
+    out: &std::path::Path,
+    monitor: &mut dyn TrainMonitor,
+) -> Result<DetectorMetrics, LearnedError> {
+    let device = Device::Cpu;
+    let sampler = SceneSampler::default();
+    monitor.message(&format!(
+        "rendering {} training and {} held-out images",
+        cfg.samples, cfg.validation
+    ));
+    let t_render = std::time::Instant::now();
+    let train = detector_samples(&sampler, cfg.seed, cfg.samples, 2);
+    let val = detector_samples(&sampler, HELD_OUT_SEED, cfg.validation, 2);
+    monitor.message(&format!(
+        "rendered in {:.1} s",
+        t_render.elapsed().as_secs_f64()
+    ));
+    let varmap = VarMap::new();
+    let vb = VarBuilder::from_varmap(&varmap, DType::F32, &device);
+    let net = DetectorNet::new(&vb)?;
+    if let Some(path) = init {
+        let mut vm = varmap.clone();
+        vm.load(path).map_err(|e| LearnedError::Weights {
+            path: path.to_owned(),
+            message: e.to_string(),
+        })?;
+        monitor.message(&format!("continuing from {}", path.display()));
+    }
+    let mut opt = adamw(&varmap, cfg.learning_rate)?;
+    let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ 0xde7);
+    let mut metrics = DetectorMetrics::default();
+    let t_start = std::time::Instant::now();
+    for step in 0..cfg.steps {
+        opt.set_learning_rate(learning_rate(cfg, step));
+        let t = detector_batch(&train, &mut rng, cfg.batch, &device)?;
+        let loss = detector_loss(&net, &t)?;
+        opt.backward_step(&loss)?;
+        monitor.step(step, f64::from(loss.to_scalar::<f32>()?));
+        if step == 0 || step == 9 {
+            monitor.message(&format!(
+                "step {}: {:.1} s since the data was rendered",
+                step + 1,
+                t_start.elapsed().as_secs_f64()
+            ));
+        }
+        if (step + 1) % cfg.validate_every == 0 || step + 1 == cfg.steps {
+            metrics = evaluate_detector(&net, &val, [1.0, 8.0], 0.5)?;
+            monitor.message(&format!(
+                "step {}: held-out recall@IoU0.5 (1-8 m) {:.3}, mean IoU {:.3}, false positives {:.3}",
+                step + 1,
+                metrics.recall,
+                metrics.mean_iou,
+                metrics.false_positive_rate
+            ));
+            save(&varmap, out)?;
+        }
+    }
+    save(&varmap, out)?;
+    Ok(metrics)
+}
+
+/// The keypoint network's training batch: crops (flipped with the left/right swap, colour
+/// jittered), target distributions and the mask of keypoints inside the crop.
+fn keypoint_batch(
+    samples: &[KeypointSample],
+    rng: &mut ChaCha8Rng,
+    batch: usize,
+    device: &Device,
+) -> Result<[Tensor; 3], LearnedError> {
+    let plane = CROP_SIZE * CROP_SIZE;
+    let cells = HEATMAP * HEATMAP;
+    let mut x = Vec::with_capacity(batch * 3 * plane);
+    let mut target = vec![0f32; batch * KEYPOINT_COUNT * cells];
+    let mut mask = vec![0f32; batch * KEYPOINT_COUNT];
+    let sigma = 1.0;
+    for b in 0..batch {
+        let s = &samples[rng.random_range(0..samples.len())];
+        let flip = rng.random::<bool>();
+        let img = if flip {
+            s.image.flipped()
+        } else {
+            s.image.clone()
+        };
+        let mut data = img.data;
+        colour_jitter(&mut data, plane, rng);
+        x.extend(data.iter().map(|v| v - 0.5));
+        for k in 0..KEYPOINT_COUNT {
+            let src = if flip { FLIP_PARTNER[k] } else { k };
+            if !s.in_crop[src] {
+                continue;
+            }
+            let mut p = s.keypoints[src];
+            if flip {
+                p[0] = CROP_SIZE as f64 - p[0];
+            }
+            let (hx, hy) = (crop_to_heatmap(p[0]), crop_to_heatmap(p[1]));
+            let base = (b * KEYPOINT_COUNT + k) * cells;
+            let mut total = 0.0;
+            for j in 0..HEATMAP {
+                for i in 0..HEATMAP {
+                    let d2 = (i as f64 - hx).powi(2) + (j as f64 - hy).powi(2);
+                    let v = (-d2 / (2.0 * sigma * sigma)).exp();
+                    target[base + j * HEATMAP + i] = v as f32;
+                    total += v;
+                }
+            }
+            if total > 0.0 {
+                for v in &mut target[base..base + cells] {
+                    *v /= total as f32;
+                }
+                mask[b * KEYPOINT_COUNT + k] = 1.0;
+            }
+        }
+    }
+    Ok([
+        Tensor::from_vec(x, (batch, 3, CROP_SIZE, CROP_SIZE), device)?,
+        Tensor::from_vec(target, (batch, KEYPOINT_COUNT, cells), device)?,
+        Tensor::from_vec(mask, (batch, KEYPOINT_COUNT), device)?,
+    ])
+}
+
+/// Trains the keypoint network (from `init`'s weights when given); saves the weights to `out` and returns the held-out figures.
+///
+/// # Errors
+/// A tensor error or an unwritable output.
+pub fn train_keypoints(
+    cfg: &TrainConfig,
+    init: Option<&std::path::Path>,
+    out: &std::path::Path,
+    monitor: &mut dyn TrainMonitor,
+) -> Result<KeypointMetrics, LearnedError> {
+    let device = Device::Cpu;
+    let sampler = SceneSampler {
+        range: [1.5, 10.0],
+        ..SceneSampler::default()
+    };
+    monitor.message(&format!(
+        "rendering {} training and {} held-out crops",
+        cfg.samples, cfg.validation
+    ));
+    let t_render = std::time::Instant::now();
+    let train = keypoint_samples(&sampler, cfg.seed, cfg.samples, true, 2);
+    let val = keypoint_samples(&sampler, HELD_OUT_SEED, cfg.validation, true, 2);
+    monitor.message(&format!(
+        "rendered in {:.1} s",
+        t_render.elapsed().as_secs_f64()
+    ));
+    let varmap = VarMap::new();
+    let vb = VarBuilder::from_varmap(&varmap, DType::F32, &device);
+    let net = KeypointNet::new(&vb)?;
+    if let Some(path) = init {
+        let mut vm = varmap.clone();
+        vm.load(path).map_err(|e| LearnedError::Weights {
+            path: path.to_owned(),
+            message: e.to_string(),
+        })?;
+        monitor.message(&format!("continuing from {}", path.display()));
+    }
+    let mut opt = adamw(&varmap, cfg.learning_rate)?;
+    let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ 0xce7);
+    let mut metrics = KeypointMetrics::default();
+    let t_start = std::time::Instant::now();
+    for step in 0..cfg.steps {
+        opt.set_learning_rate(learning_rate(cfg, step));
+        let [x, target, mask] = keypoint_batch(&train, &mut rng, cfg.batch, &device)?;
+        let loss = spatial_softmax_loss(&net.forward(&x)?, &target, &mask)?;
+        opt.backward_step(&loss)?;
+        monitor.step(step, f64::from(loss.to_scalar::<f32>()?));
+        if step == 0 || step == 9 {
+            monitor.message(&format!(
+                "step {}: {:.1} s since the data was rendered",
+                step + 1,
+                t_start.elapsed().as_secs_f64()
+            ));
+        }
+        if (step + 1) % cfg.validate_every == 0 || step + 1 == cfg.steps {
+            metrics = evaluate_keypoints(&net, &val)?;
+            monitor.message(&format!(
+                "step {}: held-out mean error {:.2} px ({:.2} px visible, {:.1} full-image px), {:.1} % within 3 px",
+                step + 1,
+                metrics.mean_px,
+                metrics.mean_visible_px,
+                metrics.mean_full_px,
+                100.0 * metrics.within_3px
+            ));
+            save(&varmap, out)?;
+        }
+    }
+    save(&varmap, out)?;
+    Ok(metrics)
+}

@@ -809,3 +809,19 @@ fn segment_distance(a: [f64; 2], b: [f64; 2], p: [f64; 2]) -> f64 {
 pub fn is_failure(outcome: SolveOutcome) -> bool {
     outcome == SolveOutcome::Failed
 }
+
+#[cfg(test)]
+mod keypoint_mode_tests {
+    use super::KeypointMode;
+
+    #[test]
+    fn keypoint_sources_parse_and_unknown_ones_are_rejected() {
+        assert_eq!(
+            "geometric".parse::<KeypointMode>(),
+            Ok(KeypointMode::Geometric)
+        );
+        assert_eq!("learned".parse::<KeypointMode>(), Ok(KeypointMode::Learned));
+        let err = "neural".parse::<KeypointMode>().unwrap_err();
+        assert!(err.contains("geometric or learned"), "{err}");
+    }
+}

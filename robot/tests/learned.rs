@@ -1,0 +1,147 @@
+//! The shipped networks on small fixed held-out sets (CI never trains), and bad inputs.
+#![cfg(feature = "learned")]
+
+use robot::perception::PinholeCamera;
+use robot::perception::learned::candle_core::Device;
+use robot::perception::learned::train::{
+    HELD_OUT_SEED, detector_samples, evaluate_detector, evaluate_keypoints, keypoint_samples,
+};
+use robot::perception::learned::{
+    DETECTOR_FILE, KEYPOINTS_FILE, LearnedChain, LearnedError, load_detector, load_keypoint_net,
+    shipped_weights_dir,
+};
+use robot::perception::model::SensorMount;
+use robot::perception::render::{DETECTOR_VIEWPORT, Image, Scene, SceneSampler};
+
+// Regression floors at the shipped networks' measured held-out level (README "Learned
+// keypoints": 16.6 px mean, 34 % within 3 px, recall 0.63), with a margin for the smaller sets
+// here. They are far from the issue's targets (2 px, 95 %, 98 %), which the networks trained in
+// the time box do not reach; a chance-level network (about 25 px, 1-2 % within 3 px, recall 0)
+// fails them.
+const KP_MEAN_PX: f64 = 22.0;
+const KP_WITHIN_3PX: f64 = 0.2;
+const DET_RECALL: f64 = 0.35;
+
+fn tmp(name: &str) -> std::path::PathBuf {
+    let dir = std::env::temp_dir().join(format!("robot-learned-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    dir.join(name)
+}
+
+#[test]
+fn shipped_keypoint_network_holds_its_held_out_level() {
+    let chain = LearnedChain::shipped().unwrap();
+    let sampler = SceneSampler {
+        range: [1.5, 10.0],
+        ..SceneSampler::default()
+    };
+    let set = keypoint_samples(&sampler, HELD_OUT_SEED, 24, true, 2);
+    let m = evaluate_keypoints(&chain.keypoints, &set).unwrap();
+    assert!(m.keypoints >= 100, "{m:?}");
+    assert!(m.mean_px <= KP_MEAN_PX, "{m:?}");
+    assert!(m.within_3px >= KP_WITHIN_3PX, "{m:?}");
+}
+
+#[test]
+fn shipped_detector_holds_its_held_out_recall() {
+    let chain = LearnedChain::shipped().unwrap();
+    let set = detector_samples(&SceneSampler::default(), HELD_OUT_SEED, 32, 2);
+    let m = evaluate_detector(
+        &chain.detector,
+        &set,
+        [1.0, 8.0],
+        chain.config.min_detection,
+    )
+    .unwrap();
+    assert!(m.positives >= 15, "{m:?}");
+    assert!(m.recall >= DET_RECALL, "{m:?}");
+}
+
+#[test]
+fn images_without_a_trolley_score_lower_than_images_with_one() {
+    let chain = LearnedChain::shipped().unwrap();
+    let look = SceneSampler::default().sample(11).look;
+    let sampler = SceneSampler {
+        range: [1.0, 8.0],
+        empty_rate: 0.0,
+        ..SceneSampler::default()
+    };
+    let (mut empty, mut full) = (0.0, 0.0);
+    let n = 8;
+    for seed in 0..n as u64 {
+        let look = robot::perception::render::Look {
+            hash: look.hash ^ seed,
+            ..look
+        };
+        let scene = Scene::new(
+            None,
+            look,
+            Vec::new(),
+            PinholeCamera::REFERENCE,
+            SensorMount::CAMERA,
+            seed,
+        );
+        empty += chain
+            .detect(&scene.render(&DETECTOR_VIEWPORT, 2))
+            .unwrap()
+            .confidence;
+        let with = sampler.sample(HELD_OUT_SEED + seed);
+        full += chain
+            .detect(&with.render(&DETECTOR_VIEWPORT, 2))
+            .unwrap()
+            .confidence;
+    }
+    assert!(
+        empty < full,
+        "mean confidence without {} with {}",
+        empty / n as f64,
+        full / n as f64
+    );
+}
+
+#[test]
+fn below_the_detection_threshold_the_answer_is_no_trolley() {
+    let mut chain = LearnedChain::shipped().unwrap();
+    chain.config.min_detection = 1.01;
+    let scene = SceneSampler::default().sample(3);
+    assert!(chain.run(&scene).unwrap().is_none());
+}
+
+#[test]
+fn missing_weights_are_an_error() {
+    let err = LearnedChain::load(&tmp("nowhere"), Default::default()).unwrap_err();
+    assert!(matches!(err, LearnedError::Io { .. }), "{err}");
+}
+
+#[test]
+fn corrupt_weights_are_an_error() {
+    let path = tmp("corrupt.safetensors");
+    std::fs::write(&path, b"\x10\x00\x00\x00\x00\x00\x00\x00{not json at all").unwrap();
+    let err = load_detector(&path, &Device::Cpu).unwrap_err();
+    assert!(matches!(err, LearnedError::Weights { .. }), "{err}");
+    // a truncated copy of the real file
+    let real = std::fs::read(shipped_weights_dir().join(KEYPOINTS_FILE)).unwrap();
+    std::fs::write(&path, &real[..real.len() / 2]).unwrap();
+    let err = load_keypoint_net(&path, &Device::Cpu).unwrap_err();
+    assert!(matches!(err, LearnedError::Weights { .. }), "{err}");
+}
+
+#[test]
+fn weights_of_the_other_network_are_an_error() {
+    let err = load_detector(&shipped_weights_dir().join(KEYPOINTS_FILE), &Device::Cpu).unwrap_err();
+    assert!(matches!(err, LearnedError::Weights { .. }), "{err}");
+    let err =
+        load_keypoint_net(&shipped_weights_dir().join(DETECTOR_FILE), &Device::Cpu).unwrap_err();
+    assert!(matches!(err, LearnedError::Weights { .. }), "{err}");
+}
+
+#[test]
+fn images_of_the_wrong_size_are_an_error() {
+    let chain = LearnedChain::shipped().unwrap();
+    let err = chain.detect(&Image::new(64, 64)).unwrap_err();
+    assert!(matches!(err, LearnedError::Input(_)), "{err}");
+    let err = chain
+        .keypoints_in(&Image::new(160, 96), &DETECTOR_VIEWPORT)
+        .unwrap_err();
+    assert!(matches!(err, LearnedError::Input(_)), "{err}");
+}

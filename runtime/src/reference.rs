@@ -458,7 +458,8 @@ fn set_dual<const M: usize>(d: &mut IneqDuals<M>, i: usize, side: Side, z: f64, 
 /// The tolerances: Clarabel's feasibility tolerance is the smallest of
 /// [`QpSettings::tol_stat`], [`QpSettings::tol_eq`] and [`QpSettings::tol_ineq`], its gap
 /// tolerances (absolute and relative) [`QpSettings::tol_comp`]; [`QpSettings::max_iter`] is its
-/// iteration limit.
+/// iteration limit. Its [`QpInfo`] carries status, iterations and objective; the residual
+/// fields stay zero (Clarabel measures its residuals on its own scaled problem, not ours).
 #[derive(Clone, Debug)]
 pub struct ClarabelQp<
     const N: usize,

@@ -46,6 +46,44 @@ pub struct Match {
     pub rms: f64,
 }
 
+/// One Gauss-Newton update from the normal equations `h`, `b` of `n` matched points (squared
+/// distances summing to `sq`): adds the prior pulling towards `guess`, solves and steps.
+/// Returns the match and whether the step fell below the tolerance; `None` when fewer than
+/// [`MatchParams::min_points`] points matched or the system is singular.
+fn prior_step(
+    pose: &PlanarPose,
+    guess: &PlanarPose,
+    mut h: Matrix3<f64>,
+    mut b: Vector3<f64>,
+    n: usize,
+    sq: f64,
+    params: &MatchParams,
+) -> Option<(Match, bool)> {
+    if n < params.min_points {
+        return None;
+    }
+    let e = Vector3::new(
+        pose.x - guess.x,
+        pose.y - guess.y,
+        wrap_angle(pose.theta - guess.theta),
+    );
+    for k in 0..3 {
+        h[(k, k)] += params.prior[k] + 1e-9;
+        b[k] += params.prior[k] * e[k];
+    }
+    let step = h.lu().solve(&(-b))?;
+    let m = Match {
+        pose: PlanarPose::new(
+            pose.x + step[0],
+            pose.y + step[1],
+            wrap_angle(pose.theta + step[2]),
+        ),
+        matched: n,
+        rms: (sq / n as f64).sqrt(),
+    };
+    Some((m, step[0].hypot(step[1]) < 1e-5 && step[2].abs() < 1e-5))
+}
+
 /// Aligns `points` (scan end points in the robot frame) with `field`, starting from `guess`.
 /// `None` when fewer than [`MatchParams::min_points`] points lie near the map.
 #[must_use]
@@ -84,31 +122,10 @@ pub fn match_scan(
             n += 1;
             sq += d * d;
         }
-        if n < params.min_points {
-            return None;
-        }
-        // the prior pulls towards the guess
-        let e = Vector3::new(
-            pose.x - guess.x,
-            pose.y - guess.y,
-            wrap_angle(pose.theta - guess.theta),
-        );
-        for k in 0..3 {
-            h[(k, k)] += params.prior[k] + 1e-9;
-            b[k] += params.prior[k] * e[k];
-        }
-        let step = h.lu().solve(&(-b))?;
-        pose = PlanarPose::new(
-            pose.x + step[0],
-            pose.y + step[1],
-            wrap_angle(pose.theta + step[2]),
-        );
-        last = Some(Match {
-            pose,
-            matched: n,
-            rms: (sq / n as f64).sqrt(),
-        });
-        if step[0].hypot(step[1]) < 1e-5 && step[2].abs() < 1e-5 {
+        let (m, converged) = prior_step(&pose, guess, h, b, n, sq, params)?;
+        pose = m.pose;
+        last = Some(m);
+        if converged {
             break;
         }
     }
@@ -152,30 +169,10 @@ pub fn refine(
             n += 1;
             sq += d * d;
         }
-        if n < params.min_points {
-            return None;
-        }
-        let e = Vector3::new(
-            pose.x - guess.x,
-            pose.y - guess.y,
-            wrap_angle(pose.theta - guess.theta),
-        );
-        for k in 0..3 {
-            h[(k, k)] += params.prior[k] + 1e-9;
-            b[k] += params.prior[k] * e[k];
-        }
-        let step = h.lu().solve(&(-b))?;
-        pose = PlanarPose::new(
-            pose.x + step[0],
-            pose.y + step[1],
-            wrap_angle(pose.theta + step[2]),
-        );
-        last = Some(Match {
-            pose,
-            matched: n,
-            rms: (sq / n as f64).sqrt(),
-        });
-        if step[0].hypot(step[1]) < 1e-5 && step[2].abs() < 1e-5 {
+        let (m, converged) = prior_step(&pose, guess, h, b, n, sq, params)?;
+        pose = m.pose;
+        last = Some(m);
+        if converged {
             break;
         }
     }

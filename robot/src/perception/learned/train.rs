@@ -273,6 +273,23 @@ fn adamw(varmap: &VarMap, lr: f64) -> Result<AdamW, LearnedError> {
     )?)
 }
 
+/// Overwrites the freshly initialised variables with the weights in `init`, if given.
+fn load_init(
+    varmap: &VarMap,
+    init: Option<&std::path::Path>,
+    monitor: &mut dyn TrainMonitor,
+) -> Result<(), LearnedError> {
+    if let Some(path) = init {
+        let mut vm = varmap.clone();
+        vm.load(path).map_err(|e| LearnedError::Weights {
+            path: path.to_owned(),
+            message: e.to_string(),
+        })?;
+        monitor.message(&format!("continuing from {}", path.display()));
+    }
+    Ok(())
+}
+
 fn save(varmap: &VarMap, path: &std::path::Path) -> Result<(), LearnedError> {
     if let Some(dir) = path.parent() {
         std::fs::create_dir_all(dir).map_err(|e| LearnedError::Write {
@@ -528,14 +545,7 @@ pub fn train_detector(
     let varmap = VarMap::new();
     let vb = VarBuilder::from_varmap(&varmap, DType::F32, &device);
     let net = DetectorNet::new(&vb)?;
-    if let Some(path) = init {
-        let mut vm = varmap.clone();
-        vm.load(path).map_err(|e| LearnedError::Weights {
-            path: path.to_owned(),
-            message: e.to_string(),
-        })?;
-        monitor.message(&format!("continuing from {}", path.display()));
-    }
+    load_init(&varmap, init, monitor)?;
     let mut opt = adamw(&varmap, cfg.learning_rate)?;
     let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ 0xde7);
     let mut metrics = DetectorMetrics::default();
@@ -658,14 +668,7 @@ pub fn train_keypoints(
     let varmap = VarMap::new();
     let vb = VarBuilder::from_varmap(&varmap, DType::F32, &device);
     let net = KeypointNet::new(&vb)?;
-    if let Some(path) = init {
-        let mut vm = varmap.clone();
-        vm.load(path).map_err(|e| LearnedError::Weights {
-            path: path.to_owned(),
-            message: e.to_string(),
-        })?;
-        monitor.message(&format!("continuing from {}", path.display()));
-    }
+    load_init(&varmap, init, monitor)?;
     let mut opt = adamw(&varmap, cfg.learning_rate)?;
     let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ 0xce7);
     let mut metrics = KeypointMetrics::default();

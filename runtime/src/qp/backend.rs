@@ -17,6 +17,11 @@ pub trait QpBackend<
     const NGN: usize,
 >: Sized
 {
+    /// Whether the backend needs every Hessian stage block positive semidefinite. `false`
+    /// means it solves QPs whose blocks are indefinite as long as the QP is convex on the null
+    /// space of the dynamics, and reports [`QpStatus::NotConvex`] when it is not.
+    const NEEDS_CONVEX_BLOCKS: bool = true;
+
     /// A backend with validated settings.
     ///
     /// # Errors
@@ -45,6 +50,8 @@ pub trait QpBackend<
 impl<const N: usize, const NX: usize, const NU: usize, const NG: usize, const NGN: usize>
     QpBackend<N, NX, NU, NG, NGN> for QpSolver<N, NX, NU, NG, NGN>
 {
+    const NEEDS_CONVEX_BLOCKS: bool = false;
+
     fn new(settings: QpSettings) -> Result<Self, QpSettingsError> {
         QpSolver::new(settings)
     }

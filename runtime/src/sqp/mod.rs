@@ -10,12 +10,14 @@
 //!
 //! Each iteration linearises the problem at the iterate with the generated kernels, forms the
 //! exact Hessian of the Lagrangian `l + pi_k' F + nu_k' g` per stage (or the Gauss-Newton
-//! Hessian of the cost alone), makes every stage block positive definite (eigenvalue projection
-//! or mirroring of the `(NX + NU)` block, only where the block is not already convex enough,
-//! plus an optional Levenberg-Marquardt term), solves the QP in the step `(dx, du)` with
-//! [`QpSolver`], and takes a step along it chosen by a backtracking line search on the l1 merit
+//! Hessian of the cost alone, plus an optional Levenberg-Marquardt term), solves the QP in the
+//! step `(dx, du)` with [`QpSolver`], and takes a step along it chosen by a backtracking line search on the l1 merit
 //! function ([`globalization`]). It stops when the KKT residuals of the NLP ([`kkt`]) are within
-//! the tolerances.
+//! the tolerances. The QP must be convex: by default ([`Convexification::WhenNeeded`]) it is
+//! first solved with the exact Hessian blocks, which suffices whenever the QP is convex on the
+//! null space of the dynamics (the Riccati factorisation tells); otherwise every stage block is
+//! made positive definite (eigenvalue projection or mirroring of the `(NX + NU)` block, only
+//! where the block is not already convex enough, [`regularize`]) and the QP solved again.
 //!
 //! Multipliers follow the QP's sign convention: the Lagrangian is
 //! `f + sum_k pi_k' (F(x_k, u_k) - x_{k+1}) + nu' v` with signed `nu` (positive where the upper
@@ -47,7 +49,7 @@ use core::marker::PhantomData;
 use crate::OcpProblem;
 use crate::qp::{OcpQp, QpBackend, QpSettings, QpSettingsError, QpSolver, QpStatus, WarmStart};
 use globalization::{MeritTerms, merit_terms};
-use regularize::{Block, EigenFix, MAX_BLOCK, convexify};
+use regularize::{Block, BlockGroups, EigenFix, MAX_BLOCK, convexify};
 
 /// Capacity (number of `f64`) of the scratch buffers that receive the sparse kernel outputs;
 /// every `*_ROWS` table of the problem and `NG`, `NGN` must fit ([`Sqp::new`] checks).
@@ -68,6 +70,24 @@ pub enum HessianApproximation {
     /// Hessian of the cost alone (the multipliers are left out), then projected as
     /// [`HessianApproximation::ExactProject`].
     GaussNewton,
+}
+
+/// When the stage blocks of the Hessian are convexified (see [`regularize`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Convexification {
+    /// Before every QP: each stage block is made positive definite.
+    Always,
+    /// Only when the QP needs it: every QP of [`Sqp::solve`] is first tried with the
+    /// unmodified blocks, which the Riccati interior point accepts whenever the reduced input
+    /// Hessians `R + B' P B` of its factorisations stay positive definite, that is whenever the
+    /// QP is strictly convex on the null space of the dynamics and of the constraints its
+    /// barrier weights as active. If a factorisation meets negative curvature
+    /// ([`QpStatus::NotConvex`]) or the solve fails otherwise (short of a certificate of
+    /// primal infeasibility), the blocks are convexified and the QP is solved again. This
+    /// keeps the exact Hessian, and with it the fast local convergence of the SQP, wherever
+    /// the problem allows. Backends with [`QpBackend::NEEDS_CONVEX_BLOCKS`] and the real-time
+    /// iterations (whose feedback phase must not solve twice) always get convex blocks.
+    WhenNeeded,
 }
 
 /// What a solve starts from.
@@ -189,6 +209,8 @@ pub struct SqpSettings {
     pub tol_comp: f64,
     /// Hessian approximation.
     pub hessian: HessianApproximation,
+    /// When the stage blocks are convexified.
+    pub convexification: Convexification,
     /// Floor of the eigenvalues of every stage block after convexification.
     pub min_eigenvalue: f64,
     /// Levenberg-Marquardt term added to the diagonal of every Hessian block (0: none).
@@ -235,6 +257,7 @@ impl SqpSettings {
             tol_ineq: 1e-6,
             tol_comp: 1e-6,
             hessian: HessianApproximation::ExactProject,
+            convexification: Convexification::WhenNeeded,
             min_eigenvalue: 1e-8,
             levenberg_marquardt: 0.0,
             line_search: true,
@@ -280,6 +303,13 @@ impl SqpSettings {
     #[must_use]
     pub const fn with_hessian(mut self, hessian: HessianApproximation) -> Self {
         self.hessian = hessian;
+        self
+    }
+
+    /// Sets [`SqpSettings::convexification`].
+    #[must_use]
+    pub const fn with_convexification(mut self, convexification: Convexification) -> Self {
+        self.convexification = convexification;
         self
     }
 
@@ -685,6 +715,9 @@ pub struct Sqp<
     trial_xn: [f64; NX],
     trial_u: [[f64; NU]; N],
     scratch: [f64; KERNEL_CAPACITY],
+    /// Independent variable groups of the stage and terminal Hessian blocks.
+    stage_groups: BlockGroups,
+    terminal_groups: BlockGroups,
     info: SqpInfo,
     best_info: SqpInfo,
     residuals: KktResiduals,
@@ -813,6 +846,16 @@ impl<
             trial_xn: [0.0; NX],
             trial_u: [[0.0; NU]; N],
             scratch: [0.0; KERNEL_CAPACITY],
+            stage_groups: BlockGroups::from_sparsity(
+                NX + NU,
+                P::HESS_STAGE_ROWS,
+                P::HESS_STAGE_COLS,
+            ),
+            terminal_groups: BlockGroups::from_sparsity(
+                NX,
+                P::HESS_TERMINAL_ROWS,
+                P::HESS_TERMINAL_COLS,
+            ),
             info: SqpInfo::default(),
             best_info: SqpInfo::default(),
             residuals: KktResiduals::default(),
@@ -980,8 +1023,19 @@ impl<
             if qp_start != WarmStart::Cold {
                 self.prepare_qp_warm_start();
             }
+            let exact_first = self.exact_blocks_first();
+            if !exact_first {
+                self.convexify_qp();
+            }
             let mut qp_status = self.qp_solver.solve(&self.qp, qp_start);
             self.info.qp_iterations += self.qp_solver.info().iterations;
+            if exact_first && !qp_status.is_solved() && qp_status != QpStatus::PrimalInfeasible {
+                // Negative curvature on the null space of the dynamics (or a solve that went
+                // wrong on the way): convexify, solve again.
+                self.convexify_qp();
+                qp_status = self.qp_solver.solve(&self.qp, qp_start);
+                self.info.qp_iterations += self.qp_solver.info().iterations;
+            }
             if qp_start != WarmStart::Cold && !qp_status.is_solved() && !qp_status.is_infeasible() {
                 // A warm start that went wrong is retried from the cold start.
                 qp_status = self.qp_solver.solve(&self.qp, WarmStart::Cold);
@@ -1056,6 +1110,7 @@ impl<
         }
         match self.linearize(p) {
             Ok(()) => {
+                self.convexify_qp();
                 self.prepared = true;
                 SqpStatus::Unsolved
             }
@@ -1333,22 +1388,70 @@ impl<
         Ok(())
     }
 
-    /// Evaluates every kernel at the iterate and writes the QP in the step; computes the
-    /// objective and the KKT residuals.
+    /// Convexifies the Hessian blocks of the QP in place (every stage block `[Q S'; S R]` and
+    /// the terminal `Q_N`, see [`regularize`]) and records how many were changed.
+    fn convexify_qp(&mut self) {
+        let eps = self.settings.min_eigenvalue;
+        let fix = match self.settings.hessian {
+            HessianApproximation::ExactMirror => EigenFix::Mirror,
+            HessianApproximation::ExactProject | HessianApproximation::GaussNewton => {
+                EigenFix::Project
+            }
+        };
+        let mut changed = 0;
+        for st in &mut self.qp.stages {
+            let mut h: Block = [[0.0; MAX_BLOCK]; MAX_BLOCK];
+            for i in 0..NX {
+                h[i][..NX].copy_from_slice(&st.Q[i]);
+            }
+            for i in 0..NU {
+                h[NX + i][..NX].copy_from_slice(&st.S[i]);
+                h[NX + i][NX..NX + NU].copy_from_slice(&st.R[i]);
+                for j in 0..NX {
+                    h[j][NX + i] = st.S[i][j];
+                }
+            }
+            if !convexify(&mut h, &self.stage_groups, eps, fix) {
+                continue;
+            }
+            changed += 1;
+            for i in 0..NX {
+                st.Q[i].copy_from_slice(&h[i][..NX]);
+            }
+            for i in 0..NU {
+                st.S[i].copy_from_slice(&h[NX + i][..NX]);
+                st.R[i].copy_from_slice(&h[NX + i][NX..NX + NU]);
+            }
+        }
+        let t = &mut self.qp.terminal;
+        let mut h: Block = [[0.0; MAX_BLOCK]; MAX_BLOCK];
+        for i in 0..NX {
+            h[i][..NX].copy_from_slice(&t.Q[i]);
+        }
+        if convexify(&mut h, &self.terminal_groups, eps, fix) {
+            changed += 1;
+            for i in 0..NX {
+                t.Q[i].copy_from_slice(&h[i][..NX]);
+            }
+        }
+        self.regularized = changed;
+    }
+
+    /// Whether the next QP is tried with the unmodified Hessian blocks first.
+    fn exact_blocks_first(&self) -> bool {
+        self.settings.convexification == Convexification::WhenNeeded && !Q::NEEDS_CONVEX_BLOCKS
+    }
+
+    /// Evaluates every kernel at the iterate and writes the QP in the step (Hessian blocks
+    /// unmodified, see [`Sqp::convexify_qp`]); computes the objective and the KKT residuals.
     fn linearize(&mut self, p: &[f64]) -> Result<(), SqpStatus> {
         let kernel = |_| SqpStatus::InvalidInput;
-        let eps = self.settings.min_eigenvalue;
         let lm = self.settings.levenberg_marquardt;
-        let (fix, gauss_newton) = match self.settings.hessian {
-            HessianApproximation::ExactProject => (EigenFix::Project, false),
-            HessianApproximation::ExactMirror => (EigenFix::Mirror, false),
-            HessianApproximation::GaussNewton => (EigenFix::Project, true),
-        };
+        let gauss_newton = self.settings.hessian == HessianApproximation::GaussNewton;
         let zero_x = [0.0; NX];
         let zero_g = [0.0; NG];
         let zero_gn = [0.0; NGN];
         let mut objective = 0.0;
-        let mut regularized = 0;
         let mut finite = true;
         let buf = &mut self.scratch;
         let it = &self.iterate;
@@ -1445,9 +1548,6 @@ impl<
             for i in 0..NX + NU {
                 h[i][i] += lm;
             }
-            if convexify(&mut h, NX + NU, eps, fix) {
-                regularized += 1;
-            }
             for i in 0..NX {
                 for j in 0..NX {
                     st.Q[i][j] = h[i][j];
@@ -1523,9 +1623,6 @@ impl<
         for i in 0..NX {
             h[i][i] += lm;
         }
-        if convexify(&mut h, NX, eps, fix) {
-            regularized += 1;
-        }
         for i in 0..NX {
             for j in 0..NX {
                 t.Q[i][j] = h[i][j];
@@ -1535,7 +1632,7 @@ impl<
         finite &= (0..NX).all(|i| all_finite(&h[i][..NX]));
         finite &= t.C.iter().all(|r| all_finite(r));
 
-        self.regularized = regularized;
+        self.regularized = 0;
         if !finite {
             return Err(SqpStatus::NonFinite);
         }

@@ -10,7 +10,7 @@ use robot::instances::{Instance, Stage, load, reference_path};
 use runtime::OcpProblem;
 use runtime::qp::QpBackend;
 use runtime::reference::ClarabelQp;
-use runtime::sqp::{Sqp, SqpIterate, SqpSettings, SqpStart, SqpStatus};
+use runtime::sqp::{Convexification, Sqp, SqpIterate, SqpSettings, SqpStart, SqpStatus};
 
 const TOL: f64 = 1e-6;
 
@@ -281,6 +281,58 @@ fn sqp_on_the_clarabel_qp_path_reaches_the_same_kkt_points() {
     );
 }
 
+/// Dock runs of one setting: the objective of every instance, SQP and QP iterations in all.
+fn dock_runs(settings: SqpSettings) -> (Vec<f64>, u32, u32) {
+    let set = load(&reference_path()).expect("reference instances");
+    let mut dock = Box::new(Sqp::<Dock, 40, 3, 3, 9, 0>::new(settings).unwrap());
+    let (mut sqp_iterations, mut qp_iterations) = (0, 0);
+    let objectives = set
+        .instances
+        .iter()
+        .filter(|i| i.stage == Stage::Dock)
+        .map(|inst| {
+            let p = dock_parameters(inst.goal, &inst.obstacles, inst.target);
+            let o = check(&mut dock, inst, &p);
+            sqp_iterations += dock.info().iterations;
+            qp_iterations += dock.info().qp_iterations;
+            o.objective
+        })
+        .collect();
+    (objectives, sqp_iterations, qp_iterations)
+}
+
+/// Keeping the exact Hessian blocks whenever the QP is convex without them gives the SQP its
+/// fast local convergence back: fewer iterations than convexifying every block, same KKT
+/// points. Solving the early QPs inexactly saves interior-point iterations, not SQP ones.
+#[test]
+fn exact_blocks_and_inexact_early_qps_save_iterations_at_the_same_kkt_points() {
+    let exact = SqpSettings::default().with_inexact_qp(0.0, 0.0);
+    let (objective_exact, sqp_exact, qp_exact) = dock_runs(exact);
+    let (objective_always, sqp_always, _) =
+        dock_runs(exact.with_convexification(Convexification::Always));
+    let (objective_default, sqp_default, qp_default) = dock_runs(SqpSettings::default());
+    for ((a, b), c) in objective_exact
+        .iter()
+        .zip(&objective_always)
+        .zip(&objective_default)
+    {
+        assert!(
+            rel(*a, *b).abs() <= 1e-5 && rel(*c, *b).abs() <= 1e-5,
+            "{a} {b} {c}"
+        );
+    }
+    // Measured: 108 SQP iterations with the exact blocks first, 151 convexifying always;
+    // 647 interior-point iterations with exact QPs, 428 with the inexact early ones.
+    assert!(
+        10 * sqp_exact <= 8 * sqp_always,
+        "{sqp_exact} vs {sqp_always} SQP iterations"
+    );
+    assert!(
+        10 * qp_default <= 8 * qp_exact && sqp_default <= sqp_exact + sqp_exact / 10,
+        "QP iterations {qp_default} vs {qp_exact}, SQP iterations {sqp_default} vs {sqp_exact}"
+    );
+}
+
 #[test]
 fn non_finite_inputs_give_a_status() {
     let set = load(&reference_path()).expect("reference instances");
@@ -322,4 +374,11 @@ fn non_finite_inputs_give_a_status() {
     assert!(Sqp::<Dock, 20, 3, 3, 9, 0>::new(SqpSettings::default()).is_err());
     assert!(Sqp::<Dock, 40, 3, 2, 9, 0>::new(SqpSettings::default()).is_err());
     assert!(Sqp::<Dock, 40, 3, 3, 9, 0>::new(SqpSettings::default().with_tol(f64::NAN)).is_err());
+    for (factor, max) in [(-1.0, 1e-4), (f64::NAN, 1e-4), (1e-2, f64::INFINITY)] {
+        let settings = SqpSettings::default().with_inexact_qp(factor, max);
+        assert!(
+            Sqp::<Dock, 40, 3, 3, 9, 0>::new(settings).is_err(),
+            "{factor} {max}"
+        );
+    }
 }

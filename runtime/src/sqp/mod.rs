@@ -232,8 +232,16 @@ pub struct SqpSettings {
     /// the merit may rise temporarily. `1` is the classic monotone Armijo search; at most
     /// [`NONMONOTONE_CAPACITY`].
     pub nonmonotone_memory: usize,
-    /// Settings of the QP solver.
+    /// Settings of the QP solver. Its tolerances are the tightest used; see
+    /// [`SqpSettings::qp_tol_factor`].
     pub qp: QpSettings,
+    /// Inexact QP solves far from the solution: the QP of an iterate with KKT error `e` is
+    /// solved to `max(qp.tol, min(qp_tol_factor * e, qp_tol_max))` (the complementarity
+    /// tolerance in proportion), so the early QPs stop sooner while the last ones, near the
+    /// solution, are exact. `0` solves every QP to [`SqpSettings::qp`]'s tolerances.
+    pub qp_tol_factor: f64,
+    /// See [`SqpSettings::qp_tol_factor`].
+    pub qp_tol_max: f64,
     /// How the QP of every SQP iteration after the first is started. A warm start begins at
     /// the part `(1 - alpha) d` of the previous QP step not yet taken, with the previous QP
     /// multipliers (slacks recomputed, both floored at [`QpSettings::warm_start_floor`]); if the
@@ -271,6 +279,8 @@ impl SqpSettings {
                 .with_tol(1e-9)
                 .with_tol_comp(1e-11)
                 .with_max_iter(100),
+            qp_tol_factor: 1e-2,
+            qp_tol_max: 1e-4,
             qp_warm_start: WarmStart::PrimalDual,
         }
     }
@@ -310,6 +320,14 @@ impl SqpSettings {
     #[must_use]
     pub const fn with_convexification(mut self, convexification: Convexification) -> Self {
         self.convexification = convexification;
+        self
+    }
+
+    /// Sets [`SqpSettings::qp_tol_factor`] and [`SqpSettings::qp_tol_max`].
+    #[must_use]
+    pub const fn with_inexact_qp(mut self, factor: f64, max: f64) -> Self {
+        self.qp_tol_factor = factor;
+        self.qp_tol_max = max;
         self
     }
 
@@ -361,7 +379,7 @@ impl SqpSettings {
     /// The first field out of range.
     pub fn validate(&self) -> Result<(), SqpError> {
         let positive = |v: f64| v.is_finite() && v > 0.0;
-        let checks: [(bool, &'static str, &'static str); 13] = [
+        let checks: [(bool, &'static str, &'static str); 14] = [
             (
                 self.nonmonotone_memory >= 1 && self.nonmonotone_memory <= NONMONOTONE_CAPACITY,
                 "nonmonotone_memory",
@@ -409,6 +427,14 @@ impl SqpSettings {
                     && self.penalty_offset >= 0.0,
                 "penalty_factor",
                 ">= 1, with penalty_offset finite and >= 0",
+            ),
+            (
+                self.qp_tol_factor.is_finite()
+                    && self.qp_tol_factor >= 0.0
+                    && self.qp_tol_max.is_finite()
+                    && self.qp_tol_max >= 0.0,
+                "qp_tol_factor",
+                "finite and >= 0, with qp_tol_max finite and >= 0",
             ),
         ];
         for (ok, field, requirement) in checks {
@@ -1015,6 +1041,7 @@ impl<
                 }
             }
             self.qp.x0 = [0.0; NX];
+            self.set_qp_tolerances(err);
             let qp_start = if iter == 0 {
                 WarmStart::Cold
             } else {
@@ -1435,6 +1462,22 @@ impl<
             }
         }
         self.regularized = changed;
+    }
+
+    /// The QP tolerances for an iterate with KKT error `err`: those of [`SqpSettings::qp`],
+    /// loosened to `min(qp_tol_factor * err, qp_tol_max)` (complementarity in proportion).
+    fn set_qp_tolerances(&mut self, err: f64) {
+        let base = self.settings.qp;
+        let loose = (self.settings.qp_tol_factor * err).min(self.settings.qp_tol_max);
+        let mut q = base;
+        if loose > base.tol_stat && loose.is_finite() {
+            q.tol_stat = loose;
+            q.tol_eq = base.tol_eq.max(loose);
+            q.tol_ineq = base.tol_ineq.max(loose);
+            q.tol_comp = base.tol_comp.max(loose * base.tol_comp / base.tol_stat);
+        }
+        // The settings were validated with `qp`; loosened tolerances stay valid.
+        let _ = self.qp_solver.set_settings(q);
     }
 
     /// Whether the next QP is tried with the unmodified Hessian blocks first.

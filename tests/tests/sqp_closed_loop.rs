@@ -7,6 +7,7 @@
 use generated::{Approach, Dock, approach_parameters, dock_parameters};
 use robot::instances::{Instance, Stage, load, reference_path};
 use runtime::OcpProblem;
+use runtime::qp::WarmStart;
 use runtime::sqp::{Sqp, SqpSettings, SqpStart, SqpStatus};
 
 const STEPS: usize = 80;
@@ -41,6 +42,8 @@ struct Summary {
     min_h: f64,
     final_distance: f64,
     start_distance: f64,
+    /// Interior-point iterations over all steps.
+    qp_iterations: u32,
 }
 
 /// Runs the loop; `rti` selects one real-time iteration per period instead of a full solve.
@@ -80,6 +83,7 @@ fn run<P: OcpProblem, const NU: usize, const NG: usize>(
             sqp.solve(&x, p, start)
         };
         assert_eq!(sqp.info().status, status);
+        s.qp_iterations += sqp.info().qp_iterations;
         assert_ne!(status, SqpStatus::Unsolved);
         let ok = if rti {
             SqpStatus::RealTimeStep
@@ -121,12 +125,14 @@ fn instances() -> Vec<Instance> {
     pick(Stage::Approach).chain(pick(Stage::Dock)).collect()
 }
 
-fn closed_loop(rti: bool) {
-    let settings = SqpSettings::default().with_max_iter(50);
+/// Runs every instance and checks the statuses and the progress; returns the interior-point
+/// iterations of all steps.
+fn closed_loop(rti: bool, settings: SqpSettings) -> u32 {
     let mut approach = Box::new(Sqp::<Approach, 40, 3, 2, 8, 0>::new(settings).unwrap());
     let mut dock = Box::new(Sqp::<Dock, 40, 3, 3, 9, 0>::new(settings).unwrap());
     let list = instances();
     assert_eq!(list.len(), 8);
+    let mut qp_iterations = 0;
     for inst in &list {
         let s = match inst.stage {
             Stage::Approach => {
@@ -151,15 +157,23 @@ fn closed_loop(rti: bool) {
             "{}: no progress to the goal: {s:?}",
             inst.name
         );
+        qp_iterations += s.qp_iterations;
     }
+    qp_iterations
 }
 
 #[test]
 fn mpc_with_shifted_warm_start_stays_out_of_obstacles() {
-    closed_loop(false);
+    closed_loop(false, SqpSettings::default().with_max_iter(50));
 }
 
+/// The QP of each real-time iteration starts from the previous one's solution, shifted with
+/// the trajectory (measured: 4361 interior-point iterations over the 8 x 80 steps, 5758 with
+/// every QP started cold).
 #[test]
-fn real_time_iterations_stay_out_of_obstacles() {
-    closed_loop(true);
+fn real_time_iterations_stay_out_of_obstacles_with_warm_started_qps() {
+    let settings = SqpSettings::default().with_max_iter(50);
+    let warm = closed_loop(true, settings);
+    let cold = closed_loop(true, settings.with_qp_warm_start(WarmStart::Cold));
+    assert!(10 * warm <= 9 * cold, "{warm} vs {cold} QP iterations");
 }

@@ -755,6 +755,9 @@ pub struct Sqp<
     history_len: usize,
     history_next: usize,
     prepared: bool,
+    /// Whether the QP solver's iterate holds the solution of a QP of the current trajectory,
+    /// so that the next QP (also the first of a warm or shifted solve) can start from it.
+    qp_solution_valid: bool,
     problem: PhantomData<P>,
 }
 
@@ -892,6 +895,7 @@ impl<
             history_len: 0,
             history_next: 0,
             prepared: false,
+            qp_solution_valid: false,
             problem: PhantomData,
         })
     }
@@ -951,6 +955,7 @@ impl<
         self.qp_solver
             .iterate_mut()
             .clone_from(&crate::qp::QpIterate::new());
+        self.qp_solution_valid = false;
     }
 
     /// Solves from `start` for the initial state `x0` and parameters `p`, without a time source
@@ -983,7 +988,10 @@ impl<
         match start {
             SqpStart::Cold => self.reset(x0),
             SqpStart::Warm => {}
-            SqpStart::Shifted => self.shift(p),
+            SqpStart::Shifted => {
+                self.shift(p);
+                self.shift_qp_solution();
+            }
         }
         if let Some(x) = self.iterate.x.first_mut() {
             *x = *x0;
@@ -991,6 +999,7 @@ impl<
         if !self.iterate_is_finite() {
             self.reset(x0);
         }
+        let mut first_qp_warm = self.start_qp_from_last_solution();
         self.best = self.iterate;
         self.best_info = SqpInfo {
             objective: f64::NAN,
@@ -1042,14 +1051,14 @@ impl<
             }
             self.qp.x0 = [0.0; NX];
             self.set_qp_tolerances(err);
-            let qp_start = if iter == 0 {
-                WarmStart::Cold
-            } else {
-                self.settings.qp_warm_start
-            };
-            if qp_start != WarmStart::Cold {
+            let qp_start = if iter > 0 {
                 self.prepare_qp_warm_start();
-            }
+                self.settings.qp_warm_start
+            } else if core::mem::take(&mut first_qp_warm) {
+                self.settings.qp_warm_start
+            } else {
+                WarmStart::Cold
+            };
             let exact_first = self.exact_blocks_first();
             if !exact_first {
                 self.convexify_qp();
@@ -1068,6 +1077,7 @@ impl<
                 qp_status = self.qp_solver.solve(&self.qp, WarmStart::Cold);
                 self.info.qp_iterations += self.qp_solver.info().iterations;
             }
+            self.qp_solution_valid = qp_status.is_solved();
             iter += 1;
             self.info.iterations = iter;
             match qp_status {
@@ -1130,6 +1140,7 @@ impl<
         }
         if shift {
             self.shift(p);
+            self.shift_qp_solution();
         }
         if !self.iterate_is_finite() {
             let x0 = self.iterate.x.first().copied().unwrap_or([0.0; NX]);
@@ -1175,9 +1186,19 @@ impl<
         for i in 0..NX {
             self.qp.x0[i] = x0[i] - x_lin[i];
         }
-        let qp_status = self.qp_solver.solve(&self.qp, WarmStart::Cold);
-        self.info.iterations = 1;
+        let start = if self.start_qp_from_last_solution() {
+            self.settings.qp_warm_start
+        } else {
+            WarmStart::Cold
+        };
+        let mut qp_status = self.qp_solver.solve(&self.qp, start);
         self.info.qp_iterations = self.qp_solver.info().iterations;
+        if start != WarmStart::Cold && !qp_status.is_solved() && !qp_status.is_infeasible() {
+            qp_status = self.qp_solver.solve(&self.qp, WarmStart::Cold);
+            self.info.qp_iterations += self.qp_solver.info().iterations;
+        }
+        self.qp_solution_valid = qp_status.is_solved();
+        self.info.iterations = 1;
         match qp_status {
             QpStatus::Solved | QpStatus::MaxIterations => {}
             QpStatus::PrimalInfeasible => return SqpStatus::Infeasible,
@@ -1249,6 +1270,36 @@ impl<
             it.x_n = next;
         }
         it.shift_multipliers();
+    }
+
+    /// Moves the multipliers of the last QP solution one stage earlier, as [`Sqp::shift`] does
+    /// with the iterate (the last stage takes the terminal ones).
+    fn shift_qp_solution(&mut self) {
+        if !self.qp_solution_valid || N == 0 {
+            return;
+        }
+        let d = self.qp_solver.iterate_mut();
+        for k in 0..N - 1 {
+            d.pi[k] = d.pi[k + 1];
+            d.u_bounds[k] = d.u_bounds[k + 1];
+            d.x_bounds[k] = d.x_bounds[k + 1];
+            d.g[k] = d.g[k + 1];
+        }
+        d.x_bounds[N - 1] = d.x_n_bounds;
+    }
+
+    /// Whether the first QP at a new iterate starts from the last QP solution: its multipliers
+    /// (shifted with the iterate when it was) and a zero step. `false` after a reset or a failed
+    /// QP, or when [`SqpSettings::qp_warm_start`] is cold.
+    fn start_qp_from_last_solution(&mut self) -> bool {
+        if !self.qp_solution_valid || self.settings.qp_warm_start == WarmStart::Cold {
+            return false;
+        }
+        let d = self.qp_solver.iterate_mut();
+        d.x = [[0.0; NX]; N];
+        d.u = [[0.0; NU]; N];
+        d.x_n = [0.0; NX];
+        true
     }
 
     /// Turns the previous QP solution into the start of the next QP: the primal step is the

@@ -41,7 +41,7 @@ fn compare_runs_on_two_instances() {
     let mut cmd = Command::new(env!("CARGO_BIN_EXE_compare"));
     cmd.arg("--instances")
         .arg(robot::instances::reference_path())
-        .args(["--limit", "2"])
+        .args(["--limit", "2", "--rounds", "2"])
         .arg("--json")
         .arg(&json)
         .arg("--plot")
@@ -61,7 +61,8 @@ fn compare_runs_on_two_instances() {
         serde_json::from_str(&std::fs::read_to_string(&json).expect("json")).expect("parse");
     let records = doc["records"].as_array().expect("records");
     let count = |solver: &str| records.iter().filter(|r| r["solver"] == solver).count();
-    // 2 instances x (cold + warm step)
+    // 2 instances x (cold + warm step), the two rounds merged into one record each.
+    assert_eq!(doc["rounds"], 2);
     assert_eq!(count("ours"), 4);
     assert_eq!(count("ipopt"), if with_ipopt { 4 } else { 0 });
     assert_eq!(count("open"), if with_open { 4 } else { 0 });

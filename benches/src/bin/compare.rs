@@ -2,8 +2,12 @@
 //!
 //! ```text
 //! cargo run --release -p benches --bin compare -- --instances FILE [--json OUT] [--plot OUT]
-//!     [--limit K] [--skip ipopt,open,clarabel]
+//!     [--limit K] [--skip ipopt,open,clarabel] [--repeat R] [--rounds M]
 //! ```
+//!
+//! On a shared machine the load drifts while the solvers run one after the other; with
+//! `--rounds M` the solvers take turns M times and every solve time is the median over the
+//! rounds, so each solver is timed across the whole run.
 
 use std::collections::HashMap;
 use std::path::PathBuf;
@@ -48,6 +52,10 @@ struct Args {
     /// restarts from the cold solution each time).
     #[arg(long, default_value_t = 1)]
     repeat: usize,
+    /// Run all solvers this many times in turn (ours, IPOPT, OpEn, ours, ...) and report each
+    /// solve time as the median over the rounds.
+    #[arg(long, default_value_t = 1)]
+    rounds: usize,
     /// OpEn's tolerance (PANOC and ALM infeasibility).
     #[arg(long, default_value_t = 1e-6)]
     open_tol: f64,
@@ -77,6 +85,24 @@ fn machine() -> String {
     format!("{cpu}, {cores} cores available, {}", std::env::consts::ARCH)
 }
 
+/// The records of the first round, each solve time replaced by its median over all rounds.
+fn median_over_rounds(rounds: Vec<Vec<Record>>) -> Vec<Record> {
+    let mut times: HashMap<(Solver, String, Mode), Vec<f64>> = HashMap::new();
+    for r in rounds.iter().flatten() {
+        times
+            .entry((r.solver, r.name.clone(), r.mode))
+            .or_default()
+            .push(r.solve_time_us);
+    }
+    let mut first = rounds.into_iter().next().unwrap_or_default();
+    for r in &mut first {
+        if let Some(t) = times.get_mut(&(r.solver, r.name.clone(), r.mode)) {
+            r.solve_time_us = robot::solve::median(t);
+        }
+    }
+    first
+}
+
 fn run(args: &Args) -> Result<(), CompareError> {
     let mut set = robot::instances::load(&args.instances)?;
     if let Some(k) = args.limit {
@@ -103,41 +129,56 @@ fn run(args: &Args) -> Result<(), CompareError> {
     );
 
     let clarabel = !args.skip.iter().any(|s| s == Solver::OursClarabel.key());
-    let out = ours::run_ours(&set, SqpSettings::default(), args.repeat, clarabel)?;
-    let mut records = out.records;
     let peer_file = work.join("peer_instances.json");
-    peers::write_peer_instances(&set, &out.warm_x0, &peer_file)?;
-
     let mut skipped = Vec::new();
-    let mut peer_records = Vec::new();
     for solver in [Solver::Ipopt, Solver::Open] {
         if args.skip.iter().any(|s| s == solver.key()) {
             eprintln!("{}: skipped (--skip {})", solver.label(), solver.key());
             skipped.push((solver, format!("--skip {} given", solver.key())));
-            continue;
         }
-        eprintln!("{}: running", solver.label());
-        let rs = match solver {
-            Solver::Ipopt => peers::run_ipopt(
-                &args.python,
-                &peer_file,
-                &work.join("ipopt.json"),
-                args.repeat,
-            )?,
-            _ => peers::run_open(
-                &args.python,
-                &set,
-                &out.warm_x0,
-                &work.join("open"),
-                OpenSettings {
-                    horizon: set.n,
-                    tol: args.open_tol,
-                    repeat: args.repeat,
-                },
-            )?,
-        };
-        peer_records.extend(rs);
     }
+    let mut rounds = Vec::with_capacity(args.rounds.max(1));
+    let mut warm_x0 = Vec::new();
+    for round in 0..args.rounds.max(1) {
+        if args.rounds > 1 {
+            eprintln!("round {} of {}", round + 1, args.rounds);
+        }
+        let out = ours::run_ours(&set, SqpSettings::default(), args.repeat, clarabel)?;
+        let mut records = out.records;
+        // The cold solutions, hence the warm-step states, are the same in every round.
+        warm_x0 = out.warm_x0;
+        peers::write_peer_instances(&set, &warm_x0, &peer_file)?;
+        for solver in [Solver::Ipopt, Solver::Open] {
+            if skipped.iter().any(|(s, _)| *s == solver) {
+                continue;
+            }
+            eprintln!("{}: running", solver.label());
+            let rs = match solver {
+                Solver::Ipopt => peers::run_ipopt(
+                    &args.python,
+                    &peer_file,
+                    &work.join("ipopt.json"),
+                    args.repeat,
+                )?,
+                _ => peers::run_open(
+                    &args.python,
+                    &set,
+                    &warm_x0,
+                    &work.join("open"),
+                    OpenSettings {
+                        horizon: set.n,
+                        tol: args.open_tol,
+                        repeat: args.repeat,
+                    },
+                )?,
+            };
+            records.extend(rs);
+        }
+        rounds.push(records);
+    }
+    let (mut records, peer_records): (Vec<Record>, Vec<Record>) = median_over_rounds(rounds)
+        .into_iter()
+        .partition(|r| matches!(r.solver, Solver::Ours | Solver::OursClarabel));
 
     let index: HashMap<&str, usize> = set
         .instances
@@ -152,7 +193,7 @@ fn run(args: &Args) -> Result<(), CompareError> {
         let inst = &set.instances[i];
         let x0 = match r.mode {
             Mode::Cold => inst.x0,
-            Mode::Warm => out.warm_x0[i],
+            Mode::Warm => warm_x0[i],
         };
         let e = ours::evaluate_instance(inst, set.n, &x0, &r.u)?;
         r.objective = e.objective;
@@ -175,6 +216,7 @@ fn run(args: &Args) -> Result<(), CompareError> {
             "N": set.n,
             "machine": machine(),
             "repeat": args.repeat,
+            "rounds": args.rounds.max(1),
             "unix_time": std::time::SystemTime::now()
                 .duration_since(std::time::UNIX_EPOCH)
                 .map_or(0, |d| d.as_secs()),

@@ -82,7 +82,8 @@ pub enum Convexification {
     /// Hessians `R + B' P B` of its factorisations stay positive definite, that is whenever the
     /// QP is strictly convex on the null space of the dynamics and of the constraints its
     /// barrier weights as active. If a factorisation meets negative curvature
-    /// ([`QpStatus::NotConvex`]) or the solve fails otherwise (short of a certificate of
+    /// (a pivot that the smallest regularisation does not make positive: [`QpStatus::NotConvex`])
+    /// or the solve fails otherwise (short of a certificate of
     /// primal infeasibility), the blocks are convexified and the QP is solved again. This
     /// keeps the exact Hessian, and with it the fast local convergence of the SQP, wherever
     /// the problem allows. Backends with [`QpBackend::NEEDS_CONVEX_BLOCKS`] and the real-time
@@ -1050,7 +1051,6 @@ impl<
                 }
             }
             self.qp.x0 = [0.0; NX];
-            self.set_qp_tolerances(err);
             let qp_start = if iter > 0 {
                 self.prepare_qp_warm_start();
                 self.settings.qp_warm_start
@@ -1060,6 +1060,7 @@ impl<
                 WarmStart::Cold
             };
             let exact_first = self.exact_blocks_first();
+            self.set_qp_settings(err, exact_first);
             if !exact_first {
                 self.convexify_qp();
             }
@@ -1069,6 +1070,7 @@ impl<
                 // Negative curvature on the null space of the dynamics (or a solve that went
                 // wrong on the way): convexify, solve again.
                 self.convexify_qp();
+                self.set_qp_settings(err, false);
                 qp_status = self.qp_solver.solve(&self.qp, qp_start);
                 self.info.qp_iterations += self.qp_solver.info().iterations;
             }
@@ -1515,9 +1517,12 @@ impl<
         self.regularized = changed;
     }
 
-    /// The QP tolerances for an iterate with KKT error `err`: those of [`SqpSettings::qp`],
-    /// loosened to `min(qp_tol_factor * err, qp_tol_max)` (complementarity in proportion).
-    fn set_qp_tolerances(&mut self, err: f64) {
+    /// The QP settings for an iterate with KKT error `err`: those of [`SqpSettings::qp`], with
+    /// the tolerances loosened to `min(qp_tol_factor * err, qp_tol_max)` (complementarity in
+    /// proportion). A QP with the exact blocks (`exact_blocks`) gets no regularisation beyond
+    /// the first retry: a pivot that needs more means negative curvature, which the
+    /// convexification handles better than a regularised Newton step.
+    fn set_qp_settings(&mut self, err: f64, exact_blocks: bool) {
         let base = self.settings.qp;
         let loose = (self.settings.qp_tol_factor * err).min(self.settings.qp_tol_max);
         let mut q = base;
@@ -1526,6 +1531,9 @@ impl<
             q.tol_eq = base.tol_eq.max(loose);
             q.tol_ineq = base.tol_ineq.max(loose);
             q.tol_comp = base.tol_comp.max(loose * base.tol_comp / base.tol_stat);
+        }
+        if exact_blocks {
+            q.reg_max = q.reg_min;
         }
         // The settings were validated with `qp`; loosened tolerances stay valid.
         let _ = self.qp_solver.set_settings(q);

@@ -705,8 +705,10 @@ fn scatter_stage_jacobian<const R: usize, const NX: usize, const NU: usize>(
     }
 }
 
+/// `true` if every entry is finite: `x * 0` is `0` for a finite `x` and NaN otherwise, so one
+/// branch-free sum tells (no early exit to mispredict).
 fn all_finite(v: &[f64]) -> bool {
-    v.iter().all(|x| x.is_finite())
+    v.iter().fold(0.0, |acc, &x| acc + x * 0.0) == 0.0
 }
 
 /// Largest `|v|` over a slice (NaN propagates as infinity).
@@ -756,6 +758,9 @@ pub struct Sqp<
     history_len: usize,
     history_next: usize,
     prepared: bool,
+    /// The merit terms of the current iterate when the line search evaluated them (the
+    /// accepted trial point), so the next line search need not evaluate them again.
+    current_merit: Option<MeritTerms>,
     /// Whether the QP solver's iterate holds the solution of a QP of the current trajectory,
     /// so that the next QP (also the first of a warm or shifted solve) can start from it.
     qp_solution_valid: bool,
@@ -897,6 +902,7 @@ impl<
             history_next: 0,
             prepared: false,
             qp_solution_valid: false,
+            current_merit: None,
             problem: PhantomData,
         })
     }
@@ -977,6 +983,7 @@ impl<
     ) -> SqpStatus {
         let t0 = clock.now();
         self.prepared = false;
+        self.current_merit = None;
         self.info = SqpInfo::default();
         if p.len() != P::NP {
             self.info.status = SqpStatus::InvalidInput;
@@ -1379,13 +1386,16 @@ impl<
         }
         grad_d += crate::linalg::dot(&self.qp.terminal.q, &d.x_n);
 
-        let current: MeritTerms = merit_terms::<P, N, NX, NU, NG, NGN>(
-            &self.iterate.x,
-            &self.iterate.x_n,
-            &self.iterate.u,
-            p,
-            &mut self.scratch,
-        )?;
+        let current: MeritTerms = match self.current_merit.take() {
+            Some(m) => m,
+            None => merit_terms::<P, N, NX, NU, NG, NGN>(
+                &self.iterate.x,
+                &self.iterate.x_n,
+                &self.iterate.u,
+                p,
+                &mut self.scratch,
+            )?,
+        };
         let phi0 = current.merit(rho);
         // Non-monotone reference: the largest merit of the remembered iterates.
         let mut phi_ref = phi0;
@@ -1406,6 +1416,8 @@ impl<
 
         let mut alpha = 1.0;
         let mut accepted = !self.settings.line_search;
+        // The merit terms at the step finally taken, when the search evaluated them there.
+        let mut taken_merit = None;
         if !accepted {
             loop {
                 for k in 0..N {
@@ -1429,6 +1441,7 @@ impl<
                     p,
                     &mut self.scratch,
                 );
+                taken_merit = trial.ok();
                 if let Ok(t) = trial {
                     let phi = t.merit(rho);
                     let allowed = phi_ref + self.settings.armijo * alpha * slope;
@@ -1448,6 +1461,8 @@ impl<
                 self.info.line_search_failures += 1;
             }
         }
+        // The new iterate below is computed exactly as the last trial point was.
+        self.current_merit = taken_merit;
         let d = self.qp_solver.iterate();
         let it = &mut self.iterate;
         for k in 1..N {

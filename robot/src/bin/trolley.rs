@@ -566,6 +566,10 @@ fn run_map(name: &str, out: Option<&std::path::Path>, seed: u64) -> Result<(), S
         "  corrected pose error: {:.3} m at the end, {:.3} m at most; {} scans unmatched",
         s.corrected_error[0], s.corrected_error[1], s.unmatched
     );
+    println!(
+        "  after the final refinement: pose error of the integrated scans {:.4} m mean, {:.4} m at most",
+        s.keyframe_error[0], s.keyframe_error[1]
+    );
     if let Some(dir) = out {
         let yaml = robot::mapping::io::save(&s.map, dir, "map").map_err(|e| e.to_string())?;
         println!("wrote {} (+ map.pgm, map.png)", yaml.display());

@@ -167,6 +167,11 @@ pub struct OccupancyGrid {
     log_odds: Vec<f32>,
     /// Sum of the end points in each cell and their count (sub-cell surface position).
     hits: Vec<[f64; 3]>,
+    /// Sums of the end points' second moments `x x, x y, y y` in each cell (the surface's
+    /// direction).
+    moments: Vec<[f64; 3]>,
+    /// Number of beams that passed through each cell (ended beyond it).
+    misses: Vec<u32>,
 }
 
 impl OccupancyGrid {
@@ -178,6 +183,8 @@ impl OccupancyGrid {
             params,
             log_odds: vec![0.0; geometry.len()],
             hits: vec![[0.0; 3]; geometry.len()],
+            moments: vec![[0.0; 3]; geometry.len()],
+            misses: vec![0; geometry.len()],
         }
     }
 
@@ -187,12 +194,15 @@ impl OccupancyGrid {
         self.log_odds[self.geometry.index(i, j)]
     }
 
-    fn add(&mut self, i: i64, j: i64, l: f32) {
+    fn add(&mut self, i: i64, j: i64, l: f32, miss: bool) {
         let g = &self.geometry;
         if i >= 0 && j >= 0 && (i as usize) < g.width && (j as usize) < g.height {
             let k = g.index(i as usize, j as usize);
             let c = self.params.clamp;
             self.log_odds[k] = (self.log_odds[k] + l).clamp(-c, c);
+            if miss {
+                self.misses[k] = self.misses[k].saturating_add(1);
+            }
         }
     }
 
@@ -208,13 +218,16 @@ impl OccupancyGrid {
             let (i1, j1) = self.geometry.cell_signed(x, y);
             for (i, j) in Line::new(i0, j0, i1, j1) {
                 if (i, j) != (i1, j1) {
-                    self.add(i, j, miss);
+                    self.add(i, j, miss, true);
                 }
             }
-            self.add(i1, j1, hit);
+            self.add(i1, j1, hit, false);
             if let Some((i, j)) = self.geometry.cell(x, y) {
-                let h = &mut self.hits[self.geometry.index(i, j)];
+                let k = self.geometry.index(i, j);
+                let h = &mut self.hits[k];
                 *h = [h[0] + x, h[1] + y, h[2] + 1.0];
+                let m = &mut self.moments[k];
+                *m = [m[0] + x * x, m[1] + x * y, m[2] + y * y];
             }
             used += 1;
         }
@@ -225,6 +238,42 @@ impl OccupancyGrid {
     #[must_use]
     pub fn hit_count(&self, i: usize, j: usize) -> usize {
         self.hits[self.geometry.index(i, j)][2] as usize
+    }
+
+    /// Number of beams that passed through cell `(i, j)` (ended beyond it).
+    #[must_use]
+    pub fn miss_count(&self, i: usize, j: usize) -> usize {
+        self.misses[self.geometry.index(i, j)] as usize
+    }
+
+    /// The three-state map of the counting model (the reflection probability of Gmapping's
+    /// counts and of Hähnel's maps): a cell is occupied when at least `min_hits` beams ended in
+    /// it and they are more than `ratio` of the beams that reached it (ended in it or passed
+    /// through it), free when beams reached it otherwise, unknown when none did. Unlike the
+    /// clamped log odds this does not depend on the order of the updates, and a cell on the
+    /// free side of a surface that lies on a cell edge (hit by about half of the beams, passed
+    /// through by the other half) comes out free.
+    #[must_use]
+    pub fn counting_map(&self, ratio: f64, min_hits: usize) -> OccupancyMap {
+        let cells = self
+            .hits
+            .iter()
+            .zip(&self.misses)
+            .map(|(h, m)| {
+                let (h, m) = (h[2], f64::from(*m));
+                if h + m == 0.0 {
+                    Cell::Unknown
+                } else if h >= min_hits as f64 && h / (h + m) > ratio {
+                    Cell::Occupied
+                } else {
+                    Cell::Free
+                }
+            })
+            .collect();
+        OccupancyMap {
+            geometry: self.geometry,
+            cells,
+        }
     }
 
     /// Whether cell `(i, j)` is occupied by the threshold.
@@ -255,6 +304,67 @@ impl OccupancyGrid {
             }
         }
         best
+    }
+
+    /// The surface of the cell with flat index `k` by its end points: their mean and the unit
+    /// normal of their principal direction (`None` for fewer than three end points or no
+    /// clear direction).
+    #[must_use]
+    pub fn surface_line(&self, k: usize) -> Option<([f64; 2], [f64; 2])> {
+        let h = self.hits[k];
+        if h[2] < 3.0 {
+            return None;
+        }
+        let m = [h[0] / h[2], h[1] / h[2]];
+        let s = self.moments[k];
+        let cxx = s[0] / h[2] - m[0] * m[0];
+        let cxy = s[1] / h[2] - m[0] * m[1];
+        let cyy = s[2] / h[2] - m[1] * m[1];
+        // the principal direction; the normal is perpendicular to it
+        let half = 0.5 * (cxx - cyy);
+        let root = half.hypot(cxy);
+        let (major, minor) = (0.5 * (cxx + cyy) + root, 0.5 * (cxx + cyy) - root);
+        if major.is_nan() || major <= 4.0 * minor.max(0.0) {
+            return None;
+        }
+        let angle = 0.5 * (2.0 * cxy).atan2(cxx - cyy);
+        Some((m, [-angle.sin(), angle.cos()]))
+    }
+
+    /// Like [`Self::nearest_surface`], among the cells `occupied` accepts (by flat index),
+    /// with the surface's normal where [`Self::surface_line`] finds one.
+    #[must_use]
+    pub fn nearest_surface_line(
+        &self,
+        q: [f64; 2],
+        reach: i64,
+        occupied: impl Fn(usize) -> bool,
+    ) -> Option<([f64; 2], Option<[f64; 2]>)> {
+        let g = &self.geometry;
+        let (ci, cj) = g.cell_signed(q[0], q[1]);
+        let mut best: Option<(usize, [f64; 2], f64)> = None;
+        for j in (cj - reach).max(0)..=(cj + reach).min(g.height as i64 - 1) {
+            for i in (ci - reach).max(0)..=(ci + reach).min(g.width as i64 - 1) {
+                let k = g.index(i as usize, j as usize);
+                let h = self.hits[k];
+                if h[2] > 0.0 && occupied(k) {
+                    let m = [h[0] / h[2], h[1] / h[2]];
+                    let d = (m[0] - q[0]).hypot(m[1] - q[1]);
+                    if best.is_none_or(|b| d < b.2) {
+                        best = Some((k, m, d));
+                    }
+                }
+            }
+        }
+        best.map(|(k, m, _)| (m, self.surface_line(k).map(|(_, n)| n)))
+    }
+
+    /// Whether cell `k` (flat index) is occupied by the counting model (see
+    /// [`Self::counting_map`]).
+    #[must_use]
+    pub fn counts_occupied(&self, k: usize, ratio: f64, min_hits: usize) -> bool {
+        let (h, m) = (self.hits[k][2], f64::from(self.misses[k]));
+        h >= (min_hits.max(1)) as f64 && h / (h + m) > ratio
     }
 
     /// The three-state map by the thresholds.
@@ -515,5 +625,64 @@ mod tests {
         assert_eq!(m.at(1.0, 0.01), Cell::Free);
         assert_eq!(m.at(0.0, 0.5), Cell::Unknown);
         assert_eq!(m.occupied_count(), 1);
+    }
+
+    #[test]
+    fn counting_keeps_a_surface_on_a_cell_edge_one_cell_thick() {
+        // a surface at x = 2.0, the edge between cells 59 and 60 (origin -1, 5 cm cells)
+        let geo = GridGeometry::covering([-1.0, -1.0], [3.0, 1.0], 0.05);
+        let mut g = OccupancyGrid::new(geo, LogOddsParams::default());
+        // head-on beams ending 5 mm short of it and 5 mm beyond it, alternately
+        for k in 0..20 {
+            let scan = Scan {
+                angle_min: 0.0,
+                angle_increment: 0.1,
+                range_max: 20.0,
+                ranges: vec![if k % 2 == 0 { 1.995 } else { 2.005 }],
+            };
+            g.integrate(&PlanarPose::new(0.0, 0.01, 0.0), &scan, 1);
+        }
+        let m = g.counting_map(0.55, 1);
+        assert_eq!(m.at(2.02, 0.01), Cell::Occupied, "the material's side");
+        assert_eq!(
+            m.at(1.98, 0.01),
+            Cell::Free,
+            "hit by half of the beams, passed through by the others"
+        );
+        assert_eq!(m.at(1.0, 0.01), Cell::Free);
+        assert_eq!(m.at(0.0, 0.5), Cell::Unknown);
+        assert_eq!(m.occupied_count(), 1);
+        assert_eq!(g.hit_count(60, 20), 10);
+        assert_eq!(g.miss_count(59, 20), 10);
+    }
+
+    #[test]
+    fn surface_line_gives_the_mean_and_normal_of_the_end_points() {
+        use std::f64::consts::{FRAC_1_SQRT_2, FRAC_PI_4};
+        let geo = GridGeometry::covering([-1.0, -1.0], [3.0, 3.0], 0.05);
+        let mut g = OccupancyGrid::new(geo, LogOddsParams::default());
+        // nine beams from the origin onto the line x + y = 2.05 around (1.025, 1.025)
+        let d = 2.05 * FRAC_1_SQRT_2;
+        let inc = 0.002;
+        let scan = Scan {
+            angle_min: FRAC_PI_4 - 4.0 * inc,
+            angle_increment: inc,
+            range_max: 20.0,
+            ranges: (0..9)
+                .map(|k| d / ((f64::from(k) - 4.0) * inc).cos())
+                .collect(),
+        };
+        g.integrate(&PlanarPose::new(0.0, 0.0, 0.0), &scan, 1);
+        let (i, j) = geo.cell(1.025, 1.025).unwrap();
+        assert_eq!(g.hit_count(i, j), 9);
+        let (m, n) = g.surface_line(geo.index(i, j)).unwrap();
+        assert!((m[0] + m[1] - 2.05).abs() < 1e-9, "{m:?}");
+        assert!(
+            ((n[0] + n[1]) * FRAC_1_SQRT_2).abs() > 1.0 - 1e-9,
+            "normal {n:?}"
+        );
+        // too few end points for a direction
+        let (i, j) = geo.cell(0.5, 0.5).unwrap();
+        assert!(g.surface_line(geo.index(i, j)).is_none());
     }
 }

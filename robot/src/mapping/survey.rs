@@ -5,9 +5,10 @@
 //! The route visits a lattice of points of the free space (every [`SurveyParams::spacing`]
 //! metres, nearest first by path length on a coarse grid kept clear of the static obstacles)
 //! and comes back to the start. A path follower drives it on the true pose (the mapper only
-//! sees odometry and scans). The ground-truth grid is what the same grid update marks
-//! occupied from noiseless scans of the static world at the true poses of the route (so that
-//! only what the route can see is compared).
+//! sees odometry and scans). The map is the mapper's final one ([`Mapper::finish`]: refined
+//! poses, counting model). The ground-truth grid is the surface layer of the static world
+//! ([`truth_map`]: the cells a surface passes through, on the material's side), restricted to
+//! the cells near what noiseless scans from the true poses of the route saw.
 
 use std::collections::VecDeque;
 
@@ -76,8 +77,11 @@ pub struct Survey {
     pub odometry_error: [f64; 2],
     /// Odometry heading error at the end (rad).
     pub odometry_yaw_error: f64,
-    /// Corrected (mapper) position error at the end and its maximum (m).
+    /// Corrected (mapper, online) position error at the end and its maximum (m).
     pub corrected_error: [f64; 2],
+    /// Position error of the integrated scans' poses after the final refinement: mean and
+    /// maximum (m).
+    pub keyframe_error: [f64; 2],
     /// Whether the route was completed within the time limit.
     pub completed: bool,
 }
@@ -428,6 +432,7 @@ pub fn survey(scenario: &Scenario, params: &SurveyParams, seed: u64) -> Survey {
     let (mut scans, mut unmatched) = (0, 0);
     let (mut odo_max, mut cor_max) = (0.0f64, 0.0f64);
     let (mut odo_end, mut cor_end, mut yaw_end) = (0.0, 0.0, 0.0);
+    let mut key_truth = Vec::new();
     let all = Visible {
         people: true,
         trolley: true,
@@ -449,6 +454,9 @@ pub fn survey(scenario: &Scenario, params: &SurveyParams, seed: u64) -> Survey {
                 unmatched += 1;
             }
             scans += 1;
+            if mapper.keyframe_count() > key_truth.len() {
+                key_truth.push(*pose);
+            }
             let ideal = SimulatedLaser::ideal(&params.laser, w, pose, statics);
             truth.integrate(pose, &ideal, 1);
             odo_end = o.distance(pose);
@@ -458,8 +466,17 @@ pub fn survey(scenario: &Scenario, params: &SurveyParams, seed: u64) -> Survey {
             cor_max = cor_max.max(cor_end);
         },
     );
-    let map = mapper.grid.to_map();
     let truth = truth_map(&scenario.world(), &truth);
+    let (map, poses) = mapper.finish();
+    let errors: Vec<f64> = poses
+        .iter()
+        .zip(&key_truth)
+        .map(|(a, b)| a.distance(b))
+        .collect();
+    let keyframe_error = [
+        errors.iter().sum::<f64>() / errors.len().max(1) as f64,
+        errors.iter().copied().fold(0.0, f64::max),
+    ];
     let iou = map.occupied_iou(&truth).unwrap_or(0.0);
     Survey {
         map,
@@ -472,6 +489,7 @@ pub fn survey(scenario: &Scenario, params: &SurveyParams, seed: u64) -> Survey {
         odometry_error: [odo_end, odo_max],
         odometry_yaw_error: yaw_end,
         corrected_error: [cor_end, cor_max],
+        keyframe_error,
         completed,
     }
 }
@@ -534,7 +552,13 @@ speed = 1.0
             "corrected {:?}",
             s.corrected_error
         );
-        assert!(s.iou > 0.5, "IoU {}", s.iou);
+        // the final refinement (re-anchored at the start) and the counting model
+        assert!(s.iou > 0.8, "IoU {}", s.iou);
+        assert!(
+            s.keyframe_error[0] < 0.01 && s.keyframe_error[1] < 0.03,
+            "refined {:?}",
+            s.keyframe_error
+        );
         // the map is far better than one built on the raw odometry
         let mut grid = OccupancyGrid::new(s.map.geometry, params.mapper.log_odds);
         let sc = small_room();

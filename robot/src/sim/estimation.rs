@@ -198,7 +198,19 @@ impl Estimator {
                 trolley: !attached,
             },
         );
-        let outcome = self.amcl.update(&odom, &scan);
+        // the standing trolley is not in the map: its returns are no evidence about the pose, and
+        // close up (docking) they fill so much of the scan that AMCL's recovery would take the
+        // drop in likelihood for a kidnapping and scatter the particles
+        let masked = match trolley_estimate {
+            Some(tr) if !attached => mask_around(
+                &scan,
+                &self.amcl.estimate().pose,
+                [tr.x, tr.y],
+                TROLLEY_MASK,
+            ),
+            _ => scan.clone(),
+        };
+        let outcome = self.amcl.update(&odom, &masked);
         let est = self.amcl.estimate();
         let pose = est.pose;
         let blind = outcome == Outcome::NoValidBeams;
@@ -255,6 +267,27 @@ impl Estimator {
             stop,
         }
     }
+}
+
+/// Radius around the trolley estimate whose returns AMCL does not use (m): the trolley's
+/// half diagonal and some.
+pub const TROLLEY_MASK: f64 = 0.75;
+
+/// `scan` (taken at `pose`) with the beams ending within `radius` of `centre` made invalid; a
+/// scan whose every beam ends there stays as it is.
+#[must_use]
+pub fn mask_around(scan: &Scan, pose: &PlanarPose, centre: [f64; 2], radius: f64) -> Scan {
+    let mut out = scan.clone();
+    for (i, a, r) in scan.valid_beams(1) {
+        let (x, y) = pose.transform_point(r * a.cos(), r * a.sin());
+        if (x - centre[0]).hypot(y - centre[1]) < radius {
+            out.ranges[i] = f64::NAN;
+        }
+    }
+    if out.valid_count() == 0 {
+        return scan.clone();
+    }
+    out
 }
 
 /// The static obstacles of a scan: the clusters of the points the map explains, as a fitted
@@ -325,4 +358,28 @@ fn static_obstacles(
         }
     }
     out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn beams_on_the_trolley_are_masked_unless_nothing_would_be_left() {
+        let scan = Scan {
+            angle_min: 0.0,
+            angle_increment: std::f64::consts::FRAC_PI_2,
+            range_max: 20.0,
+            ranges: vec![2.0, 3.0, f64::NAN],
+        };
+        let pose = PlanarPose::new(1.0, 0.0, 0.0);
+        // beam 0 ends at (3, 0), beam 1 at (1, 3)
+        let m = mask_around(&scan, &pose, [3.1, 0.0], 0.5);
+        assert!(m.ranges[0].is_nan());
+        assert_eq!(m.ranges[1], 3.0);
+        assert_eq!(m.valid_count(), 1);
+        // everything inside: the scan is kept (blindness is decided elsewhere)
+        let all = mask_around(&scan, &pose, [2.0, 1.5], 5.0);
+        assert!(all.ranges[0] == 2.0 && all.ranges[1] == 3.0);
+    }
 }

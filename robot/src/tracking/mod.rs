@@ -25,8 +25,11 @@ pub struct TrackerParams {
     pub cluster_gap: f64,
     /// Fewest points of a cluster.
     pub min_points: usize,
-    /// A fitted circle is used when its radius is within this range (m).
+    /// A fitted circle is used when its radius is within this range (m) ...
     pub circle_radius: [f64; 2],
+    /// ... and every point lies within this distance of it (m): the end of a counter (a flat
+    /// face between two corners) is not taken for a pillar.
+    pub circle_tolerance: f64,
     /// Margin added to every disc's radius (m).
     pub margin: f64,
     /// Measurement noise of a disc centre (m).
@@ -51,6 +54,7 @@ impl Default for TrackerParams {
             cluster_gap: 0.2,
             min_points: 4,
             circle_radius: [0.1, 0.45],
+            circle_tolerance: 0.04,
             margin: 0.05,
             sigma_measurement: 0.03,
             sigma_accel: 1.5,
@@ -176,7 +180,8 @@ pub struct ClusterDisc {
 }
 
 /// The disc of the cluster `pts` seen from `pose`: the least-squares circle when it is round
-/// (radius within [`TrackerParams::circle_radius`], centre behind the points), otherwise the
+/// (radius within [`TrackerParams::circle_radius`], every point within
+/// [`TrackerParams::circle_tolerance`] of it, centre behind the points), otherwise the
 /// centroid and the points' extent. `None` for an empty cluster.
 #[must_use]
 pub fn disc_of(pts: &[[f64; 2]], pose: &PlanarPose, params: &TrackerParams) -> Option<ClusterDisc> {
@@ -200,7 +205,10 @@ pub fn disc_of(pts: &[[f64; 2]], pose: &PlanarPose, params: &TrackerParams) -> O
     .filter(|(c, r)| {
         let behind = (c[0] - pose.x).hypot(c[1] - pose.y)
             > (centroid[0] - pose.x).hypot(centroid[1] - pose.y);
-        (params.circle_radius[0]..=params.circle_radius[1]).contains(r) && behind
+        let on_circle = pts
+            .iter()
+            .all(|p| ((p[0] - c[0]).hypot(p[1] - c[1]) - r).abs() <= params.circle_tolerance);
+        (params.circle_radius[0]..=params.circle_radius[1]).contains(r) && behind && on_circle
     });
     let centre = circle.map_or(centroid, |(c, _)| c);
     Some(ClusterDisc {
@@ -485,5 +493,35 @@ mod tests {
         assert_eq!(tracker.obstacles()[0].velocity, [0.0, 0.0], "static");
         tracker.update(1.5, &[]);
         assert!(tracker.tracks().is_empty());
+    }
+
+    #[test]
+    fn a_flat_face_between_corners_is_not_a_circle_but_an_arc_is() {
+        let pose = PlanarPose::new(0.0, 0.0, 0.0);
+        let params = TrackerParams {
+            circle_radius: [0.1, 0.8],
+            ..TrackerParams::default()
+        };
+        // the end of a counter 0.93 m wide, 2 m ahead, and 0.3 m of both its sides
+        let mut face: Vec<[f64; 2]> = (0..=30)
+            .map(|k| [2.0, -0.465 + 0.031 * f64::from(k)])
+            .collect();
+        for k in 1..=10 {
+            let x = 2.0 + 0.03 * f64::from(k);
+            face.insert(0, [x, -0.465]);
+            face.push([x, 0.465]);
+        }
+        let d = disc_of(&face, &pose, &params).unwrap();
+        assert!(!d.round, "{d:?}");
+        // the front half of a pillar of radius 0.3 m centred 2.3 m ahead
+        let arc: Vec<[f64; 2]> = (0..=20)
+            .map(|k| {
+                let a = std::f64::consts::PI * (0.5 + f64::from(k) / 20.0);
+                [2.3 + 0.3 * a.cos(), 0.3 * a.sin()]
+            })
+            .collect();
+        let d = disc_of(&arc, &pose, &params).unwrap();
+        assert!(d.round, "{d:?}");
+        assert!((d.centre[0] - 2.3).abs() < 1e-6 && (d.radius - 0.3).abs() < 1e-6);
     }
 }

@@ -326,6 +326,7 @@ fn static_obstacles(
     clusters.push(current);
     let static_params = TrackerParams {
         circle_radius: [0.1, 0.8],
+        circle_tolerance: 0.04,
         ..*params
     };
     let mut out = Vec::new();

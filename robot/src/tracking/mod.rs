@@ -27,8 +27,9 @@ pub struct TrackerParams {
     pub min_points: usize,
     /// A fitted circle is used when its radius is within this range (m) ...
     pub circle_radius: [f64; 2],
-    /// ... and every point lies within this distance of it (m): the end of a counter (a flat
-    /// face between two corners) is not taken for a pillar.
+    /// ... and every point lies within this distance of it (m). The static obstacles use a
+    /// tight one, so that the end of a counter (a flat face between two corners) is not taken
+    /// for a pillar; the default (people: partial, noisy arcs) checks nothing.
     pub circle_tolerance: f64,
     /// Margin added to every disc's radius (m).
     pub margin: f64,
@@ -54,7 +55,7 @@ impl Default for TrackerParams {
             cluster_gap: 0.2,
             min_points: 4,
             circle_radius: [0.1, 0.45],
-            circle_tolerance: 0.04,
+            circle_tolerance: f64::INFINITY,
             margin: 0.05,
             sigma_measurement: 0.03,
             sigma_accel: 1.5,
@@ -500,6 +501,7 @@ mod tests {
         let pose = PlanarPose::new(0.0, 0.0, 0.0);
         let params = TrackerParams {
             circle_radius: [0.1, 0.8],
+            circle_tolerance: 0.04,
             ..TrackerParams::default()
         };
         // the end of a counter 0.93 m wide, 2 m ahead, and 0.3 m of both its sides

@@ -36,7 +36,7 @@ fn shipped_keypoint_network_holds_its_held_out_level() {
         ..SceneSampler::default()
     };
     let set = keypoint_samples(&sampler, HELD_OUT_SEED, 24, true, 2);
-    let m = evaluate_keypoints(&chain.keypoints, &set).unwrap();
+    let m = evaluate_keypoints(&chain.keypoints, &set, chain.config.min_keypoint).unwrap();
     assert!(m.keypoints >= 100, "{m:?}");
     assert!(m.mean_px <= KP_MEAN_PX, "{m:?}");
     assert!(m.within_3px >= KP_WITHIN_3PX, "{m:?}");

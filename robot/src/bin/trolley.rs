@@ -618,19 +618,24 @@ fn print_learned(seed: u64, trials: usize) -> Result<(), String> {
         ..SceneSampler::default()
     };
     let kp_set = train::keypoint_samples(&kp_sampler, train::HELD_OUT_SEED, trials, true, 2);
-    let kp = train::evaluate_keypoints(&chain.keypoints, &kp_set).map_err(|e| e.to_string())?;
+    let kp = train::evaluate_keypoints(&chain.keypoints, &kp_set, chain.config.min_keypoint)
+        .map_err(|e| e.to_string())?;
     println!();
     println!(
         "LEARNED, held-out synthetic sets of {trials} | detector recall@IoU0.5 (1-8 m) {:.3} over {} images, mean IoU {:.3}, false positives {:.3} over {} empty images",
         det.recall, det.positives, det.mean_iou, det.false_positive_rate, det.empties
     );
     println!(
-        " keypoints (crops 64x64): mean error {:.2} px, {:.1} % within 3 px, visible only {:.2} px, {:.1} full-image px over {} keypoints",
+        " keypoints (crops 64x64): mean error {:.2} px, {:.1} % within 3 px, visible only {:.2} px, {:.1} full-image px over {} keypoints; confidence >= {}: {:.1} % kept, {:.2} px, {:.1} % within 3 px",
         kp.mean_px,
         100.0 * kp.within_3px,
         kp.mean_visible_px,
         kp.mean_full_px,
-        kp.keypoints
+        kp.keypoints,
+        chain.config.min_keypoint,
+        100.0 * kp.kept,
+        kp.kept_mean_px,
+        100.0 * kp.kept_within_3px
     );
     let both = compare_sources(&chain, seed, trials, [3.0, 8.0]).map_err(|e| e.to_string())?;
     println!(
@@ -731,11 +736,11 @@ fn run_train(network: &str, args: &TrainArgs, out: &std::path::Path) -> Result<(
     let start = std::time::Instant::now();
     if network == "detector" {
         let path = out.join(DETECTOR_FILE);
-        let m = train::train_detector(&cfg, init.as_deref(), &path, &mut monitor)
+        let (threshold, m) = train::train_detector(&cfg, init.as_deref(), &path, &mut monitor)
             .map_err(|e| e.to_string())?;
         bar.finish();
         println!(
-            "detector: {} steps in {:.0} s, held-out recall@IoU0.5 (1-8 m) {:.3} over {} images, mean IoU {:.3}, false positives {:.3} over {} empty images -> {}",
+            "detector: {} steps in {:.0} s, calibrated threshold {threshold:.2}; at it held-out recall@IoU0.5 (1-8 m) {:.3} over {} images, mean IoU {:.3}, false positives {:.3} over {} empty images -> {}",
             cfg.steps,
             start.elapsed().as_secs_f64(),
             m.recall,

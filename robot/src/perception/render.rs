@@ -285,6 +285,26 @@ fn rand_colour(rng: &mut ChaCha8Rng, lo: f64, hi: f64) -> [f64; 3] {
 }
 
 impl SceneSampler {
+    /// The detector's training scenes: as [`SceneSampler::default`] with a quarter of them
+    /// empty, for more negatives.
+    #[must_use]
+    pub fn detector_training() -> Self {
+        Self {
+            empty_rate: 0.25,
+            ..Self::default()
+        }
+    }
+
+    /// The detector's threshold calibration scenes: as [`SceneSampler::default`], half of them
+    /// empty.
+    #[must_use]
+    pub fn calibration() -> Self {
+        Self {
+            empty_rate: 0.5,
+            ..Self::default()
+        }
+    }
+
     /// A random scene, a deterministic function of `seed`.
     #[must_use]
     pub fn sample(&self, seed: u64) -> Scene {

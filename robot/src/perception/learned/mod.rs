@@ -111,6 +111,14 @@ pub fn load_keypoint_net(path: &Path, device: &Device) -> Result<KeypointNet, Le
     })
 }
 
+/// The shipped detector's confidence threshold, calibrated by `trolley train detector` on its
+/// calibration set (the candidate maximising recall minus false-positive rate).
+pub const DETECTION_THRESHOLD: f64 = 0.5;
+
+/// Keypoints of a lower confidence (probability mass near the heatmap peak) are dropped before
+/// PnP.
+pub const KEYPOINT_THRESHOLD: f64 = 0.35;
+
 /// Settings of the learned chain.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct ChainConfig {
@@ -129,8 +137,8 @@ pub struct ChainConfig {
 impl Default for ChainConfig {
     fn default() -> Self {
         Self {
-            min_detection: 0.5,
-            min_keypoint: 0.35,
+            min_detection: DETECTION_THRESHOLD,
+            min_keypoint: KEYPOINT_THRESHOLD,
             crop_margin: CROP_MARGIN,
             crop_samples: 2,
             detector_samples: 2,

@@ -4,8 +4,8 @@
 //!   image. Stride-8 grid of 20 x 12 cells fed by stride-8 and stride-16 features and a global
 //!   context vector; per cell an objectness logit, the centre offset in the cell and the log box
 //!   size. The answer is the most confident cell, or "no trolley" below a threshold.
-//! - [`KeypointNet`]: a one-stack hourglass on the 64 x 64 crop predicting six 32 x 32 heatmap
-//!   logits; a spatial softmax turns each into a distribution, decoded by a local soft-argmax
+//! - [`KeypointNet`]: a one-stack hourglass on the 64 x 64 crop (folded to 16 x 16) predicting
+//!   six 32 x 32 heatmap logits; a spatial softmax turns each into a distribution, decoded by a local soft-argmax
 //!   (sub-pixel) with the probability mass around the peak as the keypoint's confidence.
 
 use candle_core::{D, DType, Device, Module, Tensor};
@@ -201,20 +201,46 @@ impl Res {
     }
 }
 
-/// Hourglass depth (resolutions 32, 16, 8, 4).
-const HG_DEPTH: usize = 3;
-/// Hourglass width (channels).
-const HG_CH: usize = 16;
+/// Width of the hourglass at 16 x 16 (channels).
+const HG_CH16: usize = 32;
+/// Width of the hourglass at 8 x 8 and below (channels).
+const HG_CH8: usize = 64;
+/// Side of the hourglass's top resolution (the crop folded 4 x 4 into channels).
+const HG_TOP: usize = CROP_SIZE / 4;
 
-/// The one-stack hourglass keypoint network.
+/// Space to depth: `[B, C, H, W]` → `[B, C * f * f, H / f, W / f]`.
+fn space_to_depth(x: &Tensor, f: usize) -> candle_core::Result<Tensor> {
+    let (b, c, h, w) = x.dims4()?;
+    x.reshape(vec![b, c, h / f, f, w / f, f])?
+        .permute(vec![0, 1, 3, 5, 2, 4])?
+        .reshape((b, c * f * f, h / f, w / f))
+}
+
+/// Depth to space: `[B, C * f * f, H, W]` → `[B, C, H * f, W * f]`.
+fn depth_to_space(x: &Tensor, f: usize) -> candle_core::Result<Tensor> {
+    let (b, cff, h, w) = x.dims4()?;
+    let c = cff / (f * f);
+    x.reshape(vec![b, c, f, f, h, w])?
+        .permute(vec![0, 1, 4, 2, 5, 3])?
+        .reshape((b, c, h * f, w * f))
+}
+
+/// The one-stack hourglass keypoint network. The 64 x 64 crop is folded 4 x 4 into channels
+/// (space to depth) so that every convolution runs at 16 x 16 or below, where candle's CPU
+/// convolutions are several times cheaper per multiply than at 32 x 32 or 64 x 64; the
+/// hourglass goes 16 → 8 → 4 → 2 and back with skip connections, and the head unfolds
+/// 2 x 2 sub-cells per keypoint into 32 x 32 heatmaps (depth to space).
 #[derive(Debug)]
 pub struct KeypointNet {
-    s1: Conv2d,
-    s2: Conv2d,
-    up: Vec<Res>,
-    low1: Vec<Res>,
-    low3: Vec<Res>,
-    mid: Res,
+    stem: Conv2d,
+    down8: Conv2d,
+    res8: Res,
+    res4: Res,
+    res2: Res,
+    up4: Res,
+    up8: Res,
+    lat16: Conv2d,
+    up16: Res,
     h1: Conv2d,
     h2: Conv2d,
 }
@@ -225,37 +251,19 @@ impl KeypointNet {
     /// # Errors
     /// A missing or mis-shaped parameter.
     pub fn new(vb: &VarBuilder<'_>) -> candle_core::Result<Self> {
-        let mut up = Vec::new();
-        let mut low1 = Vec::new();
-        let mut low3 = Vec::new();
-        for l in 0..HG_DEPTH {
-            up.push(Res::new(&vb.pp(format!("up{l}")), HG_CH)?);
-            low1.push(Res::new(&vb.pp(format!("low1_{l}")), HG_CH)?);
-            low3.push(Res::new(&vb.pp(format!("low3_{l}")), HG_CH)?);
-        }
         Ok(Self {
-            s1: conv(vb.pp("s1"), 3, 8, 3, 1)?,
-            s2: conv(vb.pp("s2"), 8, HG_CH, 3, 2)?,
-            up,
-            low1,
-            low3,
-            mid: Res::new(&vb.pp("mid"), HG_CH)?,
-            h1: conv(vb.pp("h1"), HG_CH, HG_CH, 1, 1)?,
-            h2: conv(vb.pp("h2"), HG_CH, KEYPOINT_COUNT, 1, 1)?,
+            stem: conv(vb.pp("stem"), 48, HG_CH16, 3, 1)?,
+            down8: conv(vb.pp("down8"), HG_CH16, HG_CH8, 3, 2)?,
+            res8: Res::new(&vb.pp("res8"), HG_CH8)?,
+            res4: Res::new(&vb.pp("res4"), HG_CH8)?,
+            res2: Res::new(&vb.pp("res2"), HG_CH8)?,
+            up4: Res::new(&vb.pp("up4"), HG_CH8)?,
+            up8: Res::new(&vb.pp("up8"), HG_CH8)?,
+            lat16: conv(vb.pp("lat16"), HG_CH8, HG_CH16, 1, 1)?,
+            up16: Res::new(&vb.pp("up16"), HG_CH16)?,
+            h1: conv(vb.pp("h1"), HG_CH16, HG_CH16, 1, 1)?,
+            h2: conv(vb.pp("h2"), HG_CH16, KEYPOINT_COUNT * 4, 1, 1)?,
         })
-    }
-
-    fn hourglass(&self, x: &Tensor, level: usize) -> candle_core::Result<Tensor> {
-        let up = self.up[level].forward(x)?;
-        let low = self.low1[level].forward(&x.max_pool2d(2)?)?;
-        let low = if level + 1 < HG_DEPTH {
-            self.hourglass(&low, level + 1)?
-        } else {
-            self.mid.forward(&low)?
-        };
-        let low = self.low3[level].forward(&low)?;
-        let (_, _, h, w) = x.dims4()?;
-        up + low.upsample_nearest2d(h, w)?
     }
 
     /// `[B, 3, 64, 64]` → heatmap logits `[B, 6, 32, 32]`.
@@ -263,11 +271,23 @@ impl KeypointNet {
     /// # Errors
     /// A candle error (wrong input shape).
     pub fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
-        let x = self.s1.forward(x)?.relu()?;
-        let x = self.s2.forward(&x)?.relu()?;
-        let x = self.hourglass(&x, 0)?;
-        let x = self.h1.forward(&x)?.relu()?;
-        self.h2.forward(&x)
+        let x = space_to_depth(x, 4)?;
+        let f16 = self.stem.forward(&x)?.relu()?;
+        let f8 = self.res8.forward(&self.down8.forward(&f16)?.relu()?)?;
+        let f4 = self.res4.forward(&f8.max_pool2d(2)?)?;
+        let f2 = self.res2.forward(&f4.max_pool2d(2)?)?;
+        let u4 = self
+            .up4
+            .forward(&(f4 + f2.upsample_nearest2d(HG_TOP / 4, HG_TOP / 4)?)?)?;
+        let u8 = self
+            .up8
+            .forward(&(f8 + u4.upsample_nearest2d(HG_TOP / 2, HG_TOP / 2)?)?)?;
+        let l16 = self
+            .lat16
+            .forward(&u8.upsample_nearest2d(HG_TOP, HG_TOP)?)?;
+        let u16 = self.up16.forward(&(f16 + l16)?)?;
+        let y = self.h1.forward(&u16)?.relu()?;
+        depth_to_space(&self.h2.forward(&y)?, 2)
     }
 }
 
@@ -359,4 +379,28 @@ pub fn spatial_softmax_loss(
     let ce = (target * logp)?.sum(D::Minus1)?.neg()?;
     let total = mask.sum_all()?.maximum(1.0)?;
     (ce * mask)?.sum_all()?.div(&total)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn depth_to_space_undoes_space_to_depth() {
+        let x = Tensor::arange(0f32, 2.0 * 3.0 * 8.0 * 8.0, &Device::Cpu)
+            .unwrap()
+            .reshape((2, 3, 8, 8))
+            .unwrap();
+        let folded = space_to_depth(&x, 4).unwrap();
+        assert_eq!(folded.dims4().unwrap(), (2, 48, 2, 2));
+        // channel c * 16 + dy * 4 + dx at (j, i) is pixel (4 j + dy, 4 i + dx) of channel c
+        let v: Vec<Vec<Vec<Vec<f32>>>> = (0..2)
+            .map(|b| folded.get(b).unwrap().to_vec3::<f32>().unwrap())
+            .collect();
+        let at = |b: usize, c: usize, y: usize, x: usize| ((b * 3 + c) * 8 + y) * 8 + x;
+        assert_eq!(v[1][2 * 16 + 3 * 4 + 1][1][0] as usize, at(1, 2, 4 + 3, 1));
+        let back = depth_to_space(&space_to_depth(&x, 2).unwrap(), 2).unwrap();
+        let d = (back - &x).unwrap().abs().unwrap().sum_all().unwrap();
+        assert_eq!(d.to_scalar::<f32>().unwrap(), 0.0);
+    }
 }

@@ -22,6 +22,9 @@ use crate::perception::render::{
 
 /// Base seed of the held-out sets.
 pub const HELD_OUT_SEED: u64 = 1 << 41;
+/// Base seed of the detector's calibration set (threshold choice), disjoint from the held-out
+/// and training seeds.
+pub const CALIBRATION_SEED: u64 = 3 << 41;
 
 /// Left/right partner of each keypoint (for the horizontal flip).
 pub const FLIP_PARTNER: [usize; KEYPOINT_COUNT] = [1, 0, 3, 2, 5, 4];
@@ -59,9 +62,10 @@ fn scene_seed(base: u64, i: u64) -> u64 {
         .wrapping_add(i.wrapping_mul(0x2545_f491_4f6c_dd1d))
 }
 
-/// Runs `f(i)` for `i` in `0..n` on two threads, in order.
+/// Runs `f(i)` for `i` in `0..n` on as many threads as candle uses (`RAYON_NUM_THREADS`, at
+/// most 2), in order.
 fn par_map<T: Send, F: Fn(u64) -> T + Sync>(n: usize, f: F) -> Vec<T> {
-    let threads = 2usize;
+    let threads = candle_core::utils::get_num_threads().clamp(1, 2);
     let mut parts: Vec<Vec<(usize, T)>> = Vec::new();
     std::thread::scope(|s| {
         let handles: Vec<_> = (0..threads)
@@ -219,13 +223,13 @@ impl TrainConfig {
     #[must_use]
     pub fn detector() -> Self {
         Self {
-            steps: 800,
-            batch: 8,
-            samples: 1200,
-            validation: 200,
+            steps: 2000,
+            batch: 16,
+            samples: 4000,
+            validation: 300,
             learning_rate: 2e-3,
             seed: 1,
-            validate_every: 150,
+            validate_every: 200,
         }
     }
 
@@ -233,13 +237,13 @@ impl TrainConfig {
     #[must_use]
     pub fn keypoints() -> Self {
         Self {
-            steps: 900,
-            batch: 12,
-            samples: 1500,
+            steps: 2400,
+            batch: 32,
+            samples: 6000,
             validation: 200,
             learning_rate: 2e-3,
             seed: 1,
-            validate_every: 150,
+            validate_every: 200,
         }
     }
 }
@@ -329,38 +333,7 @@ pub fn evaluate_detector(
     range: [f64; 2],
     threshold: f64,
 ) -> Result<DetectorMetrics, LearnedError> {
-    let device = Device::Cpu;
-    let mut m = DetectorMetrics::default();
-    let (mut hits, mut iou_sum, mut fp) = (0usize, 0.0, 0usize);
-    for chunk in samples.chunks(32) {
-        let imgs: Vec<&Image> = chunk.iter().map(|s| &s.image).collect();
-        let dets = decode_detections(&net.forward(&nets::batch(&imgs, &device)?)?)?;
-        for (s, d) in chunk.iter().zip(&dets) {
-            match s.bbox {
-                Some(b) if s.range >= range[0] && s.range <= range[1] => {
-                    m.positives += 1;
-                    if d.confidence >= threshold {
-                        let q = iou(&b, &d.bbox);
-                        iou_sum += q;
-                        if q >= 0.5 {
-                            hits += 1;
-                        }
-                    }
-                }
-                Some(_) => {}
-                None => {
-                    m.empties += 1;
-                    if d.confidence >= threshold {
-                        fp += 1;
-                    }
-                }
-            }
-        }
-    }
-    m.recall = hits as f64 / m.positives.max(1) as f64;
-    m.mean_iou = iou_sum / m.positives.max(1) as f64;
-    m.false_positive_rate = fp as f64 / m.empties.max(1) as f64;
-    Ok(m)
+    Ok(metrics_at(&score_detector(net, samples, range)?, threshold))
 }
 
 /// Held-out keypoint figures (over the keypoints inside their crops).
@@ -378,16 +351,25 @@ pub struct KeypointMetrics {
     pub mean_full_px: f64,
     /// Mean confidence of the keypoints within 3 px / farther off.
     pub confidence: [f64; 2],
+    /// Share of the keypoints kept by the confidence cut given to [`evaluate_keypoints`].
+    pub kept: f64,
+    /// Share of the kept keypoints within 3 crop px.
+    pub kept_within_3px: f64,
+    /// Mean error of the kept keypoints (crop px).
+    pub kept_mean_px: f64,
 }
 
-/// Evaluates the keypoint network on `samples`.
+/// Evaluates the keypoint network on `samples`; the `kept_*` figures are over the keypoints
+/// whose confidence reaches `min_confidence` (the cut before PnP).
 ///
 /// # Errors
 /// A tensor error.
 pub fn evaluate_keypoints(
     net: &KeypointNet,
     samples: &[KeypointSample],
+    min_confidence: f64,
 ) -> Result<KeypointMetrics, LearnedError> {
+    let (mut kept, mut kept_within, mut kept_sum) = (0usize, 0usize, 0.0);
     let device = Device::Cpu;
     let mut m = KeypointMetrics::default();
     let (mut sum, mut within, mut vis_sum, mut vis_n, mut full) = (0.0, 0usize, 0.0, 0usize, 0.0);
@@ -410,6 +392,11 @@ pub fn evaluate_keypoints(
                 if e <= 3.0 {
                     within += 1;
                 }
+                if kj.confidence >= min_confidence {
+                    kept += 1;
+                    kept_sum += e;
+                    kept_within += usize::from(e <= 3.0);
+                }
                 if s.visible[j] {
                     vis_sum += e;
                     vis_n += 1;
@@ -423,6 +410,9 @@ pub fn evaluate_keypoints(
     m.mean_visible_px = vis_sum / vis_n.max(1) as f64;
     m.mean_full_px = full / n;
     m.confidence = conf.map(|(s, c)| s / c.max(1) as f64);
+    m.kept = kept as f64 / n;
+    m.kept_within_3px = kept_within as f64 / kept.max(1) as f64;
+    m.kept_mean_px = kept_sum / kept.max(1) as f64;
     Ok(m)
 }
 
@@ -516,10 +506,105 @@ fn detector_loss(net: &DetectorNet, t: &[Tensor; 5]) -> candle_core::Result<Tens
     let l1 = (pred - target)?.abs()?.broadcast_mul(&has)?;
     let npos = has.sum_all()?.maximum(1.0)?;
     let reg_loss = (l1.sum_all()? * 2.0)?.div(&npos)?;
-    obj_loss + reg_loss
+    // the confidence is the best cell's: push the most confident cell away from the trolley
+    // (every cell of an empty image) below zero
+    let far = obj.lt(0.05)?.to_dtype(DType::F32)?;
+    let hardest = (logit + ((far - 1.0)? * 1e4)?)?.max(D::Minus1)?;
+    let hard_bce = (hardest.relu()? + (hardest.abs()?.neg()?.exp()? + 1.0)?.log()?)?;
+    obj_loss + reg_loss + hard_bce.mean_all()?
 }
 
-/// Trains the detector (from `init`'s weights when given); saves the weights to `out` and returns the held-out figures (1-8 m).
+/// The detection threshold that best separates images with a trolley at `range` (detected with
+/// IoU >= 0.5) from empty ones on `samples` (see [`best_threshold`]), with the figures at it.
+///
+/// # Errors
+/// A tensor error.
+pub fn calibrate_threshold(
+    net: &DetectorNet,
+    samples: &[DetectorSample],
+    range: [f64; 2],
+) -> Result<(f64, DetectorMetrics), LearnedError> {
+    Ok(best_threshold(&score_detector(net, samples, range)?))
+}
+
+/// Of the candidate thresholds 0.05 to 0.95 (steps of 0.01), those that maximise recall minus
+/// false-positive rate on `scored`; the middle one of them, with the figures at it.
+#[must_use]
+pub fn best_threshold(scored: &Scored) -> (f64, DetectorMetrics) {
+    let cands: Vec<(f64, f64, DetectorMetrics)> = (5..=95)
+        .map(|i| {
+            let t = f64::from(i) / 100.0;
+            let m = metrics_at(scored, t);
+            (t, m.recall - m.false_positive_rate, m)
+        })
+        .collect();
+    let best = cands.iter().map(|c| c.1).fold(f64::NEG_INFINITY, f64::max);
+    let tied: Vec<&(f64, f64, DetectorMetrics)> =
+        cands.iter().filter(|c| c.1 >= best - 1e-12).collect();
+    tied.get(tied.len() / 2)
+        .map_or((0.5, DetectorMetrics::default()), |c| (c.0, c.2))
+}
+
+/// Per sample: `Some((confidence, IoU))` for a trolley at the range, `None` with the
+/// confidence for an empty image; trolleys outside the range are left out.
+pub type Scored = Vec<(f64, Option<f64>)>;
+
+fn score_detector(
+    net: &DetectorNet,
+    samples: &[DetectorSample],
+    range: [f64; 2],
+) -> Result<Scored, LearnedError> {
+    let device = Device::Cpu;
+    let mut out = Vec::with_capacity(samples.len());
+    for chunk in samples.chunks(32) {
+        let imgs: Vec<&Image> = chunk.iter().map(|s| &s.image).collect();
+        let dets = decode_detections(&net.forward(&nets::batch(&imgs, &device)?)?)?;
+        for (s, d) in chunk.iter().zip(&dets) {
+            match s.bbox {
+                Some(b) if s.range >= range[0] && s.range <= range[1] => {
+                    out.push((d.confidence, Some(iou(&b, &d.bbox))));
+                }
+                Some(_) => {}
+                None => out.push((d.confidence, None)),
+            }
+        }
+    }
+    Ok(out)
+}
+
+/// The detector figures of `scored` at `threshold`.
+#[must_use]
+pub fn metrics_at(scored: &Scored, threshold: f64) -> DetectorMetrics {
+    let mut m = DetectorMetrics::default();
+    let (mut hits, mut iou_sum, mut fp) = (0usize, 0.0, 0usize);
+    for (conf, q) in scored {
+        match q {
+            Some(q) => {
+                m.positives += 1;
+                if *conf >= threshold {
+                    iou_sum += q;
+                    if *q >= 0.5 {
+                        hits += 1;
+                    }
+                }
+            }
+            None => {
+                m.empties += 1;
+                if *conf >= threshold {
+                    fp += 1;
+                }
+            }
+        }
+    }
+    m.recall = hits as f64 / m.positives.max(1) as f64;
+    m.mean_iou = iou_sum / m.positives.max(1) as f64;
+    m.false_positive_rate = fp as f64 / m.empties.max(1) as f64;
+    m
+}
+
+/// Trains the detector (from `init`'s weights when given); saves the weights to `out` and
+/// returns the detection threshold calibrated on the calibration set and the held-out figures
+/// (1-8 m) at it.
 ///
 /// # Errors
 /// A tensor error or an unwritable output.
@@ -528,16 +613,22 @@ pub fn train_detector(
     init: Option<&std::path::Path>,
     out: &std::path::Path,
     monitor: &mut dyn TrainMonitor,
-) -> Result<DetectorMetrics, LearnedError> {
+) -> Result<(f64, DetectorMetrics), LearnedError> {
     let device = Device::Cpu;
     let sampler = SceneSampler::default();
     monitor.message(&format!(
-        "rendering {} training and {} held-out images",
-        cfg.samples, cfg.validation
+        "rendering {} training, {} held-out and {} calibration images",
+        cfg.samples, cfg.validation, cfg.validation
     ));
     let t_render = std::time::Instant::now();
-    let train = detector_samples(&sampler, cfg.seed, cfg.samples, 2);
+    let train = detector_samples(&SceneSampler::detector_training(), cfg.seed, cfg.samples, 2);
     let val = detector_samples(&sampler, HELD_OUT_SEED, cfg.validation, 2);
+    let calib = detector_samples(
+        &SceneSampler::calibration(),
+        CALIBRATION_SEED,
+        cfg.validation,
+        2,
+    );
     monitor.message(&format!(
         "rendered in {:.1} s",
         t_render.elapsed().as_secs_f64()
@@ -549,6 +640,7 @@ pub fn train_detector(
     let mut opt = adamw(&varmap, cfg.learning_rate)?;
     let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ 0xde7);
     let mut metrics = DetectorMetrics::default();
+    let mut threshold = 0.5;
     let t_start = std::time::Instant::now();
     for step in 0..cfg.steps {
         opt.set_learning_rate(learning_rate(cfg, step));
@@ -564,10 +656,14 @@ pub fn train_detector(
             ));
         }
         if (step + 1) % cfg.validate_every == 0 || step + 1 == cfg.steps {
-            metrics = evaluate_detector(&net, &val, [1.0, 8.0], 0.5)?;
+            let (t, c) = calibrate_threshold(&net, &calib, [1.0, 8.0])?;
+            threshold = t;
+            metrics = evaluate_detector(&net, &val, [1.0, 8.0], t)?;
             monitor.message(&format!(
-                "step {}: held-out recall@IoU0.5 (1-8 m) {:.3}, mean IoU {:.3}, false positives {:.3}",
+                "step {}: threshold {t:.2} (calibration recall {:.3}, false positives {:.3}); held-out recall@IoU0.5 (1-8 m) {:.3}, mean IoU {:.3}, false positives {:.3}",
                 step + 1,
+                c.recall,
+                c.false_positive_rate,
                 metrics.recall,
                 metrics.mean_iou,
                 metrics.false_positive_rate
@@ -576,7 +672,7 @@ pub fn train_detector(
         }
     }
     save(&varmap, out)?;
-    Ok(metrics)
+    Ok((threshold, metrics))
 }
 
 /// The keypoint network's training batch: crops (flipped with the left/right swap, colour
@@ -687,18 +783,48 @@ pub fn train_keypoints(
             ));
         }
         if (step + 1) % cfg.validate_every == 0 || step + 1 == cfg.steps {
-            metrics = evaluate_keypoints(&net, &val)?;
+            metrics = evaluate_keypoints(&net, &val, super::KEYPOINT_THRESHOLD)?;
             monitor.message(&format!(
-                "step {}: held-out mean error {:.2} px ({:.2} px visible, {:.1} full-image px), {:.1} % within 3 px",
+                "step {}: held-out mean error {:.2} px ({:.2} px visible, {:.1} full-image px), {:.1} % within 3 px; confidence >= {}: {:.1} % kept, {:.2} px, {:.1} % within 3 px",
                 step + 1,
                 metrics.mean_px,
                 metrics.mean_visible_px,
                 metrics.mean_full_px,
-                100.0 * metrics.within_3px
+                100.0 * metrics.within_3px,
+                super::KEYPOINT_THRESHOLD,
+                100.0 * metrics.kept,
+                metrics.kept_mean_px,
+                100.0 * metrics.kept_within_3px
             ));
             save(&varmap, out)?;
         }
     }
     save(&varmap, out)?;
     Ok(metrics)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_threshold_lies_between_empty_and_trolley_confidences() {
+        // trolleys found at 0.9 with a good box, empties at 0.3: every threshold in (0.3, 0.9]
+        // separates them, the middle one is chosen
+        let mut scored: Scored = vec![(0.9, Some(0.8)); 10];
+        scored.extend(vec![(0.3, None); 10]);
+        let (t, m) = best_threshold(&scored);
+        assert!(t > 0.5 && t < 0.7, "{t}");
+        assert_eq!(m.recall, 1.0);
+        assert_eq!(m.false_positive_rate, 0.0);
+        assert_eq!((m.positives, m.empties), (10, 10));
+    }
+
+    #[test]
+    fn a_confident_detection_with_a_wrong_box_is_a_miss() {
+        let scored: Scored = vec![(0.9, Some(0.3)), (0.9, Some(0.7)), (0.2, Some(0.9))];
+        let m = metrics_at(&scored, 0.5);
+        assert!((m.recall - 1.0 / 3.0).abs() < 1e-12, "{m:?}");
+        assert!((m.mean_iou - 1.0 / 3.0).abs() < 1e-12, "{m:?}");
+    }
 }

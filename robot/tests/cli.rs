@@ -85,6 +85,12 @@ fn bad_options_are_rejected() {
         .output()
         .unwrap();
     assert!(!out.status.success());
+    let out = trolley()
+        .args(["eval-perception", "--min-keypoint", "1.5"])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--min-keypoint"));
     let out = trolley().args(["no-such-command"]).output().unwrap();
     assert!(!out.status.success());
 }

@@ -13,14 +13,16 @@ use robot::perception::learned::{
 use robot::perception::model::SensorMount;
 use robot::perception::render::{DETECTOR_VIEWPORT, Image, Scene, SceneSampler};
 
-// Regression floors at the shipped networks' measured held-out level (README "Learned
-// keypoints": 16.6 px mean, 34 % within 3 px, recall 0.63), with a margin for the smaller sets
-// here. They are far from the issue's targets (2 px, 95 %, 98 %), which the networks trained in
-// the time box do not reach; a chance-level network (about 25 px, 1-2 % within 3 px, recall 0)
-// fails them.
-const KP_MEAN_PX: f64 = 22.0;
-const KP_WITHIN_3PX: f64 = 0.2;
-const DET_RECALL: f64 = 0.35;
+// Regression floors a little below the shipped networks' level on these small fixed sets
+// (measured: 5.4 px mean and 78 % within 3 px over 144 keypoints, recall 0.96 over 24 trolleys,
+// 2 false positives in 24 empty images; on the README's 500-sample held-out sets 6.0 px, 79 %,
+// recall 0.79, false positives 0.22). They are below the issue's targets (2 px, 95 %, 98 %),
+// which the networks trained in the time box do not reach; a chance-level network (about 25 px,
+// 1-2 % within 3 px, recall 0) fails them.
+const KP_MEAN_PX: f64 = 6.5;
+const KP_WITHIN_3PX: f64 = 0.7;
+const DET_RECALL: f64 = 0.85;
+const DET_FALSE_POSITIVES: f64 = 0.25;
 
 fn tmp(name: &str) -> std::path::PathBuf {
     let dir = std::env::temp_dir().join(format!("robot-learned-{}", std::process::id()));
@@ -40,6 +42,8 @@ fn shipped_keypoint_network_holds_its_held_out_level() {
     assert!(m.keypoints >= 100, "{m:?}");
     assert!(m.mean_px <= KP_MEAN_PX, "{m:?}");
     assert!(m.within_3px >= KP_WITHIN_3PX, "{m:?}");
+    // the confidence ranks the keypoints: those within 3 px are the more confident ones
+    assert!(m.confidence[0] > m.confidence[1] + 0.1, "{m:?}");
 }
 
 #[test]
@@ -55,6 +59,25 @@ fn shipped_detector_holds_its_held_out_recall() {
     .unwrap();
     assert!(m.positives >= 15, "{m:?}");
     assert!(m.recall >= DET_RECALL, "{m:?}");
+}
+
+#[test]
+fn shipped_detector_mostly_answers_no_trolley_on_empty_images() {
+    let chain = LearnedChain::shipped().unwrap();
+    let sampler = SceneSampler {
+        empty_rate: 1.0,
+        ..SceneSampler::default()
+    };
+    let set = detector_samples(&sampler, HELD_OUT_SEED, 24, 2);
+    let m = evaluate_detector(
+        &chain.detector,
+        &set,
+        [1.0, 8.0],
+        chain.config.min_detection,
+    )
+    .unwrap();
+    assert_eq!((m.empties, m.positives), (24, 0), "{m:?}");
+    assert!(m.false_positive_rate <= DET_FALSE_POSITIVES, "{m:?}");
 }
 
 #[test]

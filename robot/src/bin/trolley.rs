@@ -114,6 +114,10 @@ enum Command {
         /// the held-out detector and keypoint sets (0: skip; feature `learned`).
         #[arg(long, default_value_t = 200)]
         learned_trials: usize,
+        /// Keypoint confidence below which the learned chain drops a keypoint before PnP
+        /// (default: the shipped `KEYPOINT_THRESHOLD`).
+        #[arg(long)]
+        min_keypoint: Option<f64>,
     },
     /// Solve every instance of an instance file (the format of `shared/bench/instances.json`)
     /// with the generated NMPC solvers from the reference cold start.
@@ -269,7 +273,13 @@ fn run(command: Command) -> Result<(), String> {
             json,
             dump,
             learned_trials,
+            min_keypoint,
         } => {
+            if let Some(k) = min_keypoint
+                && !(0.0..=1.0).contains(&k)
+            {
+                return Err(format!("--min-keypoint must be in [0, 1], got {k}"));
+            }
             if !(sigma.is_finite() && sigma >= 0.0) {
                 return Err(format!(
                     "--sigma must be a non-negative number, got {sigma}"
@@ -292,10 +302,10 @@ fn run(command: Command) -> Result<(), String> {
             print_perception(&report);
             #[cfg(feature = "learned")]
             if learned_trials > 0 {
-                print_learned(seed, learned_trials)?;
+                print_learned(seed, learned_trials, min_keypoint)?;
             }
             #[cfg(not(feature = "learned"))]
-            let _ = learned_trials;
+            let _ = (learned_trials, min_keypoint);
             if let Some(path) = json {
                 let text = serde_json::to_string_pretty(&report).map_err(|e| e.to_string())?;
                 fs::write(&path, text).map_err(|e| format!("{}: {e}", path.display()))?;
@@ -600,10 +610,13 @@ fn progress_bar(len: u64, template: &str) -> indicatif::ProgressBar {
 }
 
 #[cfg(feature = "learned")]
-fn print_learned(seed: u64, trials: usize) -> Result<(), String> {
+fn print_learned(seed: u64, trials: usize, min_keypoint: Option<f64>) -> Result<(), String> {
     use robot::perception::learned::{LearnedChain, eval::compare_sources, train};
     use robot::perception::render::SceneSampler;
-    let chain = LearnedChain::shipped().map_err(|e| e.to_string())?;
+    let mut chain = LearnedChain::shipped().map_err(|e| e.to_string())?;
+    if let Some(k) = min_keypoint {
+        chain.config.min_keypoint = k;
+    }
     let det_set =
         train::detector_samples(&SceneSampler::default(), train::HELD_OUT_SEED, trials, 2);
     let det = train::evaluate_detector(

@@ -182,6 +182,9 @@ enum Command {
         /// Start from these weights instead of a random initialisation.
         #[arg(long)]
         init: Option<PathBuf>,
+        /// Peak learning rate (default 2e-3; lower to fine-tune from --init).
+        #[arg(long)]
+        learning_rate: Option<f64>,
         /// Write `detector.safetensors` / `keypoints.safetensors` here.
         #[arg(long, default_value = "robot/weights")]
         out: PathBuf,
@@ -362,6 +365,7 @@ fn run(command: Command) -> Result<(), String> {
             batch,
             validation,
             init,
+            learning_rate,
             out,
         } => run_train(
             &network,
@@ -372,6 +376,7 @@ fn run(command: Command) -> Result<(), String> {
                 batch,
                 validation,
                 init,
+                learning_rate,
             },
             &out,
         ),
@@ -702,6 +707,7 @@ struct TrainArgs {
     batch: Option<usize>,
     validation: Option<usize>,
     init: Option<PathBuf>,
+    learning_rate: Option<f64>,
 }
 
 #[cfg(feature = "learned")]
@@ -713,6 +719,7 @@ fn run_train(network: &str, args: &TrainArgs, out: &std::path::Path) -> Result<(
         batch,
         validation,
         ref init,
+        learning_rate,
     } = *args;
     use robot::perception::learned::{DETECTOR_FILE, KEYPOINTS_FILE, train};
     let mut cfg = match network {
@@ -736,6 +743,14 @@ fn run_train(network: &str, args: &TrainArgs, out: &std::path::Path) -> Result<(
     }
     if let Some(v) = validation {
         cfg.validation = v;
+    }
+    if let Some(lr) = learning_rate {
+        if !(lr.is_finite() && lr > 0.0) {
+            return Err(format!(
+                "train: --learning-rate must be a positive number, got {lr}"
+            ));
+        }
+        cfg.learning_rate = lr;
     }
     if cfg.steps == 0 || cfg.samples == 0 || cfg.batch == 0 {
         return Err("train: --steps, --samples and --batch must be positive".into());

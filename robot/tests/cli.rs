@@ -91,6 +91,15 @@ fn bad_options_are_rejected() {
         .unwrap();
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("--min-keypoint"));
+    #[cfg(feature = "learned")]
+    {
+        let out = trolley()
+            .args(["train", "keypoints", "--learning-rate", "0"])
+            .output()
+            .unwrap();
+        assert!(!out.status.success());
+        assert!(String::from_utf8_lossy(&out.stderr).contains("--learning-rate"));
+    }
     let out = trolley().args(["no-such-command"]).output().unwrap();
     assert!(!out.status.success());
 }

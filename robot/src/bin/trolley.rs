@@ -114,6 +114,10 @@ enum Command {
         /// the held-out detector and keypoint sets (0: skip; feature `learned`).
         #[arg(long, default_value_t = 200)]
         learned_trials: usize,
+        /// Keypoint confidence below which the learned chain drops a keypoint before PnP
+        /// (default: the shipped `KEYPOINT_THRESHOLD`).
+        #[arg(long)]
+        min_keypoint: Option<f64>,
     },
     /// Solve every instance of an instance file (the format of `shared/bench/instances.json`)
     /// with the generated NMPC solvers from the reference cold start.
@@ -178,6 +182,9 @@ enum Command {
         /// Start from these weights instead of a random initialisation.
         #[arg(long)]
         init: Option<PathBuf>,
+        /// Peak learning rate (default 2e-3; lower to fine-tune from --init).
+        #[arg(long)]
+        learning_rate: Option<f64>,
         /// Write `detector.safetensors` / `keypoints.safetensors` here.
         #[arg(long, default_value = "robot/weights")]
         out: PathBuf,
@@ -269,7 +276,13 @@ fn run(command: Command) -> Result<(), String> {
             json,
             dump,
             learned_trials,
+            min_keypoint,
         } => {
+            if let Some(k) = min_keypoint
+                && !(0.0..=1.0).contains(&k)
+            {
+                return Err(format!("--min-keypoint must be in [0, 1], got {k}"));
+            }
             if !(sigma.is_finite() && sigma >= 0.0) {
                 return Err(format!(
                     "--sigma must be a non-negative number, got {sigma}"
@@ -292,10 +305,10 @@ fn run(command: Command) -> Result<(), String> {
             print_perception(&report);
             #[cfg(feature = "learned")]
             if learned_trials > 0 {
-                print_learned(seed, learned_trials)?;
+                print_learned(seed, learned_trials, min_keypoint)?;
             }
             #[cfg(not(feature = "learned"))]
-            let _ = learned_trials;
+            let _ = (learned_trials, min_keypoint);
             if let Some(path) = json {
                 let text = serde_json::to_string_pretty(&report).map_err(|e| e.to_string())?;
                 fs::write(&path, text).map_err(|e| format!("{}: {e}", path.display()))?;
@@ -352,6 +365,7 @@ fn run(command: Command) -> Result<(), String> {
             batch,
             validation,
             init,
+            learning_rate,
             out,
         } => run_train(
             &network,
@@ -362,6 +376,7 @@ fn run(command: Command) -> Result<(), String> {
                 batch,
                 validation,
                 init,
+                learning_rate,
             },
             &out,
         ),
@@ -604,10 +619,13 @@ fn progress_bar(len: u64, template: &str) -> indicatif::ProgressBar {
 }
 
 #[cfg(feature = "learned")]
-fn print_learned(seed: u64, trials: usize) -> Result<(), String> {
+fn print_learned(seed: u64, trials: usize, min_keypoint: Option<f64>) -> Result<(), String> {
     use robot::perception::learned::{LearnedChain, eval::compare_sources, train};
     use robot::perception::render::SceneSampler;
-    let chain = LearnedChain::shipped().map_err(|e| e.to_string())?;
+    let mut chain = LearnedChain::shipped().map_err(|e| e.to_string())?;
+    if let Some(k) = min_keypoint {
+        chain.config.min_keypoint = k;
+    }
     let det_set =
         train::detector_samples(&SceneSampler::default(), train::HELD_OUT_SEED, trials, 2);
     let det = train::evaluate_detector(
@@ -622,19 +640,24 @@ fn print_learned(seed: u64, trials: usize) -> Result<(), String> {
         ..SceneSampler::default()
     };
     let kp_set = train::keypoint_samples(&kp_sampler, train::HELD_OUT_SEED, trials, true, 2);
-    let kp = train::evaluate_keypoints(&chain.keypoints, &kp_set).map_err(|e| e.to_string())?;
+    let kp = train::evaluate_keypoints(&chain.keypoints, &kp_set, chain.config.min_keypoint)
+        .map_err(|e| e.to_string())?;
     println!();
     println!(
         "LEARNED, held-out synthetic sets of {trials} | detector recall@IoU0.5 (1-8 m) {:.3} over {} images, mean IoU {:.3}, false positives {:.3} over {} empty images",
         det.recall, det.positives, det.mean_iou, det.false_positive_rate, det.empties
     );
     println!(
-        " keypoints (crops 64x64): mean error {:.2} px, {:.1} % within 3 px, visible only {:.2} px, {:.1} full-image px over {} keypoints",
+        " keypoints (crops 64x64): mean error {:.2} px, {:.1} % within 3 px, visible only {:.2} px, {:.1} full-image px over {} keypoints; confidence >= {}: {:.1} % kept, {:.2} px, {:.1} % within 3 px",
         kp.mean_px,
         100.0 * kp.within_3px,
         kp.mean_visible_px,
         kp.mean_full_px,
-        kp.keypoints
+        kp.keypoints,
+        chain.config.min_keypoint,
+        100.0 * kp.kept,
+        kp.kept_mean_px,
+        100.0 * kp.kept_within_3px
     );
     let both = compare_sources(&chain, seed, trials, [3.0, 8.0]).map_err(|e| e.to_string())?;
     println!(
@@ -688,6 +711,7 @@ struct TrainArgs {
     batch: Option<usize>,
     validation: Option<usize>,
     init: Option<PathBuf>,
+    learning_rate: Option<f64>,
 }
 
 #[cfg(feature = "learned")]
@@ -699,6 +723,7 @@ fn run_train(network: &str, args: &TrainArgs, out: &std::path::Path) -> Result<(
         batch,
         validation,
         ref init,
+        learning_rate,
     } = *args;
     use robot::perception::learned::{DETECTOR_FILE, KEYPOINTS_FILE, train};
     let mut cfg = match network {
@@ -723,6 +748,14 @@ fn run_train(network: &str, args: &TrainArgs, out: &std::path::Path) -> Result<(
     if let Some(v) = validation {
         cfg.validation = v;
     }
+    if let Some(lr) = learning_rate {
+        if !(lr.is_finite() && lr > 0.0) {
+            return Err(format!(
+                "train: --learning-rate must be a positive number, got {lr}"
+            ));
+        }
+        cfg.learning_rate = lr;
+    }
     if cfg.steps == 0 || cfg.samples == 0 || cfg.batch == 0 {
         return Err("train: --steps, --samples and --batch must be positive".into());
     }
@@ -735,11 +768,11 @@ fn run_train(network: &str, args: &TrainArgs, out: &std::path::Path) -> Result<(
     let start = std::time::Instant::now();
     if network == "detector" {
         let path = out.join(DETECTOR_FILE);
-        let m = train::train_detector(&cfg, init.as_deref(), &path, &mut monitor)
+        let (threshold, m) = train::train_detector(&cfg, init.as_deref(), &path, &mut monitor)
             .map_err(|e| e.to_string())?;
         bar.finish();
         println!(
-            "detector: {} steps in {:.0} s, held-out recall@IoU0.5 (1-8 m) {:.3} over {} images, mean IoU {:.3}, false positives {:.3} over {} empty images -> {}",
+            "detector: {} steps in {:.0} s, calibrated threshold {threshold:.2}; at it held-out recall@IoU0.5 (1-8 m) {:.3} over {} images, mean IoU {:.3}, false positives {:.3} over {} empty images -> {}",
             cfg.steps,
             start.elapsed().as_secs_f64(),
             m.recall,

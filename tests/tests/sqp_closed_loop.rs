@@ -7,7 +7,6 @@
 use generated::{Approach, Dock, approach_parameters, dock_parameters};
 use robot::instances::{Instance, Stage, load, reference_path};
 use runtime::OcpProblem;
-use runtime::qp::WarmStart;
 use runtime::sqp::{Sqp, SqpSettings, SqpStart, SqpStatus};
 
 const STEPS: usize = 80;
@@ -174,6 +173,6 @@ fn mpc_with_shifted_warm_start_stays_out_of_obstacles() {
 fn real_time_iterations_stay_out_of_obstacles_with_warm_started_qps() {
     let settings = SqpSettings::default().with_max_iter(50);
     let warm = closed_loop(true, settings);
-    let cold = closed_loop(true, settings.with_qp_warm_start(WarmStart::Cold));
+    let cold = closed_loop(true, settings.with_reuse_qp_solution(false));
     assert!(10 * warm <= 9 * cold, "{warm} vs {cold} QP iterations");
 }

@@ -11,7 +11,7 @@ use std::time::Instant;
 
 use generated::{OBSTACLES, PARKED_OBSTACLE, approach_parameters, dock_parameters};
 use runtime::OcpProblem;
-use runtime::sqp::{Sqp, SqpError, SqpSettings, SqpStart, SqpStatus};
+use runtime::sqp::{Convexification, Sqp, SqpError, SqpSettings, SqpStart, SqpStatus};
 use serde::Serialize;
 
 use crate::perception::model::wrap_angle;
@@ -100,7 +100,17 @@ pub struct PlannerConfig {
 impl Default for PlannerConfig {
     fn default() -> Self {
         Self {
-            sqp: SqpSettings::default().with_max_iter(10).with_tol(1e-5),
+            // The solver's conservative settings: in the closed loop with AMCL and tracked
+            // obstacles (`trolley batch --seeds 0..50 --localization amcl`, 2026-12-15) they
+            // gave 47/50 against 42/50 with the defaults (exact Hessian blocks first, inexact
+            // early QPs, QPs started from the last solution), whose speed the 100 ms period
+            // does not need.
+            sqp: SqpSettings::default()
+                .with_max_iter(10)
+                .with_tol(1e-5)
+                .with_convexification(Convexification::Always)
+                .with_inexact_qp(0.0, 0.0)
+                .with_reuse_qp_solution(false),
             mode: SolveMode::Sqp,
             constraints: Constraints::Cbf,
             margin: 0.1,

@@ -243,6 +243,10 @@ pub struct SqpSettings {
     pub qp_tol_factor: f64,
     /// See [`SqpSettings::qp_tol_factor`].
     pub qp_tol_max: f64,
+    /// Whether the first QP of a shifted or warm solve, and the QP of every real-time
+    /// iteration, start from the last QP solution (its multipliers, shifted with the
+    /// trajectory, and a zero step) instead of a cold start.
+    pub reuse_qp_solution: bool,
     /// How the QP of every SQP iteration after the first is started. A warm start begins at
     /// the part `(1 - alpha) d` of the previous QP step not yet taken, with the previous QP
     /// multipliers (slacks recomputed, both floored at [`QpSettings::warm_start_floor`]); if the
@@ -282,6 +286,7 @@ impl SqpSettings {
                 .with_max_iter(100),
             qp_tol_factor: 1e-2,
             qp_tol_max: 1e-4,
+            reuse_qp_solution: true,
             qp_warm_start: WarmStart::PrimalDual,
         }
     }
@@ -329,6 +334,13 @@ impl SqpSettings {
     pub const fn with_inexact_qp(mut self, factor: f64, max: f64) -> Self {
         self.qp_tol_factor = factor;
         self.qp_tol_max = max;
+        self
+    }
+
+    /// Sets [`SqpSettings::reuse_qp_solution`].
+    #[must_use]
+    pub const fn with_reuse_qp_solution(mut self, reuse: bool) -> Self {
+        self.reuse_qp_solution = reuse;
         self
     }
 
@@ -1299,9 +1311,13 @@ impl<
 
     /// Whether the first QP at a new iterate starts from the last QP solution: its multipliers
     /// (shifted with the iterate when it was) and a zero step. `false` after a reset or a failed
-    /// QP, or when [`SqpSettings::qp_warm_start`] is cold.
+    /// QP, without [`SqpSettings::reuse_qp_solution`], or when [`SqpSettings::qp_warm_start`]
+    /// is cold.
     fn start_qp_from_last_solution(&mut self) -> bool {
-        if !self.qp_solution_valid || self.settings.qp_warm_start == WarmStart::Cold {
+        if !self.qp_solution_valid
+            || !self.settings.reuse_qp_solution
+            || self.settings.qp_warm_start == WarmStart::Cold
+        {
             return false;
         }
         let d = self.qp_solver.iterate_mut();

@@ -48,6 +48,13 @@ pub fn norm_inf<const M: usize>(a: &[f64; M]) -> f64 {
 #[inline]
 #[must_use]
 pub fn all_finite<const M: usize>(a: &[f64; M]) -> bool {
+    all_finite_slice(a)
+}
+
+/// `true` if every entry of the slice is finite.
+#[inline]
+#[must_use]
+pub fn all_finite_slice(a: &[f64]) -> bool {
     // `v * 0` is `0` for a finite `v` and NaN otherwise: one branch-free sum.
     a.iter().fold(0.0, |acc, &v| acc + v * 0.0) == 0.0
 }

@@ -47,6 +47,7 @@ pub mod regularize;
 use core::marker::PhantomData;
 
 use crate::OcpProblem;
+use crate::linalg::all_finite_slice;
 use crate::qp::{OcpQp, QpBackend, QpSettings, QpSettingsError, QpSolver, QpStatus, WarmStart};
 use globalization::{MeritTerms, merit_terms};
 use regularize::{Block, BlockGroups, EigenFix, MAX_BLOCK, convexify};
@@ -717,12 +718,6 @@ fn scatter_stage_jacobian<const R: usize, const NX: usize, const NU: usize>(
     }
 }
 
-/// `true` if every entry is finite: `x * 0` is `0` for a finite `x` and NaN otherwise, so one
-/// branch-free sum tells (no early exit to mispredict).
-fn all_finite(v: &[f64]) -> bool {
-    v.iter().fold(0.0, |acc, &x| acc + x * 0.0) == 0.0
-}
-
 /// Largest `|v|` over a slice (NaN propagates as infinity).
 fn max_abs(v: &[f64], acc: f64) -> f64 {
     v.iter().fold(acc, |a, &b| {
@@ -1001,7 +996,7 @@ impl<
             self.info.status = SqpStatus::InvalidInput;
             return SqpStatus::InvalidInput;
         }
-        if !all_finite(x0) || !all_finite(p) {
+        if !all_finite_slice(x0) || !all_finite_slice(p) {
             self.info.status = SqpStatus::NonFinite;
             return SqpStatus::NonFinite;
         }
@@ -1071,7 +1066,9 @@ impl<
             }
             self.qp.x0 = [0.0; NX];
             let qp_start = if iter > 0 {
-                self.prepare_qp_warm_start();
+                if self.settings.qp_warm_start != WarmStart::Cold {
+                    self.prepare_qp_warm_start();
+                }
                 self.settings.qp_warm_start
             } else if core::mem::take(&mut first_qp_warm) {
                 self.settings.qp_warm_start
@@ -1080,23 +1077,20 @@ impl<
             };
             let exact_first = self.exact_blocks_first();
             self.set_qp_settings(err, exact_first);
-            if !exact_first {
+            let mut qp_status = if exact_first {
+                let status = self.qp_solver.solve(&self.qp, qp_start);
+                self.info.qp_iterations += self.qp_solver.info().iterations;
+                status
+            } else {
                 self.convexify_qp();
-            }
-            let mut qp_status = self.qp_solver.solve(&self.qp, qp_start);
-            self.info.qp_iterations += self.qp_solver.info().iterations;
+                self.solve_qp(qp_start)
+            };
             if exact_first && !qp_status.is_solved() && qp_status != QpStatus::PrimalInfeasible {
                 // Negative curvature on the null space of the dynamics (or a solve that went
                 // wrong on the way): convexify, solve again.
                 self.convexify_qp();
                 self.set_qp_settings(err, false);
-                qp_status = self.qp_solver.solve(&self.qp, qp_start);
-                self.info.qp_iterations += self.qp_solver.info().iterations;
-            }
-            if qp_start != WarmStart::Cold && !qp_status.is_solved() && !qp_status.is_infeasible() {
-                // A warm start that went wrong is retried from the cold start.
-                qp_status = self.qp_solver.solve(&self.qp, WarmStart::Cold);
-                self.info.qp_iterations += self.qp_solver.info().iterations;
+                qp_status = self.solve_qp(qp_start);
             }
             self.qp_solution_valid = qp_status.is_solved();
             iter += 1;
@@ -1156,7 +1150,7 @@ impl<
         if p.len() != P::NP {
             return SqpStatus::InvalidInput;
         }
-        if !all_finite(p) {
+        if !all_finite_slice(p) {
             return SqpStatus::NonFinite;
         }
         if shift {
@@ -1199,7 +1193,7 @@ impl<
         if !self.prepared {
             return SqpStatus::Unsolved;
         }
-        if !all_finite(x0) {
+        if !all_finite_slice(x0) {
             return SqpStatus::NonFinite;
         }
         self.prepared = false;
@@ -1212,12 +1206,7 @@ impl<
         } else {
             WarmStart::Cold
         };
-        let mut qp_status = self.qp_solver.solve(&self.qp, start);
-        self.info.qp_iterations = self.qp_solver.info().iterations;
-        if start != WarmStart::Cold && !qp_status.is_solved() && !qp_status.is_infeasible() {
-            qp_status = self.qp_solver.solve(&self.qp, WarmStart::Cold);
-            self.info.qp_iterations += self.qp_solver.info().iterations;
-        }
+        let qp_status = self.solve_qp(start);
         self.qp_solution_valid = qp_status.is_solved();
         self.info.iterations = 1;
         match qp_status {
@@ -1236,12 +1225,12 @@ impl<
             for j in 0..NU {
                 it.u[k][j] += d.u[k][j];
             }
-            finite &= all_finite(&it.x[k]) && all_finite(&it.u[k]);
+            finite &= all_finite_slice(&it.x[k]) && all_finite_slice(&it.u[k]);
         }
         for i in 0..NX {
             it.x_n[i] += d.x_n[i];
         }
-        finite &= all_finite(&it.x_n);
+        finite &= all_finite_slice(&it.x_n);
         if let Some(x) = it.x.first_mut() {
             *x = *x0;
         }
@@ -1258,15 +1247,15 @@ impl<
 
     fn iterate_is_finite(&self) -> bool {
         let it = &self.iterate;
-        it.x.iter().all(|v| all_finite(v))
-            && it.u.iter().all(|v| all_finite(v))
-            && all_finite(&it.x_n)
-            && it.pi.iter().all(|v| all_finite(v))
-            && it.nu_g.iter().all(|v| all_finite(v))
-            && it.nu_u.iter().all(|v| all_finite(v))
-            && it.nu_x.iter().all(|v| all_finite(v))
-            && all_finite(&it.nu_xn)
-            && all_finite(&it.nu_gn)
+        it.x.iter().all(|v| all_finite_slice(v))
+            && it.u.iter().all(|v| all_finite_slice(v))
+            && all_finite_slice(&it.x_n)
+            && it.pi.iter().all(|v| all_finite_slice(v))
+            && it.nu_g.iter().all(|v| all_finite_slice(v))
+            && it.nu_u.iter().all(|v| all_finite_slice(v))
+            && it.nu_x.iter().all(|v| all_finite_slice(v))
+            && all_finite_slice(&it.nu_xn)
+            && all_finite_slice(&it.nu_gn)
     }
 
     fn converged(&self) -> bool {
@@ -1287,10 +1276,22 @@ impl<
         }
         it.x[N - 1] = it.x_n;
         let mut next = [0.0; NX];
-        if P::dynamics(&it.x_n, &it.u[N - 1], p, &mut next).is_ok() && all_finite(&next) {
+        if P::dynamics(&it.x_n, &it.u[N - 1], p, &mut next).is_ok() && all_finite_slice(&next) {
             it.x_n = next;
         }
         it.shift_multipliers();
+    }
+
+    /// Solves the QP from `start`, adding its iterations to the info; a warm start that went
+    /// wrong (short of an infeasibility certificate) is retried from the cold start.
+    fn solve_qp(&mut self, start: WarmStart) -> QpStatus {
+        let mut status = self.qp_solver.solve(&self.qp, start);
+        self.info.qp_iterations += self.qp_solver.info().iterations;
+        if start != WarmStart::Cold && !status.is_solved() && !status.is_infeasible() {
+            status = self.qp_solver.solve(&self.qp, WarmStart::Cold);
+            self.info.qp_iterations += self.qp_solver.info().iterations;
+        }
+        status
     }
 
     /// Moves the multipliers of the last QP solution one stage earlier, as [`Sqp::shift`] does
@@ -1694,10 +1695,11 @@ impl<
                     st.R[i][j] = h[NX + i][NX + j];
                 }
             }
-            finite &= all_finite(&st.b) && all_finite(&st.q) && all_finite(&st.r);
-            finite &= all_finite(&g) && (0..NX + NU).all(|i| all_finite(&h[i][..NX + NU]));
-            finite &= st.A.iter().chain(st.C.iter()).all(|r| all_finite(r));
-            finite &= st.B.iter().chain(st.D.iter()).all(|r| all_finite(r));
+            finite &= all_finite_slice(&st.b) && all_finite_slice(&st.q) && all_finite_slice(&st.r);
+            finite &=
+                all_finite_slice(&g) && (0..NX + NU).all(|i| all_finite_slice(&h[i][..NX + NU]));
+            finite &= st.A.iter().chain(st.C.iter()).all(|r| all_finite_slice(r));
+            finite &= st.B.iter().chain(st.D.iter()).all(|r| all_finite_slice(r));
         }
 
         // Terminal stage.
@@ -1761,9 +1763,9 @@ impl<
                 t.Q[i][j] = h[i][j];
             }
         }
-        finite &= all_finite(&t.q) && all_finite(&g) && objective.is_finite();
-        finite &= (0..NX).all(|i| all_finite(&h[i][..NX]));
-        finite &= t.C.iter().all(|r| all_finite(r));
+        finite &= all_finite_slice(&t.q) && all_finite_slice(&g) && objective.is_finite();
+        finite &= (0..NX).all(|i| all_finite_slice(&h[i][..NX]));
+        finite &= t.C.iter().all(|r| all_finite_slice(r));
 
         self.regularized = 0;
         if !finite {

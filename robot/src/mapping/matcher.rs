@@ -144,39 +144,13 @@ pub fn refine(
     guess: &PlanarPose,
     params: &MatchParams,
 ) -> Option<Match> {
-    let mut pose = *start;
-    let mut last = None;
-    for _ in 0..params.iterations {
-        let (s, c) = pose.theta.sin_cos();
-        let mut h = Matrix3::<f64>::zeros();
-        let mut b = Vector3::<f64>::zeros();
-        let (mut n, mut sq) = (0usize, 0.0);
-        for p in points {
-            let q = [pose.x + c * p[0] - s * p[1], pose.y + s * p[0] + c * p[1]];
-            let Some(m) = nearest(q) else { continue };
-            let r = [q[0] - m[0], q[1] - m[1]];
-            let d = r[0].hypot(r[1]);
-            let w = if d <= params.huber {
-                1.0
-            } else {
-                params.huber / d
-            };
-            let jt = [-s * p[0] - c * p[1], c * p[0] - s * p[1]];
-            let jx = Vector3::new(1.0, 0.0, jt[0]);
-            let jy = Vector3::new(0.0, 1.0, jt[1]);
-            h += w * (jx * jx.transpose() + jy * jy.transpose());
-            b += w * (jx * r[0] + jy * r[1]);
-            n += 1;
-            sq += d * d;
-        }
-        let (m, converged) = prior_step(&pose, guess, h, b, n, sq, params)?;
-        pose = m.pose;
-        last = Some(m);
-        if converged {
-            break;
-        }
-    }
-    last
+    refine_lines(
+        |q| nearest(q).map(|m| (m, None)),
+        points,
+        start,
+        guess,
+        params,
+    )
 }
 
 /// Refines `start` by point-to-line Gauss-Newton: every point of `points` (robot frame) is

@@ -306,24 +306,7 @@ fn static_obstacles(
             pose.y + CARRIED_TROLLEY_OFFSET * pose.theta.sin(),
         ]);
     }
-    let mut clusters: Vec<Vec<[f64; 2]>> = Vec::new();
-    let mut current: Vec<[f64; 2]> = Vec::new();
-    for (_, a, r) in scan.valid_beams(1) {
-        if r > params.range {
-            continue;
-        }
-        let (x, y) = pose.transform_point(r * a.cos(), r * a.sin());
-        if field.distance(x, y) >= params.unexplained {
-            continue;
-        }
-        if let Some(last) = current.last()
-            && (last[0] - x).hypot(last[1] - y) > params.cluster_gap
-        {
-            clusters.push(std::mem::take(&mut current));
-        }
-        current.push([x, y]);
-    }
-    clusters.push(current);
+    let clusters = crate::tracking::clusters(field, scan, pose, params, true);
     let static_params = TrackerParams {
         circle_radius: [0.1, 0.8],
         circle_tolerance: 0.04,

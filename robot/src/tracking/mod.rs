@@ -129,14 +129,18 @@ fn fit_circle(pts: &[[f64; 2]]) -> Option<([f64; 2], f64)> {
     r.is_finite().then_some(([mx + c[0], my + c[1]], r))
 }
 
-/// The discs of the scan points that `field` does not explain, for the robot at `pose`.
+/// The scan points within [`TrackerParams::range`] (world frame, robot at `pose`) that `field`
+/// explains (`explained`: within [`TrackerParams::unexplained`] of the map) or does not, cut
+/// into clusters wherever consecutive points are more than [`TrackerParams::cluster_gap`]
+/// apart. The last cluster may be empty.
 #[must_use]
-pub fn detect(
+pub fn clusters(
     field: &LikelihoodField,
     scan: &Scan,
     pose: &PlanarPose,
     params: &TrackerParams,
-) -> Vec<Detection> {
+    explained: bool,
+) -> Vec<Vec<[f64; 2]>> {
     let mut clusters: Vec<Vec<[f64; 2]>> = Vec::new();
     let mut current: Vec<[f64; 2]> = Vec::new();
     for (_, a, r) in scan.valid_beams(1) {
@@ -144,7 +148,7 @@ pub fn detect(
             continue;
         }
         let (x, y) = pose.transform_point(r * a.cos(), r * a.sin());
-        if field.distance(x, y) < params.unexplained {
+        if (field.distance(x, y) < params.unexplained) != explained {
             continue;
         }
         if let Some(last) = current.last()
@@ -155,6 +159,18 @@ pub fn detect(
         current.push([x, y]);
     }
     clusters.push(current);
+    clusters
+}
+
+/// The discs of the scan points that `field` does not explain, for the robot at `pose`.
+#[must_use]
+pub fn detect(
+    field: &LikelihoodField,
+    scan: &Scan,
+    pose: &PlanarPose,
+    params: &TrackerParams,
+) -> Vec<Detection> {
+    let clusters = clusters(field, scan, pose, params, false);
     clusters
         .iter()
         .filter(|c| c.len() >= params.min_points)

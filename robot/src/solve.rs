@@ -32,6 +32,8 @@ pub struct SolveRecord {
     pub iterations: u32,
     /// Interior-point iterations over all QPs.
     pub qp_iterations: u32,
+    /// QPs solved again with convexified Hessian blocks after the exact blocks failed.
+    pub qp_resolves: u32,
     /// Objective at the returned iterate.
     pub objective: f64,
     /// Largest constraint violation at the returned iterate.
@@ -80,6 +82,7 @@ fn solve_one<P: OcpProblem, const N: usize, const NU: usize, const NG: usize>(
         status: format!("{status:?}"),
         iterations: info.iterations,
         qp_iterations: info.qp_iterations,
+        qp_resolves: info.qp_resolves,
         objective: info.objective,
         max_violation: info.max_violation,
         kkt_residual: info.residuals.max(),

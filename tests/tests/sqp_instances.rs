@@ -218,11 +218,11 @@ fn sqp_reaches_a_kkt_point_on_every_reference_instance_from_the_cold_start() {
         .iter()
         .filter(|o| rel(o.objective, o.ipopt) <= 1e-4)
         .count();
-    // Measured: 13 of 20 with the default (globalised) settings; the goal is 14
-    // (see the report of the SQP work). This guards against regressions below the measured
-    // figure.
+    // The goal: 14 of 20 (OpEn 13/20, acados 13/19). Measured: 14 with the default
+    // filter line search, 13 with the l1 merit line search, which holds the iterates back
+    // where the first steps break the dynamics to lower the cost.
     assert!(
-        as_good >= 13,
+        as_good >= 14,
         "approach no worse than IPOPT on only {as_good} of 20: {approach:#?}"
     );
 }

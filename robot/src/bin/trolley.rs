@@ -15,7 +15,7 @@ use robot::sim::scenario::Scenario;
 use robot::sim::{Metrics, SimConfig, Simulation};
 use robot::solve::{Horizon, SolveRecord, median, quantile, solve_instances, workspace_sizes};
 use runtime::qp::WarmStart;
-use runtime::sqp::{HessianApproximation, SqpSettings};
+use runtime::sqp::{Globalization, HessianApproximation, SqpSettings};
 
 /// The trolley-collection robot program.
 #[derive(Debug, Parser)]
@@ -137,9 +137,10 @@ enum Command {
         /// Hessian of the SQP: `project` (exact, eigenvalues projected), `mirror`, `gauss-newton`.
         #[arg(long, default_value = "project")]
         hessian: String,
-        /// Full SQP steps (no line search).
-        #[arg(long)]
-        full_step: bool,
+        /// Step-length rule of the SQP: `filter` (filter line search), `merit` (l1 merit line
+        /// search), `full-step` (none).
+        #[arg(long, default_value = "filter")]
+        globalization: String,
         /// Start every QP cold instead of from the previous QP's solution.
         #[arg(long)]
         qp_cold: bool,
@@ -326,7 +327,7 @@ fn run(command: Command) -> Result<(), String> {
             json,
             repeats,
             hessian,
-            full_step,
+            globalization,
             qp_cold,
         } => {
             let set = robot::instances::load(&instances).map_err(|e| e.to_string())?;
@@ -341,9 +342,19 @@ fn run(command: Command) -> Result<(), String> {
                     ));
                 }
             };
+            let globalization = match globalization.as_str() {
+                "filter" => Globalization::FilterLineSearch,
+                "merit" => Globalization::MeritLineSearch,
+                "full-step" => Globalization::FullStep,
+                other => {
+                    return Err(format!(
+                        "unknown --globalization `{other}` (filter, merit, full-step)"
+                    ));
+                }
+            };
             let mut settings = SqpSettings::default()
                 .with_hessian(hessian)
-                .with_line_search(!full_step);
+                .with_globalization(globalization);
             if qp_cold {
                 settings = settings.with_qp_warm_start(WarmStart::Cold);
             }
@@ -398,16 +409,26 @@ fn print_solve(records: &[SolveRecord]) {
         "solver workspaces: approach {a} B, dock {d} B (N = 40); approach {a20} B, dock {d20} B (N = 20)"
     );
     println!(
-        "{:<14} {:<14} {:>4} {:>6} {:>14} {:>14} {:>9} {:>9} {:>10}",
-        "instance", "status", "it", "qp_it", "objective", "ipopt", "viol", "kkt", "time us"
+        "{:<14} {:<14} {:>4} {:>6} {:>6} {:>14} {:>14} {:>9} {:>9} {:>10}",
+        "instance",
+        "status",
+        "it",
+        "qp_it",
+        "resolv",
+        "objective",
+        "ipopt",
+        "viol",
+        "kkt",
+        "time us"
     );
     for r in records {
         println!(
-            "{:<14} {:<14} {:>4} {:>6} {:>14.8} {:>14.8} {:>9.1e} {:>9.1e} {:>10.1}",
+            "{:<14} {:<14} {:>4} {:>6} {:>6} {:>14.8} {:>14.8} {:>9.1e} {:>9.1e} {:>10.1}",
             r.name,
             r.status,
             r.iterations,
             r.qp_iterations,
+            r.qp_resolves,
             r.objective,
             r.ipopt_objective.unwrap_or(f64::NAN),
             r.max_violation,

@@ -11,7 +11,9 @@ use std::time::Instant;
 
 use generated::{OBSTACLES, PARKED_OBSTACLE, approach_parameters, dock_parameters};
 use runtime::OcpProblem;
-use runtime::sqp::{Convexification, Sqp, SqpError, SqpSettings, SqpStart, SqpStatus};
+use runtime::sqp::{
+    Convexification, Globalization, Sqp, SqpError, SqpSettings, SqpStart, SqpStatus,
+};
 use serde::Serialize;
 
 use crate::perception::model::wrap_angle;
@@ -104,10 +106,12 @@ impl Default for PlannerConfig {
             // obstacles (`trolley batch --seeds 0..50 --localization amcl`, 2026-12-15) they
             // gave 47/50 against 42/50 with the defaults (exact Hessian blocks first, inexact
             // early QPs, QPs started from the last solution), whose speed the 100 ms period
-            // does not need.
+            // does not need. Likewise the l1 merit line search: with the filter line search
+            // the truth batch (`trolley batch --seeds 0..50`) had 47/50 against 48/50.
             sqp: SqpSettings::default()
                 .with_max_iter(10)
                 .with_tol(1e-5)
+                .with_globalization(Globalization::MeritLineSearch)
                 .with_convexification(Convexification::Always)
                 .with_inexact_qp(0.0, 0.0)
                 .with_reuse_qp_solution(false),

@@ -11,8 +11,9 @@
 //! Each iteration linearises the problem at the iterate with the generated kernels, forms the
 //! exact Hessian of the Lagrangian `l + pi_k' F + nu_k' g` per stage (or the Gauss-Newton
 //! Hessian of the cost alone, plus an optional Levenberg-Marquardt term), solves the QP in the
-//! step `(dx, du)` with [`QpSolver`], and takes a step along it chosen by a backtracking line search on the l1 merit
-//! function ([`globalization`]). It stops when the KKT residuals of the NLP ([`kkt`]) are within
+//! step `(dx, du)` with [`QpSolver`], and takes a step along it chosen by a backtracking filter
+//! line search on objective and constraint violation, or on the l1 merit function
+//! ([`Globalization`], [`globalization`]). It stops when the KKT residuals of the NLP ([`kkt`]) are within
 //! the tolerances. The QP must be convex: by default ([`Convexification::WhenNeeded`]) it is
 //! first solved with the exact Hessian blocks, which suffices whenever the QP is convex on the
 //! null space of the dynamics (the Riccati factorisation tells); otherwise every stage block is
@@ -49,7 +50,7 @@ use core::marker::PhantomData;
 use crate::OcpProblem;
 use crate::linalg::all_finite_slice;
 use crate::qp::{OcpQp, QpBackend, QpSettings, QpSettingsError, QpSolver, QpStatus, WarmStart};
-use globalization::{MeritTerms, merit_terms};
+use globalization::{Filter, FilterStep, MeritTerms, merit_terms};
 use regularize::{Block, BlockGroups, EigenFix, MAX_BLOCK, convexify};
 
 /// Capacity (number of `f64`) of the scratch buffers that receive the sparse kernel outputs;
@@ -90,6 +91,26 @@ pub enum Convexification {
     /// the problem allows. Backends with [`QpBackend::NEEDS_CONVEX_BLOCKS`] and the real-time
     /// iterations (whose feedback phase must not solve twice) always get convex blocks.
     WhenNeeded,
+}
+
+/// How the SQP chooses the step length along each QP step.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Globalization {
+    /// Backtracking on the l1 exact penalty merit function, non-monotone over
+    /// [`SqpSettings::nonmonotone_memory`] iterates ([`globalization`]).
+    MeritLineSearch,
+    /// Backtracking filter line search (Fletcher & Leyffer; in the form of Waechter &
+    /// Biegler's IPOPT, 2006): a trial point is accepted when no earlier iterate of the filter
+    /// dominates it in both objective and constraint violation and it improves one of them
+    /// sufficiently on the current iterate (the objective by Armijo where the step is a descent
+    /// direction and the iterate nearly feasible). It needs no penalty parameter and accepts
+    /// steps that raise the violation while they lower the objective, so it follows the
+    /// QP steps more closely than the merit function. If no step length down to
+    /// [`SqpSettings::min_step`] is acceptable, the iteration falls back to the merit line
+    /// search.
+    FilterLineSearch,
+    /// Full steps (`alpha = 1`), no globalisation.
+    FullStep,
 }
 
 /// What a solve starts from.
@@ -188,6 +209,9 @@ pub struct SqpInfo {
     pub last_step: f64,
     /// Iterations whose line search hit the smallest step without sufficient decrease.
     pub line_search_failures: u32,
+    /// QPs solved a second time with convexified blocks after the attempt with the exact
+    /// blocks failed ([`Convexification::WhenNeeded`]).
+    pub qp_resolves: u32,
     /// Stage blocks changed by the convexification in the last iteration.
     pub regularized_blocks: u32,
     /// Wall time of the solve in seconds as measured by the [`Clock`] (0 without one).
@@ -217,8 +241,8 @@ pub struct SqpSettings {
     pub min_eigenvalue: f64,
     /// Levenberg-Marquardt term added to the diagonal of every Hessian block (0: none).
     pub levenberg_marquardt: f64,
-    /// Whether to search along the step on the l1 merit function (`false`: full steps).
-    pub line_search: bool,
+    /// How the step length is chosen.
+    pub globalization: Globalization,
     /// Armijo constant `eta` in `(0, 1/2)`.
     pub armijo: f64,
     /// Backtracking factor in `(0, 1)`.
@@ -274,7 +298,7 @@ impl SqpSettings {
             convexification: Convexification::WhenNeeded,
             min_eigenvalue: 1e-8,
             levenberg_marquardt: 0.0,
-            line_search: true,
+            globalization: Globalization::FilterLineSearch,
             armijo: 1e-4,
             backtrack: 0.5,
             min_step: 1e-4,
@@ -359,10 +383,10 @@ impl SqpSettings {
         self
     }
 
-    /// Sets [`SqpSettings::line_search`].
+    /// Sets [`SqpSettings::globalization`].
     #[must_use]
-    pub const fn with_line_search(mut self, on: bool) -> Self {
-        self.line_search = on;
+    pub const fn with_globalization(mut self, globalization: Globalization) -> Self {
+        self.globalization = globalization;
         self
     }
 
@@ -764,6 +788,8 @@ pub struct Sqp<
     history: [MeritTerms; NONMONOTONE_CAPACITY],
     history_len: usize,
     history_next: usize,
+    /// The filter of [`Globalization::FilterLineSearch`], emptied at the start of a solve.
+    filter: Filter,
     prepared: bool,
     /// The merit terms of the current iterate when the line search evaluated them (the
     /// accepted trial point), so the next line search need not evaluate them again.
@@ -907,6 +933,7 @@ impl<
             history: [MeritTerms::default(); NONMONOTONE_CAPACITY],
             history_len: 0,
             history_next: 0,
+            filter: Filter::new(),
             prepared: false,
             qp_solution_valid: false,
             current_merit: None,
@@ -1029,6 +1056,7 @@ impl<
         };
         self.history_len = 0;
         self.history_next = 0;
+        self.filter.clear();
         let mut best_error = f64::INFINITY;
         let mut have_best = false;
         let mut last_duration: f64 = 0.0;
@@ -1088,6 +1116,7 @@ impl<
             if exact_first && !qp_status.is_solved() && qp_status != QpStatus::PrimalInfeasible {
                 // Negative curvature on the null space of the dynamics (or a solve that went
                 // wrong on the way): convexify, solve again.
+                self.info.qp_resolves += 1;
                 self.convexify_qp();
                 self.set_qp_settings(err, false);
                 qp_status = self.solve_qp(qp_start);
@@ -1431,53 +1460,14 @@ impl<
         self.history_len = (self.history_len + 1).min(memory);
         let slope = (grad_d - rho * current.violation).min(0.0);
 
-        let mut alpha = 1.0;
-        let mut accepted = !self.settings.line_search;
-        // The merit terms at the step finally taken, when the search evaluated them there.
-        let mut taken_merit = None;
-        if !accepted {
-            loop {
-                for k in 0..N {
-                    for i in 0..NX {
-                        self.trial_x[k][i] = self.iterate.x[k][i] + alpha * d.x[k][i];
-                    }
-                    for j in 0..NU {
-                        self.trial_u[k][j] = self.iterate.u[k][j] + alpha * d.u[k][j];
-                    }
-                }
-                if let (Some(t), Some(x)) = (self.trial_x.first_mut(), self.iterate.x.first()) {
-                    *t = *x;
-                }
-                for i in 0..NX {
-                    self.trial_xn[i] = self.iterate.x_n[i] + alpha * d.x_n[i];
-                }
-                let trial = merit_terms::<P, N, NX, NU, NG, NGN>(
-                    &self.trial_x,
-                    &self.trial_xn,
-                    &self.trial_u,
-                    p,
-                    &mut self.scratch,
-                );
-                taken_merit = trial.ok();
-                if let Ok(t) = trial {
-                    let phi = t.merit(rho);
-                    let allowed = phi_ref + self.settings.armijo * alpha * slope;
-                    // Rounding: accept a merit change within a relative 1e-12 of phi0.
-                    if phi <= allowed + 1e-12 * phi0.abs().max(1.0) {
-                        accepted = true;
-                        break;
-                    }
-                }
-                let next = alpha * self.settings.backtrack;
-                if next < self.settings.min_step {
-                    break;
-                }
-                alpha = next;
-            }
-            if !accepted {
-                self.info.line_search_failures += 1;
-            }
-        }
+        let (alpha, taken_merit) = match self.settings.globalization {
+            Globalization::FullStep => (1.0, None),
+            Globalization::MeritLineSearch => self.merit_search(p, phi0, phi_ref, slope, rho),
+            Globalization::FilterLineSearch => match self.filter_search(p, &current, grad_d) {
+                Some(found) => found,
+                None => self.merit_search(p, phi0, phi_ref, slope, rho),
+            },
+        };
         // The new iterate below is computed exactly as the last trial point was.
         self.current_merit = taken_merit;
         let d = self.qp_solver.iterate();
@@ -1498,6 +1488,95 @@ impl<
         Self::take_duals(it, d, alpha);
         self.info.last_step = alpha;
         Ok(())
+    }
+
+    /// The merit terms of the trial point `z + alpha d` (`d` the QP step), written into the
+    /// trial arrays.
+    fn trial_merit(&mut self, alpha: f64, p: &[f64]) -> Result<MeritTerms, SqpStatus> {
+        let d = self.qp_solver.iterate();
+        for k in 0..N {
+            for i in 0..NX {
+                self.trial_x[k][i] = self.iterate.x[k][i] + alpha * d.x[k][i];
+            }
+            for j in 0..NU {
+                self.trial_u[k][j] = self.iterate.u[k][j] + alpha * d.u[k][j];
+            }
+        }
+        if let (Some(t), Some(x)) = (self.trial_x.first_mut(), self.iterate.x.first()) {
+            *t = *x;
+        }
+        for i in 0..NX {
+            self.trial_xn[i] = self.iterate.x_n[i] + alpha * d.x_n[i];
+        }
+        merit_terms::<P, N, NX, NU, NG, NGN>(
+            &self.trial_x,
+            &self.trial_xn,
+            &self.trial_u,
+            p,
+            &mut self.scratch,
+        )
+    }
+
+    /// Backtracking on the merit function from `alpha = 1` against the non-monotone reference
+    /// `phi_ref` with the slope `slope`. Returns the step length and the merit terms there
+    /// (if they could be evaluated); when no step length down to `min_step` is acceptable,
+    /// the smallest is taken and counted as a line-search failure.
+    fn merit_search(
+        &mut self,
+        p: &[f64],
+        phi0: f64,
+        phi_ref: f64,
+        slope: f64,
+        rho: f64,
+    ) -> (f64, Option<MeritTerms>) {
+        let mut alpha = 1.0;
+        loop {
+            let trial = self.trial_merit(alpha, p).ok();
+            if let Some(t) = trial {
+                let allowed = phi_ref + self.settings.armijo * alpha * slope;
+                // Rounding: accept a merit change within a relative 1e-12 of phi0.
+                if t.merit(rho) <= allowed + 1e-12 * phi0.abs().max(1.0) {
+                    return (alpha, trial);
+                }
+            }
+            let next = alpha * self.settings.backtrack;
+            if next < self.settings.min_step {
+                self.info.line_search_failures += 1;
+                return (alpha, trial);
+            }
+            alpha = next;
+        }
+    }
+
+    /// Backtracking filter line search from `alpha = 1` ([`globalization::Filter`]); `None`
+    /// when no step length down to `min_step` is acceptable (the current iterate then enters
+    /// the filter).
+    fn filter_search(
+        &mut self,
+        p: &[f64],
+        current: &MeritTerms,
+        grad_d: f64,
+    ) -> Option<(f64, Option<MeritTerms>)> {
+        let mut alpha = 1.0;
+        loop {
+            if let Ok(t) = self.trial_merit(alpha, p) {
+                let verdict = self
+                    .filter
+                    .judge(current, &t, alpha, grad_d, self.settings.armijo);
+                if let Some(kind) = verdict {
+                    if kind == FilterStep::Either {
+                        self.filter.add(current);
+                    }
+                    return Some((alpha, Some(t)));
+                }
+            }
+            let next = alpha * self.settings.backtrack;
+            if next < self.settings.min_step {
+                self.filter.add(current);
+                return None;
+            }
+            alpha = next;
+        }
     }
 
     /// Convexifies the Hessian blocks of the QP in place (every stage block `[Q S'; S R]` and

@@ -12,7 +12,14 @@ step later on the exact model) is solved once more from there, warm-started with
 solution shifted by one stage, primal and multipliers (IPOPT's warm_start_init_point, a second
 solver object built once per stage); those records have mode "warm".
 
-    python3 casadi_ipopt.py --instances FILE [--horizon N] [--json OUT] [--limit K] [--warm] [--repeat R]
+With --closed-loop S, every instance is also run as an MPC for S periods from its x0 on the
+exact model (one RK4 step with the first control), each period's solve warm-started like the
+warm step from the previous period's solution; the periods t = 0..S (0: the cold solve at x0)
+go to the output's "loop" list (name, stage, t, status, success, iterations, solve_time_us,
+u0: the first control, which moves x_t to x_{t+1}).
+
+    python3 casadi_ipopt.py --instances FILE [--horizon N] [--json OUT] [--limit K] [--warm]
+        [--repeat R] [--closed-loop S]
 """
 
 import argparse
@@ -109,6 +116,7 @@ class Problem:
         self.solver = ca.nlpsol("solver", "ipopt", nlp, opts)
         self.nlp, self.opts = nlp, opts
         self.warm_solver = None
+        self.model = None
 
     def warm(self):
         """The solver object of the warm-started step (built once, on first use)."""
@@ -146,11 +154,41 @@ class Problem:
         lxD = (lam_x[off + 2 * n + 1 :] + lam_x[-1:]) if nd else []
         return w_s, lxX + lxU + lxD, lg
 
-    def solve(self, inst, warm_from=None, repeat=1):
-        """Cold solve of `inst`, or with `warm_from` (a previous record) the warm-started step;
-        timed `repeat` times from the same start (median)."""
+    def step(self, x, u):
+        """The state one period after `x` with the control `u` (the exact model: one RK4 step)."""
+        if self.model is None:
+            xs, us = ca.SX.sym("x", 3), ca.SX.sym("u", 2)
+            self.model = ca.Function("model", [xs, us], [rk4(xs, us)])
+        return self.model(x, u).full().flatten().tolist()
+
+    def closed_loop(self, inst, steps):
+        """The MPC from `inst`'s x0 for `steps` periods: one record per period t = 0..steps
+        (0: the cold solve), each with the first control that moves x_t to x_{t+1}."""
+        x = list(inst["x0"])
+        previous = None
+        periods = []
+        for t in range(steps + 1):
+            previous = self.solve(inst, warm_from=previous, x0=x)
+            periods.append({
+                "name": inst["name"],
+                "stage": self.stage,
+                "t": t,
+                "status": previous["status"],
+                "success": previous["success"],
+                "iterations": previous["iterations"],
+                "solve_time_us": previous["solve_time_us"],
+                "u0": previous["u"][0],
+            })
+            x = self.step(x, previous["u"][0])
+        return periods
+
+    def solve(self, inst, warm_from=None, repeat=1, x0=None):
+        """Cold solve of `inst`, or with `warm_from` (a previous record) the warm-started step
+        from `x0` (default: the instance's `warm_x0`); timed `repeat` times from the same start
+        (median)."""
         n = self.n
-        x0 = inst["warm_x0"] if warm_from else inst["x0"]
+        if x0 is None:
+            x0 = inst["warm_x0"] if warm_from else inst["x0"]
         p = list(x0) + list(inst["goal"]) + [v for o in inst["obstacles"] for v in o] + list(inst["target"])
         if warm_from:
             solver = self.warm()
@@ -205,6 +243,8 @@ def main():
     ap.add_argument("--limit", type=int, default=None, help="solve only the first K instances")
     ap.add_argument("--repeat", type=int, default=1, help="time each solve R times (median)")
     ap.add_argument("--warm", action="store_true", help="also the warm-started step (instances with warm_x0)")
+    ap.add_argument("--closed-loop", type=int, default=0, metavar="S",
+                    help="also run the MPC for S periods from every instance's x0")
     args = ap.parse_args()
     with open(args.instances) as fh:
         data = json.load(fh)
@@ -223,9 +263,17 @@ def main():
     for r in records:
         print(f"{r['name']:<14} {r['mode']:<4} {r['status']:<22} it {r['iterations']:>4}  obj {r['objective']:.10g}"
               f"  viol {r['max_violation']:.1e}  {r['solve_time_us'] / 1e3:8.2f} ms", file=sys.stderr)
+    loop = []
+    if args.closed_loop > 0:
+        for inst in instances:
+            loop.extend(problems[inst["stage"]].closed_loop(inst, args.closed_loop))
+        for stage in sorted({p["stage"] for p in loop}):
+            times = sorted(p["solve_time_us"] for p in loop if p["stage"] == stage and p["t"] > 0)
+            print(f"closed loop {stage}: {len(times)} periods, median {statistics.median(times) / 1e3:.2f} ms",
+                  file=sys.stderr)
     for r in records:
         del r["w"], r["lam_x"], r["lam_g"]
-    out = {"solver": f"CasADi {ca.__version__} + IPOPT", "N": n, "records": records}
+    out = {"solver": f"CasADi {ca.__version__} + IPOPT", "N": n, "records": records, "loop": loop}
     if args.json:
         with open(args.json, "w") as fh:
             json.dump(out, fh)

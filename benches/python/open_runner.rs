@@ -7,14 +7,17 @@
 // line:
 //
 // ```text
-// stage name warm(0|1) wx wy wth np p_1 .. p_np
+// stage name warm(0|1) loop_steps wx wy wth np p_1 .. p_np
 // ```
 //
 // where `p` starts with x0. For each job it solves from the reference cold start (u = 0, fresh
 // cache, multipliers explicitly zero), and when `warm` is 1 solves again from x0 = (wx, wy, wth)
-// with the controls and multipliers shifted by one stage. Prints one JSON record per solve;
-// the time is measured around the `solve` call only. An optional second argument R repeats
-// every solve R times from the same start and reports the median time.
+// with the controls and multipliers shifted by one stage. With `loop_steps` S > 0 it then runs
+// the MPC for S periods from x0 on the exact model (one RK4 step with the first control), each
+// solve warm-started alike from the previous period's solution, and prints one "loop" record per
+// period t = 0..=S (0: the cold solution) with the first control that moves x_t to x_{t+1}. Prints one JSON record per solve; the time is measured around the `solve` call only.
+// An optional second argument R repeats every cold and warm solve R times from the same start
+// and reports the median time.
 
 use std::time::Instant;
 
@@ -42,6 +45,49 @@ fn record(name: &str, stage: &str, mode: &str, result: &Result<AlmOptimizerStatu
     }
 }
 
+/// Period of the reference model (s).
+const DT: f64 = 0.1;
+
+/// One RK4 step of the differential drive `d/dt (px, py, th) = (v cos th, v sin th, w)`.
+fn rk4(x: [f64; 3], v: f64, w: f64) -> [f64; 3] {
+    let f = |z: [f64; 3]| [v * z[2].cos(), v * z[2].sin(), w];
+    let add = |z: [f64; 3], k: [f64; 3], h: f64| [z[0] + h * k[0], z[1] + h * k[1], z[2] + h * k[2]];
+    let k1 = f(x);
+    let k2 = f(add(x, k1, DT / 2.0));
+    let k3 = f(add(x, k2, DT / 2.0));
+    let k4 = f(add(x, k3, DT));
+    let mut out = x;
+    for i in 0..3 {
+        out[i] += DT / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i]);
+    }
+    out
+}
+
+/// The controls and ALM multipliers shifted by one stage (the last repeated); without
+/// multipliers of the last solve, `y0`.
+fn shifted(
+    u: &[f64],
+    result: &Result<AlmOptimizerStatus, optimization_engine::SolverError>,
+    y0: &Option<Vec<f64>>,
+    nu: usize,
+    n1: usize,
+) -> (Vec<f64>, Option<Vec<f64>>) {
+    let mut us_shift = u[nu..].to_vec();
+    us_shift.extend_from_slice(&u[nu * (N - 1)..]);
+    let per = n1 / N;
+    let y = result
+        .as_ref()
+        .ok()
+        .and_then(|s| s.lagrange_multipliers().clone())
+        .map(|y| {
+            let mut s = y[per..].to_vec();
+            s.extend_from_slice(&y[per * (N - 1)..]);
+            s
+        })
+        .or_else(|| y0.clone());
+    (us_shift, y)
+}
+
 fn main() {
     let path = std::env::args().nth(1).expect("usage: open_runner JOBS");
     let text = std::fs::read_to_string(&path).expect("cannot read the jobs file");
@@ -60,9 +106,11 @@ fn main() {
         if stage != STAGE {
             continue;
         }
-        let wx0: Vec<f64> = f[3..6].iter().map(|v| v.parse().expect("number")).collect();
-        let np: usize = f[6].parse().expect("np");
-        let mut p: Vec<f64> = f[7..7 + np].iter().map(|v| v.parse().expect("number")).collect();
+        let loop_steps: usize = f[3].parse().expect("loop steps");
+        let wx0: Vec<f64> = f[4..7].iter().map(|v| v.parse().expect("number")).collect();
+        let np: usize = f[7].parse().expect("np");
+        let mut p: Vec<f64> = f[8..8 + np].iter().map(|v| v.parse().expect("number")).collect();
+        let p0 = p.clone();
         let (solve, init, n1) = (solver::solve, solver::initialize_solver, N1);
         let nu = 2;
         // cold start: fresh cache, u = 0, multipliers explicitly zero (never the last solve's)
@@ -79,34 +127,41 @@ fn main() {
         let result = result.expect("at least one solve");
         let us = median(&mut times);
         println!("{}", record(name, stage, "cold", &result, us, &u));
-        if !warm {
+        let cold = (u.clone(), result);
+        if warm {
+            // warm step: x0 advanced, controls and multipliers shifted by one stage
+            p[..3].copy_from_slice(&wx0);
+            let (us_shift, y) = shifted(&cold.0, &cold.1, &y0, nu, n1);
+            times.clear();
+            let (mut u, mut result) = (us_shift.clone(), None);
+            for _ in 0..repeat {
+                u = us_shift.clone();
+                let start = Instant::now();
+                result = Some(solve(&p, &mut cache, &mut u, &y, &None));
+                times.push(start.elapsed().as_secs_f64() * 1e6);
+            }
+            let result = result.expect("at least one solve");
+            let us = median(&mut times);
+            println!("{}", record(name, stage, "warm", &result, us, &u));
+        }
+        // closed loop from x0, starting from the cold solution (period 0)
+        if loop_steps == 0 {
             continue;
         }
-        // warm step: x0 advanced, controls and multipliers shifted by one stage
-        p[..3].copy_from_slice(&wx0);
-        let mut us_shift = u[nu..].to_vec();
-        us_shift.extend_from_slice(&u[nu * (N - 1)..]);
-        let per = n1 / N;
-        let y = result
-            .as_ref()
-            .ok()
-            .and_then(|s| s.lagrange_multipliers().clone())
-            .map(|y| {
-                let mut s = y[per..].to_vec();
-                s.extend_from_slice(&y[per * (N - 1)..]);
-                s
-            })
-            .or(y0);
-        times.clear();
-        let (mut u, mut result) = (us_shift.clone(), None);
-        for _ in 0..repeat {
-            u = us_shift.clone();
+        let mut x = [p0[0], p0[1], p0[2]];
+        let (mut u, mut result) = cold;
+        println!("{{\"t\":0,{}", &record(name, stage, "loop", &result, us, &u[..nu])[1..]);
+        p.copy_from_slice(&p0);
+        for t in 1..=loop_steps {
+            x = rk4(x, u[0], u[1]);
+            p[..3].copy_from_slice(&x);
+            let (us_shift, y) = shifted(&u, &result, &y0, nu, n1);
+            u = us_shift;
             let start = Instant::now();
-            result = Some(solve(&p, &mut cache, &mut u, &y, &None));
-            times.push(start.elapsed().as_secs_f64() * 1e6);
+            result = solve(&p, &mut cache, &mut u, &y, &None);
+            let us = start.elapsed().as_secs_f64() * 1e6;
+            let line = record(name, stage, "loop", &result, us, &u[..nu]);
+            println!("{{\"t\":{t},{}", &line[1..]);
         }
-        let result = result.expect("at least one solve");
-        let us = median(&mut times);
-        println!("{}", record(name, stage, "warm", &result, us, &u));
     }
 }

@@ -4,9 +4,11 @@
 //! The `compare` binary solves every instance of a file with this project's SQP, CasADi + IPOPT
 //! ([`peers::run_ipopt`]) and OpEn ([`peers::run_open`]), evaluates every solver's returned
 //! inputs with the generated kernels ([`eval`]), and writes a table ([`table`]), a JSON file of
-//! every per-instance figure and a box plot ([`plot`]).
+//! every per-instance figure and a box plot ([`plot`]); with `--closed-loop S` every solver
+//! also runs the MPC for `S` periods per instance ([`closed_loop`]).
 #![forbid(unsafe_code)]
 
+pub mod closed_loop;
 pub mod eval;
 pub mod ours;
 pub mod peers;

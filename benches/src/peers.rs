@@ -11,6 +11,7 @@ use std::process::{Command, Stdio};
 use robot::instances::InstanceSet;
 use serde::Deserialize;
 
+use crate::closed_loop::LoopStep;
 use crate::{CompareError, Mode, Record, Solver};
 
 /// The Python scripts of the comparison (`benches/python`).
@@ -102,6 +103,38 @@ fn run(solver: Solver, cmd: &mut Command, what: &str) -> Result<Vec<u8>, Compare
 #[derive(Deserialize)]
 struct IpoptFile {
     records: Vec<IpoptRecord>,
+    #[serde(default, rename = "loop")]
+    periods: Vec<PeerPeriod>,
+}
+
+/// One closed-loop period as a peer writes it.
+#[derive(Deserialize)]
+struct PeerPeriod {
+    name: String,
+    stage: String,
+    t: u32,
+    status: String,
+    success: bool,
+    iterations: u32,
+    solve_time_us: f64,
+    #[serde(alias = "u")]
+    u0: Vec<f64>,
+}
+
+impl PeerPeriod {
+    fn into_step(self, solver: Solver) -> LoopStep {
+        LoopStep {
+            solver,
+            name: self.name,
+            stage: self.stage,
+            t: self.t,
+            status: self.status,
+            success: self.success,
+            iterations: self.iterations,
+            solve_time_us: self.solve_time_us,
+            u0: self.u0,
+        }
+    }
 }
 
 #[derive(Deserialize)]
@@ -129,15 +162,17 @@ fn read_json<T: for<'de> Deserialize<'de>>(path: &Path) -> Result<T, CompareErro
     })
 }
 
-/// Runs CasADi + IPOPT on the peer instance file `instances` (cold and warm step); its raw
-/// output goes to `out_json`. The records' objective and violation are left to the caller.
-/// Each solve is timed `repeat` times (median).
+/// Runs CasADi + IPOPT on the peer instance file `instances` (cold and warm step, and with
+/// `periods > 0` the closed loop of that many periods); its raw output goes to `out_json`. The
+/// records' objective and violation are left to the caller. Each cold and warm solve is timed
+/// `repeat` times (median).
 pub fn run_ipopt(
     python: &str,
     instances: &Path,
     out_json: &Path,
     repeat: usize,
-) -> Result<Vec<Record>, CompareError> {
+    periods: usize,
+) -> Result<(Vec<Record>, Vec<LoopStep>), CompareError> {
     check_module(python, "casadi", Solver::Ipopt)?;
     let script = python_dir().join("casadi_ipopt.py");
     run(
@@ -150,11 +185,18 @@ pub fn run_ipopt(
             .arg(out_json)
             .arg("--warm")
             .arg("--repeat")
-            .arg(repeat.max(1).to_string()),
+            .arg(repeat.max(1).to_string())
+            .arg("--closed-loop")
+            .arg(periods.to_string()),
         "casadi_ipopt.py",
     )?;
     let file: IpoptFile = read_json(out_json)?;
-    Ok(file
+    let steps = file
+        .periods
+        .into_iter()
+        .map(|p| p.into_step(Solver::Ipopt))
+        .collect();
+    let records = file
         .records
         .into_iter()
         .map(|r| {
@@ -186,7 +228,8 @@ pub fn run_ipopt(
                 u,
             }
         })
-        .collect())
+        .collect();
+    Ok((records, steps))
 }
 
 #[derive(Deserialize)]
@@ -210,21 +253,23 @@ pub struct OpenSettings {
     pub horizon: usize,
     /// PANOC tolerance and ALM infeasibility (delta) tolerance.
     pub tol: f64,
-    /// Times each solve is repeated (the median is reported).
+    /// Times each cold and warm solve is repeated (the median is reported).
     pub repeat: usize,
+    /// Periods of the closed loop per instance (0: none).
+    pub periods: usize,
 }
 
 /// Generates the OpEn solvers and runner into `build_dir` (unless the stamp there shows the same
 /// sources and settings), builds the runner with cargo, and runs it on the instances of `set`
-/// with their warm-step states `warm_x0`. The records' objective and violation are left to the
-/// caller.
+/// with their warm-step states `warm_x0` (and the closed loop of `settings.periods`). The
+/// records' objective and violation are left to the caller.
 pub fn run_open(
     python: &str,
     set: &InstanceSet,
     warm_x0: &[[f64; 3]],
     build_dir: &Path,
     settings: OpenSettings,
-) -> Result<Vec<Record>, CompareError> {
+) -> Result<(Vec<Record>, Vec<LoopStep>), CompareError> {
     check_module(python, "opengen", Solver::Open)?;
     check_module(python, "casadi", Solver::Open)?;
     let io = |path: &Path| {
@@ -279,9 +324,10 @@ pub fn run_open(
     for (inst, w) in set.instances.iter().zip(warm_x0) {
         let p = crate::ours::parameters(inst);
         let mut line = format!(
-            "{} {} 1 {:e} {:e} {:e} {}",
+            "{} {} 1 {} {:e} {:e} {:e} {}",
             crate::ours::stage_name(inst.stage),
             inst.name,
+            settings.periods,
             w[0],
             w[1],
             w[2],
@@ -308,11 +354,18 @@ pub fn run_open(
         text.push_str(&String::from_utf8_lossy(&stdout));
     }
     let mut records = Vec::new();
+    let mut steps = Vec::new();
+    let parse_error = |source| CompareError::Json {
+        what: "OpEn runner output".to_owned(),
+        source,
+    };
     for line in text.lines().filter(|l| l.starts_with('{')) {
-        let r: OpenRecord = serde_json::from_str(line).map_err(|source| CompareError::Json {
-            what: "OpEn runner output".to_owned(),
-            source,
-        })?;
+        if line.starts_with("{\"t\":") {
+            let p: PeerPeriod = serde_json::from_str(line).map_err(parse_error)?;
+            steps.push(p.into_step(Solver::Open));
+            continue;
+        }
+        let r: OpenRecord = serde_json::from_str(line).map_err(parse_error)?;
         let u = r.u.chunks(2).map(<[f64]>::to_vec).collect();
         records.push(Record {
             solver: Solver::Open,
@@ -331,5 +384,5 @@ pub fn run_open(
             u,
         });
     }
-    Ok(records)
+    Ok((records, steps))
 }

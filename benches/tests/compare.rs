@@ -41,7 +41,7 @@ fn compare_runs_on_two_instances() {
     let mut cmd = Command::new(env!("CARGO_BIN_EXE_compare"));
     cmd.arg("--instances")
         .arg(robot::instances::reference_path())
-        .args(["--limit", "2", "--rounds", "2"])
+        .args(["--limit", "2", "--rounds", "2", "--closed-loop", "3"])
         .arg("--json")
         .arg(&json)
         .arg("--plot")
@@ -73,6 +73,24 @@ fn compare_runs_on_two_instances() {
             assert_eq!(r["success"], true, "{r}");
         }
     }
+    // The closed loop: the cold solve and 3 warm periods on each of the 2 instances per solver.
+    let periods = doc["closed_loop"].as_array().expect("closed loop");
+    let loop_count = |solver: &str| periods.iter().filter(|p| p["solver"] == solver).count();
+    assert_eq!(loop_count("ours"), 8);
+    assert_eq!(loop_count("ipopt"), if with_ipopt { 8 } else { 0 });
+    assert_eq!(loop_count("open"), if with_open { 8 } else { 0 });
+    for s in doc["closed_loop_summaries"]
+        .as_array()
+        .expect("loop summaries")
+    {
+        assert_eq!(s["periods"], 3, "{s}");
+        assert_eq!(s["states_in_obstacle"], 0, "{s}");
+        assert!(
+            s["min_clearance_m"].as_f64().is_some_and(|c| c > 0.0),
+            "{s}"
+        );
+    }
+    assert!(stdout.contains("### closed loop (3 periods per instance"));
     let svg = std::fs::read_to_string(&svg).expect("svg");
     assert!(svg.starts_with("<svg"));
 }

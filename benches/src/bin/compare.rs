@@ -2,19 +2,20 @@
 //!
 //! ```text
 //! cargo run --release -p benches --bin compare -- --instances FILE [--json OUT] [--plot OUT]
-//!     [--limit K] [--skip ipopt,open,clarabel] [--repeat R] [--rounds M]
+//!     [--limit K] [--skip ipopt,open,clarabel] [--repeat R] [--rounds M] [--closed-loop S]
 //! ```
 //!
 //! On a shared machine the load drifts while the solvers run one after the other; with
 //! `--rounds M` the solvers take turns M times and every solve time is the median over the
-//! rounds, so each solver is timed across the whole run.
+//! rounds, so each solver is timed across the whole run. In the first round every solver also
+//! runs the closed loop of the reference protocol, `S` MPC periods per instance (default 80).
 
 use std::collections::HashMap;
 use std::path::PathBuf;
 use std::process::ExitCode;
 
 use benches::peers::{self, OpenSettings};
-use benches::{CompareError, Mode, Record, Solver, ours, plot, table};
+use benches::{CompareError, Mode, Record, Solver, closed_loop, ours, plot, table};
 use clap::Parser;
 use runtime::sqp::SqpSettings;
 
@@ -56,6 +57,9 @@ struct Args {
     /// solve time as the median over the rounds.
     #[arg(long, default_value_t = 1)]
     rounds: usize,
+    /// MPC periods of the closed loop per instance and solver (0: no closed loop).
+    #[arg(long, default_value_t = 80)]
+    closed_loop: usize,
     /// OpEn's tolerance (PANOC and ALM infeasibility).
     #[arg(long, default_value_t = 1e-6)]
     open_tol: f64,
@@ -139,12 +143,21 @@ fn run(args: &Args) -> Result<(), CompareError> {
     }
     let mut rounds = Vec::with_capacity(args.rounds.max(1));
     let mut warm_x0 = Vec::new();
+    let mut periods = Vec::new();
     for round in 0..args.rounds.max(1) {
         if args.rounds > 1 {
             eprintln!("round {} of {}", round + 1, args.rounds);
         }
+        let loop_periods = if round == 0 { args.closed_loop } else { 0 };
         let out = ours::run_ours(&set, SqpSettings::default(), args.repeat, clarabel)?;
         let mut records = out.records;
+        if loop_periods > 0 {
+            periods.extend(closed_loop::run_ours(
+                &set,
+                SqpSettings::default(),
+                loop_periods,
+            )?);
+        }
         // The cold solutions, hence the warm-step states, are the same in every round.
         warm_x0 = out.warm_x0;
         peers::write_peer_instances(&set, &warm_x0, &peer_file)?;
@@ -153,12 +166,13 @@ fn run(args: &Args) -> Result<(), CompareError> {
                 continue;
             }
             eprintln!("{}: running", solver.label());
-            let rs = match solver {
+            let (rs, steps) = match solver {
                 Solver::Ipopt => peers::run_ipopt(
                     &args.python,
                     &peer_file,
                     &work.join("ipopt.json"),
                     args.repeat,
+                    loop_periods,
                 )?,
                 _ => peers::run_open(
                     &args.python,
@@ -169,10 +183,12 @@ fn run(args: &Args) -> Result<(), CompareError> {
                         horizon: set.n,
                         tol: args.open_tol,
                         repeat: args.repeat,
+                        periods: loop_periods,
                     },
                 )?,
             };
             records.extend(rs);
+            periods.extend(steps);
         }
         rounds.push(records);
     }
@@ -202,7 +218,11 @@ fn run(args: &Args) -> Result<(), CompareError> {
     }
     table::fill_gaps(&mut records);
     let summaries = table::summarize(&records);
-    let md = table::markdown(&summaries, &skipped);
+    let loop_summaries = closed_loop::summarize(&set, &periods);
+    let mut md = table::markdown(&summaries, &skipped);
+    if !periods.is_empty() {
+        md.push_str(&closed_loop::markdown(&loop_summaries, args.closed_loop));
+    }
     println!("{md}");
     if let Some(path) = &args.table {
         std::fs::write(path, &md).map_err(|source| CompareError::Io {
@@ -224,6 +244,9 @@ fn run(args: &Args) -> Result<(), CompareError> {
             "notes": table::NOTES,
             "summaries": summaries,
             "records": records.iter().collect::<Vec<&Record>>(),
+            "closed_loop_periods": args.closed_loop,
+            "closed_loop_summaries": loop_summaries,
+            "closed_loop": periods,
         });
         let text = serde_json::to_string_pretty(&doc).map_err(|source| CompareError::Json {
             what: path.display().to_string(),

@@ -1,0 +1,359 @@
+//! The closed-loop comparison of the reference protocol: every solver runs the MPC for `S`
+//! periods from each instance's `x0` on the exact model (one RK4 step with its own first
+//! control per period), each period's solve warm-started from its previous solution shifted by
+//! one stage. Each solver reports per period `t = 0..=S` (0: the cold solve at `x0`, not part
+//! of the timing statistics) the time, status, iterations and the first control it applies,
+//! which moves the state `x_t` to `x_{t+1}`. The harness re-simulates every solver's states
+//! `x_1 .. x_{S+1}` from those controls and measures their clearance to the instance's
+//! obstacles, so safety is judged by one yardstick.
+
+use std::fmt::Write as _;
+use std::time::Instant;
+
+use generated::{Approach, ApproachN20, Dock, DockN20};
+use robot::instances::{Instance, InstanceSet, Stage};
+use robot::solve::{median, quantile};
+use runtime::OcpProblem;
+use runtime::sqp::{Sqp, SqpSettings, SqpStart};
+use serde::{Deserialize, Serialize};
+
+use crate::eval::step;
+use crate::ours::{parameters, stage_name};
+use crate::{CompareError, Solver};
+
+/// One period of one solver's closed loop on one instance.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct LoopStep {
+    /// The solver.
+    pub solver: Solver,
+    /// Instance name.
+    pub name: String,
+    /// `approach` or `dock`.
+    pub stage: String,
+    /// Period, `0..=S`: the solve at the state `x_t` (period 0: the cold solve at `x0`).
+    pub t: u32,
+    /// The solver's own status text.
+    pub status: String,
+    /// The solver reported convergence.
+    pub success: bool,
+    /// Iterations (as in [`crate::Record::iterations`]).
+    pub iterations: u32,
+    /// Wall time of the solve call in microseconds.
+    pub solve_time_us: f64,
+    /// The first control `[v, w]` the solve returned, applied to the model: `x_{t+1} =
+    /// F(x_t, u0)`.
+    pub u0: Vec<f64>,
+}
+
+/// One solver's closed loop on one stage.
+#[derive(Clone, Debug, Serialize)]
+pub struct LoopSummary {
+    /// The solver.
+    pub solver: Solver,
+    /// `approach` or `dock`.
+    pub stage: String,
+    /// Instances run.
+    pub instances: usize,
+    /// Warm-started periods (`t >= 1`) over all instances.
+    pub periods: usize,
+    /// Warm-started periods whose solve reported convergence.
+    pub converged: usize,
+    /// Median time per period in milliseconds.
+    pub median_ms: f64,
+    /// 99th percentile (nearest rank) in milliseconds.
+    pub p99_ms: f64,
+    /// Largest time in milliseconds.
+    pub max_ms: f64,
+    /// Median iterations per period.
+    pub median_iterations: f64,
+    /// Smallest distance (m) of a simulated state to an obstacle's disc (negative: inside).
+    pub min_clearance_m: f64,
+    /// Simulated states inside an obstacle's disc.
+    pub states_in_obstacle: usize,
+    /// Mean distance (m) of the last simulated state to the goal.
+    pub mean_final_distance_m: f64,
+    /// This solver's median time over this project's median time on the stage.
+    pub ratio_to_ours: Option<f64>,
+}
+
+/// Runs this project's SQP (`settings`, shifted warm start every period) for `periods` periods
+/// on every instance of `set`.
+pub fn run_ours(
+    set: &InstanceSet,
+    settings: SqpSettings,
+    periods: usize,
+) -> Result<Vec<LoopStep>, CompareError> {
+    match set.n {
+        40 => run_horizon::<Approach, Dock, 40>(set, settings, periods),
+        20 => run_horizon::<ApproachN20, DockN20, 20>(set, settings, periods),
+        n => Err(CompareError::Horizon(n)),
+    }
+}
+
+fn run_horizon<A: OcpProblem, D: OcpProblem, const N: usize>(
+    set: &InstanceSet,
+    settings: SqpSettings,
+    periods: usize,
+) -> Result<Vec<LoopStep>, CompareError> {
+    let mut a = Box::new(Sqp::<A, N, 3, 2, 8, 0>::new(settings).map_err(CompareError::Sqp)?);
+    let mut d = Box::new(Sqp::<D, N, 3, 3, 9, 0>::new(settings).map_err(CompareError::Sqp)?);
+    let mut out = Vec::with_capacity(set.instances.len() * periods);
+    for inst in &set.instances {
+        match inst.stage {
+            Stage::Approach => run_instance(&mut a, inst, periods, &mut out),
+            Stage::Dock => run_instance(&mut d, inst, periods, &mut out),
+        }
+    }
+    Ok(out)
+}
+
+fn run_instance<P: OcpProblem, const N: usize, const NU: usize, const NG: usize>(
+    sqp: &mut Sqp<P, N, 3, NU, NG, 0>,
+    inst: &Instance,
+    periods: usize,
+    out: &mut Vec<LoopStep>,
+) {
+    let p = parameters(inst);
+    let mut x = inst.x0;
+    for t in 0..=periods {
+        let start = Instant::now();
+        let status = if t == 0 {
+            sqp.solve(&x, &p, SqpStart::Cold)
+        } else {
+            sqp.solve(&x, &p, SqpStart::Shifted)
+        };
+        let seconds = start.elapsed().as_secs_f64();
+        let u0 = sqp.iterate().u[0];
+        out.push(LoopStep {
+            solver: Solver::Ours,
+            name: inst.name.clone(),
+            stage: stage_name(inst.stage).to_owned(),
+            t: u32::try_from(t).unwrap_or(u32::MAX),
+            status: format!("{status:?}"),
+            success: status.is_converged(),
+            iterations: sqp.info().iterations,
+            solve_time_us: seconds * 1e6,
+            u0: u0[..2].to_vec(),
+        });
+        x = step::<P>(&x, &u0, &p)
+            .and_then(|v| <[f64; 3]>::try_from(v).ok())
+            .unwrap_or(x);
+    }
+}
+
+/// Distance of `(px, py)` to the nearest obstacle disc of `inst` (negative inside; NaN for a
+/// non-finite state).
+fn clearance(inst: &Instance, x: &[f64; 3]) -> f64 {
+    if !x.iter().all(|v| v.is_finite()) {
+        return f64::NAN;
+    }
+    inst.obstacles
+        .iter()
+        .map(|o| ((x[0] - o[0]).powi(2) + (x[1] - o[1]).powi(2)).sqrt() - o[2])
+        .fold(f64::INFINITY, f64::min)
+}
+
+/// The states `x_1 ..` of one loop: `x0` advanced by each period's first control, in period
+/// order (the dock's slack does not enter the model).
+fn simulate(inst: &Instance, steps: &[&LoopStep]) -> Vec<[f64; 3]> {
+    let mut x = inst.x0;
+    let mut states = Vec::with_capacity(steps.len());
+    for s in steps {
+        let (v, w) = (
+            s.u0.first().copied().unwrap_or(f64::NAN),
+            s.u0.get(1).copied().unwrap_or(f64::NAN),
+        );
+        x = rk4(x, v, w);
+        states.push(x);
+    }
+    states
+}
+
+/// One step of the reference model (`shared/bench/reference_problem.md`): RK4, `dt = 0.1`.
+/// The generated dynamics are the same function; this copy needs no problem type.
+fn rk4(x: [f64; 3], v: f64, w: f64) -> [f64; 3] {
+    const DT: f64 = 0.1;
+    let f = |z: [f64; 3]| [v * z[2].cos(), v * z[2].sin(), w];
+    let add =
+        |z: [f64; 3], k: [f64; 3], h: f64| [z[0] + h * k[0], z[1] + h * k[1], z[2] + h * k[2]];
+    let k1 = f(x);
+    let k2 = f(add(x, k1, DT / 2.0));
+    let k3 = f(add(x, k2, DT / 2.0));
+    let k4 = f(add(x, k3, DT));
+    let mut out = x;
+    for i in 0..3 {
+        out[i] += DT / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i]);
+    }
+    out
+}
+
+/// Summaries per stage and solver (table order), with the states re-simulated from each
+/// solver's first controls.
+pub fn summarize(set: &InstanceSet, steps: &[LoopStep]) -> Vec<LoopSummary> {
+    let mut stages: Vec<&str> = steps.iter().map(|s| s.stage.as_str()).collect();
+    stages.sort_unstable();
+    stages.dedup();
+    let mut out = Vec::new();
+    for stage in stages {
+        let mut ours_median = None;
+        for solver in Solver::ALL {
+            let mine: Vec<&LoopStep> = steps
+                .iter()
+                .filter(|s| s.solver == solver && s.stage == stage)
+                .collect();
+            if mine.is_empty() {
+                continue;
+            }
+            let (mut instances, mut in_obstacle) = (0, 0);
+            let mut min_clearance = f64::INFINITY;
+            let mut final_distance = 0.0;
+            for inst in &set.instances {
+                let mut own: Vec<&LoopStep> = mine
+                    .iter()
+                    .copied()
+                    .filter(|s| s.name == inst.name)
+                    .collect();
+                if own.is_empty() {
+                    continue;
+                }
+                own.sort_by_key(|s| s.t);
+                instances += 1;
+                let states = simulate(inst, &own);
+                for x in &states {
+                    let c = clearance(inst, x);
+                    // NaN (a missing control) counts as a collision.
+                    if c.is_nan() || c < 0.0 {
+                        in_obstacle += 1;
+                    }
+                    min_clearance = min_clearance.min(c);
+                }
+                if let Some(last) = states.last() {
+                    final_distance += ((last[0] - inst.goal[0]).powi(2)
+                        + (last[1] - inst.goal[1]).powi(2))
+                    .sqrt();
+                }
+            }
+            let warm: Vec<&LoopStep> = mine.iter().copied().filter(|s| s.t > 0).collect();
+            let mut times: Vec<f64> = warm.iter().map(|s| s.solve_time_us / 1e3).collect();
+            let mut its: Vec<f64> = warm.iter().map(|s| f64::from(s.iterations)).collect();
+            let median_ms = median(&mut times);
+            if solver == Solver::Ours {
+                ours_median = Some(median_ms);
+            }
+            out.push(LoopSummary {
+                solver,
+                stage: stage.to_owned(),
+                instances,
+                periods: warm.len(),
+                converged: warm.iter().filter(|s| s.success).count(),
+                median_ms,
+                p99_ms: quantile(&mut times, 0.99),
+                max_ms: times.iter().copied().fold(f64::NAN, f64::max),
+                median_iterations: median(&mut its),
+                min_clearance_m: min_clearance,
+                states_in_obstacle: in_obstacle,
+                mean_final_distance_m: final_distance / instances.max(1) as f64,
+                ratio_to_ours: ours_median.map(|o| median_ms / o),
+            });
+        }
+    }
+    out
+}
+
+/// The Markdown table of the closed loops.
+pub fn markdown(summaries: &[LoopSummary], periods: usize) -> String {
+    let mut s = String::new();
+    let _ = writeln!(
+        s,
+        "\n### closed loop ({periods} periods per instance, warm-started)\n"
+    );
+    let _ = writeln!(
+        s,
+        "| solver | stage | converged | median ms | p99 ms | max ms | median it | min clearance m | states in obstacle | mean final distance m | ratio |"
+    );
+    let _ = writeln!(s, "|---|---|---|---|---|---|---|---|---|---|---|");
+    for x in summaries {
+        let _ = writeln!(
+            s,
+            "| {} | {} | {}/{} | {:.3} | {:.3} | {:.3} | {} | {:.3} | {} | {:.3} | {} |",
+            x.solver.label(),
+            x.stage,
+            x.converged,
+            x.periods,
+            x.median_ms,
+            x.p99_ms,
+            x.max_ms,
+            x.median_iterations,
+            x.min_clearance_m,
+            x.states_in_obstacle,
+            x.mean_final_distance_m,
+            x.ratio_to_ours
+                .map_or_else(|| "-".to_owned(), |r| format!("{r:.1}x")),
+        );
+    }
+    let _ = writeln!(
+        s,
+        "\nEach solver runs its own loop (its first control drives the model, so the states differ between solvers); the harness re-simulates every loop from the reported first controls (RK4, dt 0.1) for the clearance (distance of the robot centre to the nearest obstacle disc, whose radius includes the robot and margin) and the final distance to the goal. Warm starts as in the warm step above."
+    );
+    s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn instance() -> Instance {
+        let set = robot::instances::load(&robot::instances::reference_path()).expect("instances");
+        set.instances[0].clone()
+    }
+
+    #[test]
+    fn the_harness_model_is_the_generated_one() {
+        let inst = instance();
+        let p = parameters(&inst);
+        let x = [0.3, -0.2, 0.7];
+        let generated = step::<Approach>(&x, &[0.8, -0.4], &p).expect("kernel");
+        let own = rk4(x, 0.8, -0.4);
+        for i in 0..3 {
+            assert!(
+                (generated[i] - own[i]).abs() < 1e-12,
+                "{generated:?} vs {own:?}"
+            );
+        }
+    }
+
+    #[test]
+    fn a_loop_into_an_obstacle_is_counted_and_a_missing_control_is_a_collision() {
+        let mut inst = instance();
+        inst.x0 = [0.0, 0.0, 0.0];
+        inst.obstacles[0] = [0.55, 0.0, 0.2];
+        let period = |t: u32, u0: Vec<f64>| LoopStep {
+            solver: Solver::Ipopt,
+            name: inst.name.clone(),
+            stage: "approach".to_owned(),
+            t,
+            status: "x".to_owned(),
+            success: true,
+            iterations: 1,
+            solve_time_us: 1.0,
+            u0,
+        };
+        // 1 m/s straight ahead: x = 0.1 .. 0.5, the last two inside the disc [0.35, 0.75].
+        let steps: Vec<LoopStep> = (0..5).map(|t| period(t, vec![1.0, 0.0])).collect();
+        let set = InstanceSet {
+            instances: vec![inst.clone()],
+            ..robot::instances::load(&robot::instances::reference_path()).expect("instances")
+        };
+        let s = &summarize(&set, &steps)[0];
+        assert_eq!(s.states_in_obstacle, 2);
+        assert_eq!(s.periods, 4, "period 0 is the cold solve");
+        assert!(
+            (s.min_clearance_m + 0.15).abs() < 1e-9,
+            "{}",
+            s.min_clearance_m
+        );
+        let broken = vec![period(0, vec![])];
+        let s = &summarize(&set, &broken)[0];
+        assert_eq!(s.states_in_obstacle, 1);
+    }
+}

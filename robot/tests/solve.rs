@@ -99,3 +99,43 @@ fn median_and_quantiles() {
     assert_eq!(quantile(&mut v, 0.9), 9.0);
     assert_eq!(quantile(&mut v, 1.0), 10.0);
 }
+
+#[test]
+fn every_globalization_converges_and_unknown_names_are_rejected() {
+    let dir = std::path::PathBuf::from(env!("CARGO_TARGET_TMPDIR"));
+    let text = std::fs::read_to_string(reference_path()).unwrap();
+    let mut json: serde_json::Value = serde_json::from_str(&text).unwrap();
+    json["instances"].as_array_mut().unwrap().truncate(2);
+    let input = dir.join("two_instances_globalization.json");
+    std::fs::write(&input, json.to_string()).unwrap();
+    let solve = |extra: &[&str]| {
+        Command::new(env!("CARGO_BIN_EXE_trolley"))
+            .args(["solve", "--instances"])
+            .arg(&input)
+            .args(extra)
+            .output()
+            .unwrap()
+    };
+    for g in ["filter", "merit", "full-step"] {
+        let run = solve(&["--globalization", g]);
+        let stdout = String::from_utf8_lossy(&run.stdout);
+        assert!(
+            run.status.success(),
+            "{g}: {}",
+            String::from_utf8_lossy(&run.stderr)
+        );
+        assert!(
+            stdout.contains("approach: converged 1/1") && stdout.contains("dock: converged 1/1"),
+            "{g}: {stdout}"
+        );
+    }
+    for (flag, value) in [("--globalization", "trust-region"), ("--hessian", "bfgs")] {
+        let run = solve(&[flag, value]);
+        assert!(!run.status.success());
+        let stderr = String::from_utf8_lossy(&run.stderr);
+        assert!(
+            stderr.contains(value) && !stderr.contains("panicked"),
+            "{stderr}"
+        );
+    }
+}

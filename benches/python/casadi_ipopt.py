@@ -16,7 +16,8 @@ With --closed-loop S, every instance is also run as an MPC for S periods from it
 exact model (one RK4 step with the first control), each period's solve warm-started like the
 warm step from the previous period's solution; the periods t = 0..S (0: the cold solve at x0)
 go to the output's "loop" list (name, stage, t, status, success, iterations, solve_time_us,
-u0: the first control, which moves x_t to x_{t+1}).
+u0: the first control; saturated to the input bounds, a non-finite one 0, it moves x_t to
+x_{t+1}).
 
     python3 casadi_ipopt.py --instances FILE [--horizon N] [--json OUT] [--limit K] [--warm]
         [--repeat R] [--closed-loop S]
@@ -179,8 +180,16 @@ class Problem:
                 "solve_time_us": previous["solve_time_us"],
                 "u0": previous["u"][0],
             })
-            x = self.step(x, previous["u"][0])
+            x = self.step(x, self.applied(previous["u"][0]))
         return periods
+
+    def applied(self, u):
+        """The control the robot applies: saturated to the input bounds, non-finite -> 0."""
+        v_lb, v_ub = SPEED_BOUNDS[self.stage]
+        out = []
+        for value, lo, hi in zip(u, (v_lb, -1.0), (v_ub, 1.0)):
+            out.append(min(max(value, lo), hi) if math.isfinite(value) else 0.0)
+        return out
 
     def solve(self, inst, warm_from=None, repeat=1, x0=None):
         """Cold solve of `inst`, or with `warm_from` (a previous record) the warm-started step

@@ -164,6 +164,7 @@ def main():
                 f"const N1: usize = solver::{stage.upper()}_OPEN_N1;\n"
                 f"const N: usize = {n};\n"
                 f"const STAGE: &str = \"{stage}\";\n"
+                f"const V_BOUNDS: (f64, f64) = ({SPEED_BOUNDS[stage][0]!r}, {SPEED_BOUNDS[stage][1]!r});\n"
                 "include!(\"../runner.rs\");\n"
             )
     print(f"runner: {runner}", file=sys.stderr)

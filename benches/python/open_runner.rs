@@ -2,7 +2,8 @@
 //
 // Included by one binary per stage (`src/bin/approach.rs`, `src/bin/dock.rs`, written by
 // `open_problem.py`: the generated C of two opengen solvers cannot be linked into one binary),
-// which defines `solver` (the generated crate), `N1`, `N` and `STAGE`. Links the solver
+// which defines `solver` (the generated crate), `N1`, `N`, `STAGE` and `V_BOUNDS` (the speed
+// bounds). Links the solver
 // in-process and reads jobs of its stage from the file named by the first argument, one per
 // line:
 //
@@ -15,7 +16,8 @@
 // with the controls and multipliers shifted by one stage. With `loop_steps` S > 0 it then runs
 // the MPC for S periods from x0 on the exact model (one RK4 step with the first control), each
 // solve warm-started alike from the previous period's solution, and prints one "loop" record per
-// period t = 0..=S (0: the cold solution) with the first control that moves x_t to x_{t+1}. Prints one JSON record per solve; the time is measured around the `solve` call only.
+// period t = 0..=S (0: the cold solution) with its first control, which (saturated to the input
+// bounds, a non-finite one 0) moves x_t to x_{t+1}. Prints one JSON record per solve; the time is measured around the `solve` call only.
 // An optional second argument R repeats every cold and warm solve R times from the same start
 // and reports the median time.
 
@@ -23,25 +25,36 @@ use std::time::Instant;
 
 use optimization_engine::alm::AlmOptimizerStatus;
 
+/// A JSON number, or `null` for NaN and infinities (which JSON cannot write).
+fn num(v: f64) -> String {
+    if v.is_finite() { format!("{v:e}") } else { "null".to_owned() }
+}
+
 fn record(name: &str, stage: &str, mode: &str, result: &Result<AlmOptimizerStatus, optimization_engine::SolverError>, us: f64, u: &[f64]) -> String {
-    let us_list: Vec<String> = u.iter().map(|v| format!("{v:e}")).collect();
+    let us_list: Vec<String> = u.iter().map(|&v| num(v)).collect();
     match result {
         Ok(s) => format!(
-            "{{\"name\":\"{name}\",\"stage\":\"{stage}\",\"mode\":\"{mode}\",\"status\":\"{:?}\",\"success\":{},\"iterations\":{},\"inner_iterations\":{},\"reported_objective\":{:e},\"infeasibility\":{:e},\"fpr\":{:e},\"penalty\":{:e},\"solve_time_us\":{us:e},\"u\":[{}]}}",
+            "{{\"name\":\"{name}\",\"stage\":\"{stage}\",\"mode\":\"{mode}\",\"status\":\"{:?}\",\"success\":{},\"iterations\":{},\"inner_iterations\":{},\"reported_objective\":{},\"infeasibility\":{},\"fpr\":{},\"penalty\":{},\"solve_time_us\":{},\"u\":[{}]}}",
             s.exit_status(),
             s.exit_status() == optimization_engine::core::ExitStatus::Converged,
             s.num_outer_iterations(),
             s.num_inner_iterations(),
-            s.cost(),
-            s.delta_y_norm_over_c(),
-            s.last_problem_norm_fpr(),
-            s.penalty(),
+            num(s.cost()),
+            num(s.delta_y_norm_over_c()),
+            num(s.last_problem_norm_fpr()),
+            num(s.penalty()),
+            num(us),
             us_list.join(",")
         ),
-        Err(e) => format!(
-            "{{\"name\":\"{name}\",\"stage\":\"{stage}\",\"mode\":\"{mode}\",\"status\":\"Error {e:?}\",\"success\":false,\"iterations\":0,\"inner_iterations\":0,\"reported_objective\":null,\"infeasibility\":null,\"fpr\":null,\"penalty\":null,\"solve_time_us\":{us:e},\"u\":[{}]}}",
-            us_list.join(",")
-        ),
+        Err(e) => {
+            // The error's text may hold quotes or backslashes: keep it a JSON string.
+            let why: String = format!("{e:?}").chars().map(|c| if c == '"' || c == '\\' { '\'' } else { c }).collect();
+            format!(
+                "{{\"name\":\"{name}\",\"stage\":\"{stage}\",\"mode\":\"{mode}\",\"status\":\"Error {why}\",\"success\":false,\"iterations\":0,\"inner_iterations\":0,\"reported_objective\":null,\"infeasibility\":null,\"fpr\":null,\"penalty\":null,\"solve_time_us\":{},\"u\":[{}]}}",
+                num(us),
+                us_list.join(",")
+            )
+        }
     }
 }
 
@@ -153,7 +166,9 @@ fn main() {
         println!("{{\"t\":0,{}", &record(name, stage, "loop", &result, us, &u[..nu])[1..]);
         p.copy_from_slice(&p0);
         for t in 1..=loop_steps {
-            x = rk4(x, u[0], u[1]);
+            // the robot applies the first control saturated to the bounds (non-finite: stop)
+            let sat = |v: f64, lo: f64, hi: f64| if v.is_finite() { v.clamp(lo, hi) } else { 0.0 };
+            x = rk4(x, sat(u[0], V_BOUNDS.0, V_BOUNDS.1), sat(u[1], -1.0, 1.0));
             p[..3].copy_from_slice(&x);
             let (us_shift, y) = shifted(&u, &result, &y0, nu, n1);
             u = us_shift;

@@ -2,10 +2,12 @@
 //! periods from each instance's `x0` on the exact model (one RK4 step with its own first
 //! control per period), each period's solve warm-started from its previous solution shifted by
 //! one stage. Each solver reports per period `t = 0..=S` (0: the cold solve at `x0`, not part
-//! of the timing statistics) the time, status, iterations and the first control it applies,
-//! which moves the state `x_t` to `x_{t+1}`. The harness re-simulates every solver's states
-//! `x_1 .. x_{S+1}` from those controls and measures their clearance to the instance's
-//! obstacles, so safety is judged by one yardstick.
+//! of the timing statistics) the time, status, iterations and the first control it returned.
+//! The robot applies it saturated to the input bounds (a non-finite control stops the robot:
+//! 0), as every solver's loop does ([`applied`]), and that moves the state `x_t` to `x_{t+1}`.
+//! The harness re-simulates every solver's states `x_1 .. x_{S+1}` from the reported controls
+//! and measures their clearance to the instance's obstacles, so safety is judged by one
+//! yardstick.
 
 use std::fmt::Write as _;
 use std::time::Instant;
@@ -66,14 +68,44 @@ pub struct LoopSummary {
     pub max_ms: f64,
     /// Median iterations per period.
     pub median_iterations: f64,
+    /// Periods whose returned control was outside the input bounds or not finite (it was
+    /// saturated before it was applied).
+    pub saturated: usize,
     /// Smallest distance (m) of a simulated state to an obstacle's disc (negative: inside).
     pub min_clearance_m: f64,
-    /// Simulated states inside an obstacle's disc.
+    /// Simulated states more than [`CLEARANCE_TOL`] inside an obstacle's disc.
     pub states_in_obstacle: usize,
-    /// Mean distance (m) of the last simulated state to the goal.
-    pub mean_final_distance_m: f64,
+    /// Median over the instances of the distance (m) of the last simulated state to the goal.
+    pub median_final_distance_m: f64,
     /// This solver's median time over this project's median time on the stage.
     pub ratio_to_ours: Option<f64>,
+}
+
+/// A state counts as inside an obstacle when it is more than this (m) inside its disc: the
+/// solvers meet the CBF constraints to their tolerances (about `1e-6` in `h = d^2 - r^2`).
+pub const CLEARANCE_TOL: f64 = 1e-6;
+
+/// The control the robot applies for the returned first control `u0 = [v, w, ..]` on `stage`:
+/// each entry saturated to the input bounds of the generated problem, a non-finite entry
+/// replaced by 0 (stop). Whether it had to change anything is the second value.
+pub fn applied(stage: Stage, u0: &[f64]) -> ([f64; 2], bool) {
+    let (lb, ub) = match stage {
+        Stage::Approach => (Approach::U_LB, Approach::U_UB),
+        Stage::Dock => (Dock::U_LB, Dock::U_UB),
+    };
+    let mut out = [0.0; 2];
+    let mut changed = u0.len() < 2;
+    for i in 0..2 {
+        let v = u0.get(i).copied().unwrap_or(0.0);
+        let a = if v.is_finite() {
+            v.clamp(lb[i], ub[i])
+        } else {
+            0.0
+        };
+        changed |= a != v;
+        out[i] = a;
+    }
+    (out, changed)
 }
 
 /// Runs this project's SQP (`settings`, shifted warm start every period) for `periods` periods
@@ -123,7 +155,8 @@ fn run_instance<P: OcpProblem, const N: usize, const NU: usize, const NG: usize>
             sqp.solve(&x, &p, SqpStart::Shifted)
         };
         let seconds = start.elapsed().as_secs_f64();
-        let u0 = sqp.iterate().u[0];
+        let mut u0 = sqp.iterate().u[0];
+        let (control, _) = applied(inst.stage, &u0);
         out.push(LoopStep {
             solver: Solver::Ours,
             name: inst.name.clone(),
@@ -135,6 +168,7 @@ fn run_instance<P: OcpProblem, const N: usize, const NU: usize, const NG: usize>
             solve_time_us: seconds * 1e6,
             u0: u0[..2].to_vec(),
         });
+        u0[..2].copy_from_slice(&control);
         x = step::<P>(&x, &u0, &p)
             .and_then(|v| <[f64; 3]>::try_from(v).ok())
             .unwrap_or(x);
@@ -153,16 +187,13 @@ fn clearance(inst: &Instance, x: &[f64; 3]) -> f64 {
         .fold(f64::INFINITY, f64::min)
 }
 
-/// The states `x_1 ..` of one loop: `x0` advanced by each period's first control, in period
+/// The states `x_1 ..` of one loop: `x0` advanced by each period's applied control, in period
 /// order (the dock's slack does not enter the model).
 fn simulate(inst: &Instance, steps: &[&LoopStep]) -> Vec<[f64; 3]> {
     let mut x = inst.x0;
     let mut states = Vec::with_capacity(steps.len());
     for s in steps {
-        let (v, w) = (
-            s.u0.first().copied().unwrap_or(f64::NAN),
-            s.u0.get(1).copied().unwrap_or(f64::NAN),
-        );
+        let ([v, w], _) = applied(inst.stage, &s.u0);
         x = rk4(x, v, w);
         states.push(x);
     }
@@ -204,9 +235,9 @@ pub fn summarize(set: &InstanceSet, steps: &[LoopStep]) -> Vec<LoopSummary> {
             if mine.is_empty() {
                 continue;
             }
-            let (mut instances, mut in_obstacle) = (0, 0);
+            let (mut instances, mut in_obstacle, mut saturated) = (0, 0, 0);
             let mut min_clearance = f64::INFINITY;
-            let mut final_distance = 0.0;
+            let mut final_distances = Vec::new();
             for inst in &set.instances {
                 let mut own: Vec<&LoopStep> = mine
                     .iter()
@@ -218,19 +249,20 @@ pub fn summarize(set: &InstanceSet, steps: &[LoopStep]) -> Vec<LoopSummary> {
                 }
                 own.sort_by_key(|s| s.t);
                 instances += 1;
+                saturated += own.iter().filter(|s| applied(inst.stage, &s.u0).1).count();
                 let states = simulate(inst, &own);
                 for x in &states {
                     let c = clearance(inst, x);
-                    // NaN (a missing control) counts as a collision.
-                    if c.is_nan() || c < 0.0 {
+                    if c.is_nan() || c < -CLEARANCE_TOL {
                         in_obstacle += 1;
                     }
                     min_clearance = min_clearance.min(c);
                 }
                 if let Some(last) = states.last() {
-                    final_distance += ((last[0] - inst.goal[0]).powi(2)
-                        + (last[1] - inst.goal[1]).powi(2))
-                    .sqrt();
+                    final_distances.push(
+                        ((last[0] - inst.goal[0]).powi(2) + (last[1] - inst.goal[1]).powi(2))
+                            .sqrt(),
+                    );
                 }
             }
             let warm: Vec<&LoopStep> = mine.iter().copied().filter(|s| s.t > 0).collect();
@@ -250,9 +282,10 @@ pub fn summarize(set: &InstanceSet, steps: &[LoopStep]) -> Vec<LoopSummary> {
                 p99_ms: quantile(&mut times, 0.99),
                 max_ms: times.iter().copied().fold(f64::NAN, f64::max),
                 median_iterations: median(&mut its),
+                saturated,
                 min_clearance_m: min_clearance,
                 states_in_obstacle: in_obstacle,
-                mean_final_distance_m: final_distance / instances.max(1) as f64,
+                median_final_distance_m: median(&mut final_distances),
                 ratio_to_ours: ours_median.map(|o| median_ms / o),
             });
         }
@@ -269,13 +302,13 @@ pub fn markdown(summaries: &[LoopSummary], periods: usize) -> String {
     );
     let _ = writeln!(
         s,
-        "| solver | stage | converged | median ms | p99 ms | max ms | median it | min clearance m | states in obstacle | mean final distance m | ratio |"
+        "| solver | stage | converged | median ms | p99 ms | max ms | median it | saturated | min clearance m | states in obstacle | median final distance m | ratio |"
     );
-    let _ = writeln!(s, "|---|---|---|---|---|---|---|---|---|---|---|");
+    let _ = writeln!(s, "|---|---|---|---|---|---|---|---|---|---|---|---|");
     for x in summaries {
         let _ = writeln!(
             s,
-            "| {} | {} | {}/{} | {:.3} | {:.3} | {:.3} | {} | {:.3} | {} | {:.3} | {} |",
+            "| {} | {} | {}/{} | {:.3} | {:.3} | {:.3} | {} | {} | {:.4} | {} | {:.3} | {} |",
             x.solver.label(),
             x.stage,
             x.converged,
@@ -284,16 +317,17 @@ pub fn markdown(summaries: &[LoopSummary], periods: usize) -> String {
             x.p99_ms,
             x.max_ms,
             x.median_iterations,
+            x.saturated,
             x.min_clearance_m,
             x.states_in_obstacle,
-            x.mean_final_distance_m,
+            x.median_final_distance_m,
             x.ratio_to_ours
                 .map_or_else(|| "-".to_owned(), |r| format!("{r:.1}x")),
         );
     }
     let _ = writeln!(
         s,
-        "\nEach solver runs its own loop (its first control drives the model, so the states differ between solvers); the harness re-simulates every loop from the reported first controls (RK4, dt 0.1) for the clearance (distance of the robot centre to the nearest obstacle disc, whose radius includes the robot and margin) and the final distance to the goal. Warm starts as in the warm step above."
+        "\nEach solver runs its own loop (its first control drives the model, so the states differ between solvers); the harness re-simulates every loop from the reported first controls (RK4, dt 0.1), each saturated to the input bounds (a non-finite one: 0) as every loop applies it (\"saturated\" counts the periods where that changed it), for the clearance (distance of the robot centre to the nearest obstacle disc, whose radius includes the robot and margin; \"in obstacle\" = more than 1e-6 m inside) and the final distance to the goal. Warm starts as in the warm step above."
     );
     s
 }
@@ -323,9 +357,10 @@ mod tests {
     }
 
     #[test]
-    fn a_loop_into_an_obstacle_is_counted_and_a_missing_control_is_a_collision() {
+    fn a_loop_into_an_obstacle_is_counted_and_bad_controls_are_saturated() {
         let mut inst = instance();
         inst.x0 = [0.0, 0.0, 0.0];
+        inst.obstacles = [[1e3, 1e3, 0.1]; 8];
         inst.obstacles[0] = [0.55, 0.0, 0.2];
         let period = |t: u32, u0: Vec<f64>| LoopStep {
             solver: Solver::Ipopt,
@@ -352,8 +387,15 @@ mod tests {
             "{}",
             s.min_clearance_m
         );
-        let broken = vec![period(0, vec![])];
+        // A non-finite control stops the robot; a too fast one is saturated (1 m/s here).
+        let broken = vec![period(0, vec![f64::NAN, 0.0]), period(1, vec![1e70, 0.0])];
         let s = &summarize(&set, &broken)[0];
-        assert_eq!(s.states_in_obstacle, 1);
+        assert_eq!(s.saturated, 2);
+        assert_eq!(s.states_in_obstacle, 0);
+        assert!(
+            (s.min_clearance_m - 0.25).abs() < 1e-9,
+            "{}",
+            s.min_clearance_m
+        );
     }
 }

@@ -117,8 +117,9 @@ struct PeerPeriod {
     success: bool,
     iterations: u32,
     solve_time_us: f64,
+    /// `null` for a non-finite entry.
     #[serde(alias = "u")]
-    u0: Vec<f64>,
+    u0: Vec<Option<f64>>,
 }
 
 impl PeerPeriod {
@@ -132,7 +133,7 @@ impl PeerPeriod {
             success: self.success,
             iterations: self.iterations,
             solve_time_us: self.solve_time_us,
-            u0: self.u0,
+            u0: self.u0.into_iter().map(|v| v.unwrap_or(f64::NAN)).collect(),
         }
     }
 }
@@ -243,7 +244,8 @@ struct OpenRecord {
     inner_iterations: u32,
     reported_objective: Option<f64>,
     solve_time_us: f64,
-    u: Vec<f64>,
+    /// `null` for a non-finite entry.
+    u: Vec<Option<f64>>,
 }
 
 /// OpEn settings passed to the generator.
@@ -366,7 +368,8 @@ pub fn run_open(
             continue;
         }
         let r: OpenRecord = serde_json::from_str(line).map_err(parse_error)?;
-        let u = r.u.chunks(2).map(<[f64]>::to_vec).collect();
+        let u: Vec<f64> = r.u.iter().map(|v| v.unwrap_or(f64::NAN)).collect();
+        let u = u.chunks(2).map(<[f64]>::to_vec).collect();
         records.push(Record {
             solver: Solver::Open,
             name: r.name,

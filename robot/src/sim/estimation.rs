@@ -309,6 +309,7 @@ fn static_obstacles(
     let clusters = crate::tracking::clusters(field, scan, pose, params, true);
     let static_params = TrackerParams {
         circle_radius: [0.1, 0.8],
+        person_radius: None,
         circle_tolerance: 0.04,
         ..*params
     };

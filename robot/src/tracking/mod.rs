@@ -1,13 +1,17 @@
 //! Obstacles and people from the laser: the scan points the map does not explain (farther than
 //! [`TrackerParams::unexplained`] from an occupied cell) are clustered (consecutive beams with a
-//! gap below [`TrackerParams::cluster_gap`]), each cluster becomes a disc (a least-squares
-//! circle for a round, person-sized arc; otherwise the points' centroid and their extent), and
-//! the discs are tracked with constant-velocity Kalman filters. Data association: Mahalanobis
-//! gating (chi-square, 2 degrees of freedom), then nearest neighbour, cheapest pair first.
-//! Confirmed tracks become the planner's [`ObstacleDisc`]s (radius plus the safety margin,
-//! velocity zero below a threshold, so that standing things count as static).
+//! gap below [`TrackerParams::cluster_gap`]), each cluster becomes a disc (a person-sized
+//! cluster a least-squares circle of the person's radius, [`fit_circle_radius`]; otherwise a
+//! free least-squares circle for a round arc, or the points' centroid and their extent), and
+//! the discs are tracked with constant-velocity Kalman filters. Each track estimates its
+//! person's body radius from the arcs wide enough to tell it and moves the detections' centres
+//! to it. Data association: Mahalanobis gating (chi-square, 2 degrees of freedom), then nearest
+//! neighbour, cheapest pair first; the leftovers within [`TrackerParams::manoeuvre_gate`] are
+//! paired as manoeuvres (a person starting, stopping or turning back) with the velocity
+//! covariance inflated. Confirmed tracks become the planner's [`ObstacleDisc`]s (radius plus
+//! the safety margin, velocity zero below a threshold, so that standing things count as static).
 
-use nalgebra::{Matrix2, Matrix4, Vector2, Vector4};
+use nalgebra::{Matrix2, Matrix3, Matrix4, Vector2, Vector3, Vector4};
 
 use crate::control::planner::ObstacleDisc;
 use crate::mapping::grid::LikelihoodField;
@@ -31,6 +35,16 @@ pub struct TrackerParams {
     /// tight one, so that the end of a counter (a flat face between two corners) is not taken
     /// for a pillar; the default (people: partial, noisy arcs) checks nothing.
     pub circle_tolerance: f64,
+    /// The radius of a person's body as the laser sees it (m). A cluster no wider than a
+    /// person (its end points at most this diameter plus 0.1 m apart) gets a least-squares
+    /// circle of this radius ([`fit_circle_radius`]): a partial arc does not determine the
+    /// radius well (the free fit shrinks it, and rejects slivers), and the points' centroid of a
+    /// half arc lies about `2 r / pi` in front of the centre. `None` (the static obstacles)
+    /// fits the radius too.
+    pub person_radius: Option<f64>,
+    /// A person-sized cluster measures the body radius (a free circle fit) when its points
+    /// span at least this angle around the centre (rad).
+    pub body_arc: f64,
     /// Margin added to every disc's radius (m).
     pub margin: f64,
     /// Measurement noise of a disc centre (m).
@@ -39,6 +53,15 @@ pub struct TrackerParams {
     pub sigma_accel: f64,
     /// Gate on the squared Mahalanobis distance (chi-square, 2 dof; 9.21 is 99 %).
     pub gate: f64,
+    /// A track and a detection left over by the gated association are still paired when the
+    /// detection lies within this distance (m) of the track's prediction: a manoeuvre (a person
+    /// starting, stopping or turning back within a scan period; the filter's acceleration noise
+    /// covers walking, not such steps). 0 turns it off.
+    pub manoeuvre_gate: f64,
+    /// On such a pairing the velocity variance grows by the square of this (m/s) and the
+    /// position variance by the squared innovation, so the filter follows the new motion
+    /// within a few scans instead of coasting on the old one.
+    pub sigma_manoeuvre: f64,
     /// Updates before a track is confirmed.
     pub confirm: u32,
     /// A track without a measurement for this long is dropped (s).
@@ -56,10 +79,14 @@ impl Default for TrackerParams {
             min_points: 4,
             circle_radius: [0.1, 0.45],
             circle_tolerance: f64::INFINITY,
+            person_radius: Some(0.25),
+            body_arc: 2.0,
             margin: 0.05,
             sigma_measurement: 0.03,
             sigma_accel: 1.5,
             gate: 9.21,
+            manoeuvre_gate: 0.5,
+            sigma_manoeuvre: 1.5,
             confirm: 3,
             max_missed: 0.6,
             static_speed: 0.15,
@@ -76,6 +103,26 @@ pub struct Detection {
     pub radius: f64,
     /// Points in the cluster.
     pub points: usize,
+    /// The body radius the centre was fitted with (m; see [`TrackerParams::person_radius`]).
+    pub fit_radius: f64,
+    /// How the centre moves per metre of a larger body radius (zero when the radius was not
+    /// fixed): the tracker moves it to the radius it estimated for the track.
+    pub centre_per_radius: [f64; 2],
+    /// The radius of a free circle fit when the arc is wide enough to tell it
+    /// ([`TrackerParams::body_arc`]): a measurement of the body radius.
+    pub body_radius: Option<f64>,
+}
+
+impl Detection {
+    /// The centre for a body of radius `radius`.
+    #[must_use]
+    pub fn centre_for(&self, radius: f64) -> [f64; 2] {
+        let k = radius - self.fit_radius;
+        [
+            self.centre[0] + k * self.centre_per_radius[0],
+            self.centre[1] + k * self.centre_per_radius[1],
+        ]
+    }
 }
 
 /// A track.
@@ -88,6 +135,10 @@ pub struct Track {
     covariance: Matrix4<f64>,
     /// Radius (m), without the margin.
     pub radius: f64,
+    /// Estimated body radius (m): the prior [`TrackerParams::person_radius`], averaged with
+    /// the detections' free-fit radii.
+    pub body_radius: f64,
+    body_samples: f64,
     /// Time of the first measurement (s).
     pub born: f64,
     /// Time of the last measurement (s).
@@ -127,6 +178,75 @@ fn fit_circle(pts: &[[f64; 2]]) -> Option<([f64; 2], f64)> {
     let c = a.lu().solve(&b)?;
     let r = (c[0] * c[0] + c[1] * c[1] + (suu + svv) / n).sqrt();
     r.is_finite().then_some(([mx + c[0], my + c[1]], r))
+}
+
+/// Least-squares circle of the given `radius` through `pts` seen from `from` (Gauss-Newton on
+/// the geometric distances, started behind the points' centroid): its centre, `None` when it
+/// does not converge or lies in front of the points.
+#[must_use]
+pub fn fit_circle_radius(pts: &[[f64; 2]], radius: f64, from: [f64; 2]) -> Option<[f64; 2]> {
+    if pts.is_empty() || !radius.is_finite() || radius <= 0.0 {
+        return None;
+    }
+    let n = pts.len() as f64;
+    let m = pts
+        .iter()
+        .fold([0.0, 0.0], |a, p| [a[0] + p[0] / n, a[1] + p[1] / n]);
+    let (dx, dy) = (m[0] - from[0], m[1] - from[1]);
+    let dist = dx.hypot(dy);
+    if !dist.is_finite() || dist <= 0.0 {
+        return None;
+    }
+    let u = [dx / dist, dy / dist];
+    let mut c = [m[0] + 0.8 * radius * u[0], m[1] + 0.8 * radius * u[1]];
+    // the damping keeps the direction along the arc well-posed for a short sliver
+    let damping = 1e-3 * n;
+    for _ in 0..30 {
+        let (mut a, mut g) = (Matrix2::identity() * damping, Vector2::zeros());
+        for p in pts {
+            let (ex, ey) = (c[0] - p[0], c[1] - p[1]);
+            let d = ex.hypot(ey);
+            if d < 1e-9 {
+                continue;
+            }
+            let j = Vector2::new(ex / d, ey / d);
+            a += j * j.transpose();
+            g += j * (d - radius);
+        }
+        let step = a.lu().solve(&(-g))?;
+        c = [c[0] + step[0], c[1] + step[1]];
+        if step.norm() < 1e-7 {
+            break;
+        }
+    }
+    let behind = (c[0] - from[0]).hypot(c[1] - from[1]) > dist;
+    (c[0].is_finite() && c[1].is_finite() && behind).then_some(c)
+}
+
+/// Least-squares circle through `pts` (Gauss-Newton on the geometric distances from the
+/// centre `c` and radius `r`): `(centre, radius)`.
+fn fit_circle_free(pts: &[[f64; 2]], c: [f64; 2], r: f64) -> Option<([f64; 2], f64)> {
+    let (mut c, mut r) = (c, r);
+    for _ in 0..30 {
+        let (mut a, mut g) = (Matrix3::identity() * 1e-9, Vector3::zeros());
+        for p in pts {
+            let (ex, ey) = (c[0] - p[0], c[1] - p[1]);
+            let d = ex.hypot(ey);
+            if d < 1e-9 {
+                continue;
+            }
+            let j = Vector3::new(ex / d, ey / d, -1.0);
+            a += j * j.transpose();
+            g += j * (d - r);
+        }
+        let step = a.lu().solve(&(-g))?;
+        c = [c[0] + step[0], c[1] + step[1]];
+        r += step[2];
+        if step.norm() < 1e-7 {
+            break;
+        }
+    }
+    (c[0].is_finite() && c[1].is_finite() && r.is_finite() && r > 0.0).then_some((c, r))
 }
 
 /// The scan points within [`TrackerParams::range`] (world frame, robot at `pose`) that `field`
@@ -179,6 +299,9 @@ pub fn detect(
             centre: d.centre,
             radius: d.radius,
             points: d.points,
+            fit_radius: d.fit_radius,
+            centre_per_radius: d.centre_per_radius,
+            body_radius: d.body_radius,
         })
         .collect()
 }
@@ -194,10 +317,18 @@ pub struct ClusterDisc {
     pub points: usize,
     /// Whether a circle fitted (a round arc facing the robot).
     pub round: bool,
+    /// The radius the centre was fitted with (the person's radius, or the free fit's).
+    pub fit_radius: f64,
+    /// How the centre moves per metre of a larger person radius (zero unless it was fixed).
+    pub centre_per_radius: [f64; 2],
+    /// The free circle fit's radius of a person-sized arc wide enough to tell it.
+    pub body_radius: Option<f64>,
 }
 
-/// The disc of the cluster `pts` seen from `pose`: the least-squares circle when it is round
-/// (radius within [`TrackerParams::circle_radius`], every point within
+/// The disc of the cluster `pts` seen from `pose`: for a person-sized cluster (see
+/// [`TrackerParams::person_radius`]) the circle of the person's radius, with the free fit's
+/// radius when the arc spans [`TrackerParams::body_arc`]; otherwise the least-squares circle
+/// when it is round (radius within [`TrackerParams::circle_radius`], every point within
 /// [`TrackerParams::circle_tolerance`] of it, centre behind the points), otherwise the
 /// centroid and the points' extent. `None` for an empty cluster.
 #[must_use]
@@ -214,6 +345,36 @@ pub fn disc_of(pts: &[[f64; 2]], pose: &PlanarPose, params: &TrackerParams) -> O
             .map(|p| (p[0] - c[0]).hypot(p[1] - c[1]))
             .fold(0.0, f64::max)
     };
+    if let Some(r) = params.person_radius
+        && let (Some(first), Some(last)) = (pts.first(), pts.last())
+        && (first[0] - last[0]).hypot(first[1] - last[1]) <= 2.0 * r + 0.1
+        && let Some(c) = fit_circle_radius(pts, r, [pose.x, pose.y])
+    {
+        const DR: f64 = 0.01;
+        let centre_per_radius = fit_circle_radius(pts, r + DR, [pose.x, pose.y])
+            .map_or([0.0, 0.0], |c2| [(c2[0] - c[0]) / DR, (c2[1] - c[1]) / DR]);
+        let (u, v) = (
+            [first[0] - c[0], first[1] - c[1]],
+            [last[0] - c[0], last[1] - c[1]],
+        );
+        let span = (u[0] * v[1] - u[1] * v[0])
+            .abs()
+            .atan2(u[0] * v[0] + u[1] * v[1]);
+        let body_radius = (span >= params.body_arc)
+            .then(|| fit_circle_free(pts, c, r))
+            .flatten()
+            .map(|(_, rf)| rf)
+            .filter(|rf| (params.circle_radius[0]..=params.circle_radius[1]).contains(rf));
+        return Some(ClusterDisc {
+            centre: c,
+            radius: extent(c).max(r),
+            points: pts.len(),
+            round: true,
+            fit_radius: r,
+            centre_per_radius,
+            body_radius,
+        });
+    }
     let circle = if pts.len() >= 3 {
         fit_circle(pts)
     } else {
@@ -233,8 +394,15 @@ pub fn disc_of(pts: &[[f64; 2]], pose: &PlanarPose, params: &TrackerParams) -> O
         radius: extent(centre).max(circle.map_or(0.0, |(_, r)| r)),
         points: pts.len(),
         round: circle.is_some(),
+        fit_radius: circle.map_or(0.0, |(_, r)| r),
+        centre_per_radius: [0.0, 0.0],
+        body_radius: None,
     })
 }
+
+/// The body radius of a track is the mean of at most this many measurements (the prior
+/// included): a running mean that still follows a track handed over to another person.
+const BODY_SAMPLES_MAX: f64 = 30.0;
 
 /// The multi-target tracker.
 #[derive(Clone, Debug)]
@@ -296,7 +464,8 @@ impl Tracker {
             let s = tr.covariance.fixed_view::<2, 2>(0, 0) + r;
             let Some(si) = s.try_inverse() else { continue };
             for (di, d) in detections.iter().enumerate() {
-                let y = Vector2::new(d.centre[0] - tr.state[0], d.centre[1] - tr.state[1]);
+                let c = d.centre_for(tr.body_radius);
+                let y = Vector2::new(c[0] - tr.state[0], c[1] - tr.state[1]);
                 let m = (y.transpose() * si * y)[0];
                 if m <= p.gate {
                     pairs.push((m, ti, di));
@@ -306,19 +475,62 @@ impl Tracker {
         pairs.sort_by(|a, b| a.0.total_cmp(&b.0));
         let mut track_used = vec![false; self.tracks.len()];
         let mut det_used = vec![false; detections.len()];
+        let mut matched = Vec::new();
         for (_, ti, di) in pairs {
-            if track_used[ti] || det_used[di] {
-                continue;
+            if !track_used[ti] && !det_used[di] {
+                track_used[ti] = true;
+                det_used[di] = true;
+                matched.push((ti, di, false));
             }
-            track_used[ti] = true;
-            det_used[di] = true;
+        }
+        // manoeuvres: the leftovers within the Euclidean gate, nearest first
+        let mut pairs = Vec::new();
+        for (ti, tr) in self
+            .tracks
+            .iter()
+            .enumerate()
+            .filter(|(ti, _)| !track_used[*ti])
+        {
+            for (di, d) in detections
+                .iter()
+                .enumerate()
+                .filter(|(di, _)| !det_used[*di])
+            {
+                let c = d.centre_for(tr.body_radius);
+                let e = (c[0] - tr.state[0]).hypot(c[1] - tr.state[1]);
+                if e <= p.manoeuvre_gate {
+                    pairs.push((e, ti, di));
+                }
+            }
+        }
+        pairs.sort_by(|a, b| a.0.total_cmp(&b.0));
+        for (_, ti, di) in pairs {
+            if !track_used[ti] && !det_used[di] {
+                track_used[ti] = true;
+                det_used[di] = true;
+                matched.push((ti, di, true));
+            }
+        }
+        for (ti, di, manoeuvre) in matched {
             let d = &detections[di];
             let tr = &mut self.tracks[ti];
+            if let Some(b) = d.body_radius {
+                tr.body_samples = (tr.body_samples + 1.0).min(BODY_SAMPLES_MAX);
+                tr.body_radius += (b - tr.body_radius) / tr.body_samples;
+            }
+            let z = d.centre_for(tr.body_radius);
+            if manoeuvre {
+                let y2 = (z[0] - tr.state[0]).powi(2) + (z[1] - tr.state[1]).powi(2);
+                for k in 0..2 {
+                    tr.covariance[(k, k)] += y2;
+                    tr.covariance[(k + 2, k + 2)] += p.sigma_manoeuvre.powi(2);
+                }
+            }
             let pm = tr.covariance;
             let s = pm.fixed_view::<2, 2>(0, 0) + r;
             let Some(si) = s.try_inverse() else { continue };
             let k = pm.fixed_view::<4, 2>(0, 0) * si;
-            let y = Vector2::new(d.centre[0] - tr.state[0], d.centre[1] - tr.state[1]);
+            let y = Vector2::new(z[0] - tr.state[0], z[1] - tr.state[1]);
             let x = Vector4::from(tr.state) + k * y;
             tr.state = [x[0], x[1], x[2], x[3]];
             let mut ikh = Matrix4::identity();
@@ -339,11 +551,19 @@ impl Tracker {
             cov[(1, 1)] = p.sigma_measurement.powi(2);
             cov[(2, 2)] = 1.0;
             cov[(3, 3)] = 1.0;
+            // the prior counts as one sample
+            let prior = p.person_radius.unwrap_or(d.fit_radius);
+            let (body_radius, body_samples) = d
+                .body_radius
+                .map_or((prior, 1.0), |b| (0.5 * (prior + b), 2.0));
+            let c = d.centre_for(body_radius);
             self.tracks.push(Track {
                 id: self.next_id,
-                state: [d.centre[0], d.centre[1], 0.0, 0.0],
+                state: [c[0], c[1], 0.0, 0.0],
                 covariance: cov,
                 radius: d.radius,
+                body_radius,
+                body_samples,
                 born: t,
                 seen: t,
                 hits: 1,
@@ -495,6 +715,9 @@ mod tests {
             centre: [3.0, 3.0],
             radius: 0.3,
             points: 10,
+            fit_radius: 0.25,
+            centre_per_radius: [0.0, 0.0],
+            body_radius: None,
         };
         for k in 0..3 {
             tracker.update(0.1 * f64::from(k), &[d]);
@@ -518,6 +741,7 @@ mod tests {
         let params = TrackerParams {
             circle_radius: [0.1, 0.8],
             circle_tolerance: 0.04,
+            person_radius: None,
             ..TrackerParams::default()
         };
         // the end of a counter 0.93 m wide, 2 m ahead, and 0.3 m of both its sides
@@ -541,5 +765,151 @@ mod tests {
         let d = disc_of(&arc, &pose, &params).unwrap();
         assert!(d.round, "{d:?}");
         assert!((d.centre[0] - 2.3).abs() < 1e-6 && (d.radius - 0.3).abs() < 1e-6);
+    }
+
+    /// The scan points of a disc (`centre`, `radius`) seen from the origin: beams every
+    /// 0.25 deg with 1 cm range noise, in beam order.
+    fn scanned_disc(centre: [f64; 2], radius: f64, seed: u64) -> Vec<[f64; 2]> {
+        use rand::SeedableRng;
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        let disc = crate::sim::world::Disc { centre, radius };
+        let step = 0.25f64.to_radians();
+        (-720..=720)
+            .filter_map(|k| {
+                let a = step * f64::from(k);
+                let r = crate::sim::laser::cast([0.0, 0.0], a, &[], &[disc], &[]);
+                r.is_finite().then(|| {
+                    let r = r + 0.01 * crate::noise::standard_normal(&mut rng);
+                    [r * a.cos(), r * a.sin()]
+                })
+            })
+            .collect()
+    }
+
+    #[test]
+    fn the_fixed_radius_fit_finds_the_centre_of_a_half_arc() {
+        let pose = PlanarPose::new(0.0, 0.0, 0.0);
+        let (mut worst, mut worst_centroid) = (0.0f64, f64::INFINITY);
+        for (k, centre) in [[1.0, 0.3], [3.0, -1.0], [6.0, 2.0]]
+            .into_iter()
+            .enumerate()
+        {
+            let pts = scanned_disc(centre, 0.25, k as u64);
+            assert!(pts.len() >= 8, "{}", pts.len());
+            let c = fit_circle_radius(&pts, 0.25, [0.0, 0.0]).unwrap();
+            worst = worst.max((c[0] - centre[0]).hypot(c[1] - centre[1]));
+            // the points' centroid lies in front of the centre (about 2 r / pi for a half arc)
+            let n = pts.len() as f64;
+            let m = pts
+                .iter()
+                .fold([0.0, 0.0], |a, p| [a[0] + p[0] / n, a[1] + p[1] / n]);
+            worst_centroid = worst_centroid.min((m[0] - centre[0]).hypot(m[1] - centre[1]));
+            // the cluster's disc is that fit, and its free fit measures the radius
+            let d = disc_of(&pts, &pose, &TrackerParams::default()).unwrap();
+            assert!(d.round && d.fit_radius == 0.25, "{d:?}");
+            let b = d.body_radius.unwrap();
+            assert!((b - 0.25).abs() < 0.02, "{b}");
+        }
+        assert!(worst < 0.01, "centre error {worst}");
+        assert!(worst_centroid > 0.12, "centroid offset {worst_centroid}");
+        // a sliver (a person mostly hidden): the centre is still behind the points, within 3 cm
+        let pts: Vec<[f64; 2]> = scanned_disc([2.0, 0.0], 0.25, 7)
+            .into_iter()
+            .filter(|p| p[1] > 0.12)
+            .collect();
+        assert!(pts.len() >= 4 && pts.len() < 20, "{}", pts.len());
+        let c = fit_circle_radius(&pts, 0.25, [0.0, 0.0]).unwrap();
+        assert!((c[0] - 2.0).hypot(c[1]) < 0.03, "{c:?}");
+        // a wrong radius moves the centre along the line of sight by about the difference,
+        // which the detection's sensitivity predicts
+        let pts = scanned_disc([3.0, 0.0], 0.3, 8);
+        let d = disc_of(&pts, &pose, &TrackerParams::default()).unwrap();
+        let c = Detection {
+            centre: d.centre,
+            radius: d.radius,
+            points: d.points,
+            fit_radius: d.fit_radius,
+            centre_per_radius: d.centre_per_radius,
+            body_radius: d.body_radius,
+        }
+        .centre_for(0.3);
+        assert!((d.centre[0] - 3.0).abs() > 0.03, "{d:?}");
+        assert!((c[0] - 3.0).hypot(c[1]) < 0.01, "{c:?}");
+        // no points, no radius, or points at the sensor: no fit
+        assert!(fit_circle_radius(&[], 0.25, [0.0, 0.0]).is_none());
+        assert!(fit_circle_radius(&pts, 0.0, [0.0, 0.0]).is_none());
+        assert!(fit_circle_radius(&pts, f64::NAN, [0.0, 0.0]).is_none());
+        assert!(fit_circle_radius(&[[0.0, 0.0]], 0.25, [0.0, 0.0]).is_none());
+    }
+
+    #[test]
+    fn a_track_learns_a_body_radius_other_than_the_prior() {
+        // a person of radius 0.3 m walking across at 1 m/s, 3 m ahead; the prior is 0.25 m
+        let params = TrackerParams::default();
+        let pose = PlanarPose::new(0.0, 0.0, 0.0);
+        let mut tracker = Tracker::new(params);
+        let mut worst = 0.0f64;
+        for k in 0..30u32 {
+            let t = 0.1 * f64::from(k);
+            let centre = [3.0, -1.5 + t];
+            let pts = scanned_disc(centre, 0.3, u64::from(k));
+            let d = disc_of(&pts, &pose, &params).unwrap();
+            let det = Detection {
+                centre: d.centre,
+                radius: d.radius,
+                points: d.points,
+                fit_radius: d.fit_radius,
+                centre_per_radius: d.centre_per_radius,
+                body_radius: d.body_radius,
+            };
+            tracker.update(t, &[det]);
+            let tr = &tracker.tracks()[0];
+            if t >= 1.0 {
+                worst = worst.max((tr.state[0] - centre[0]).hypot(tr.state[1] - centre[1]));
+            }
+        }
+        assert_eq!(tracker.tracks().len(), 1);
+        let tr = &tracker.tracks()[0];
+        assert!((tr.body_radius - 0.3).abs() < 0.01, "{}", tr.body_radius);
+        assert!(worst < 0.02, "position error {worst}");
+        assert!((tr.state[3] - 1.0).abs() < 0.1, "{:?}", tr.state);
+    }
+
+    #[test]
+    fn a_person_turning_back_keeps_its_track() {
+        // 1.3 m/s along x, turning back at t = 1 s: the prediction overshoots by more than the
+        // chi-square gate; the manoeuvre gate keeps the track, which follows within 0.5 s
+        let params = TrackerParams::default();
+        let det = |c: [f64; 2]| Detection {
+            centre: c,
+            radius: 0.27,
+            points: 20,
+            fit_radius: 0.25,
+            centre_per_radius: [0.0, 0.0],
+            body_radius: None,
+        };
+        let path = |t: f64| [if t <= 1.0 { 1.3 * t } else { 1.3 * (2.0 - t) }, 0.0];
+        for (gate, keeps) in [(params.manoeuvre_gate, true), (0.0, false)] {
+            let mut tracker = Tracker::new(TrackerParams {
+                manoeuvre_gate: gate,
+                ..params
+            });
+            let mut last_error = 0.0;
+            for k in 0..=20u32 {
+                let t = 0.1 * f64::from(k);
+                tracker.update(t, &[det(path(t))]);
+                let first = tracker.tracks().iter().find(|tr| tr.id == 0);
+                if t >= 1.5 {
+                    assert_eq!(first.is_some_and(|tr| t - tr.seen < 1e-9), keeps, "{t}");
+                }
+                if let Some(tr) = first {
+                    last_error = (tr.state[0] - path(t)[0]).abs() + (tr.state[2] + 1.3).abs();
+                }
+            }
+            if keeps {
+                assert_eq!(tracker.tracks().len(), 1);
+                assert!(last_error < 0.15, "{last_error}");
+            }
+        }
     }
 }

@@ -36,7 +36,8 @@ pub struct TrackerParams {
     /// for a pillar; the default (people: partial, noisy arcs) checks nothing.
     pub circle_tolerance: f64,
     /// The radius of a person's body as the laser sees it (m). A cluster no wider than a
-    /// person (its end points at most this diameter plus 0.1 m apart) gets a least-squares
+    /// person (its end points at most this diameter plus 0.1 m apart, the points within 4 cm
+    /// root mean square of the circle) gets a least-squares
     /// circle of this radius ([`fit_circle_radius`]): a partial arc does not determine the
     /// radius well (the free fit shrinks it, and rejects slivers), and the points' centroid of a
     /// half arc lies about `2 r / pi` in front of the centre. `None` (the static obstacles)
@@ -53,8 +54,9 @@ pub struct TrackerParams {
     pub sigma_accel: f64,
     /// Gate on the squared Mahalanobis distance (chi-square, 2 dof; 9.21 is 99 %).
     pub gate: f64,
-    /// A track and a detection left over by the gated association are still paired when the
-    /// detection lies within this distance (m) of the track's prediction: a manoeuvre (a person
+    /// A track and a person-sized detection left over by the gated association are still
+    /// paired when the detection lies within this distance (m) of the track's prediction: a
+    /// manoeuvre (a person
     /// starting, stopping or turning back within a scan period; the filter's acceleration noise
     /// covers walking, not such steps). 0 turns it off.
     pub manoeuvre_gate: f64,
@@ -111,6 +113,9 @@ pub struct Detection {
     /// The radius of a free circle fit when the arc is wide enough to tell it
     /// ([`TrackerParams::body_arc`]): a measurement of the body radius.
     pub body_radius: Option<f64>,
+    /// A person-sized cluster (fitted with the person's radius): only these may be paired as
+    /// manoeuvres (the centre of a larger object jumps as its visible faces change).
+    pub person: bool,
 }
 
 impl Detection {
@@ -179,6 +184,10 @@ fn fit_circle(pts: &[[f64; 2]]) -> Option<([f64; 2], f64)> {
     let r = (c[0] * c[0] + c[1] * c[1] + (suu + svv) / n).sqrt();
     r.is_finite().then_some(([mx + c[0], my + c[1]], r))
 }
+
+/// A person-sized cluster is a person when its points lie within this root mean square
+/// distance (m) of the circle of the person's radius (a flat face or a corner does not).
+const PERSON_RMS: f64 = 0.04;
 
 /// Least-squares circle of the given `radius` through `pts` seen from `from` (Gauss-Newton on
 /// the geometric distances, started behind the points' centroid): its centre, `None` when it
@@ -302,6 +311,7 @@ pub fn detect(
             fit_radius: d.fit_radius,
             centre_per_radius: d.centre_per_radius,
             body_radius: d.body_radius,
+            person: d.person,
         })
         .collect()
 }
@@ -323,6 +333,8 @@ pub struct ClusterDisc {
     pub centre_per_radius: [f64; 2],
     /// The free circle fit's radius of a person-sized arc wide enough to tell it.
     pub body_radius: Option<f64>,
+    /// Fitted with the person's radius.
+    pub person: bool,
 }
 
 /// The disc of the cluster `pts` seen from `pose`: for a person-sized cluster (see
@@ -349,6 +361,11 @@ pub fn disc_of(pts: &[[f64; 2]], pose: &PlanarPose, params: &TrackerParams) -> O
         && let (Some(first), Some(last)) = (pts.first(), pts.last())
         && (first[0] - last[0]).hypot(first[1] - last[1]) <= 2.0 * r + 0.1
         && let Some(c) = fit_circle_radius(pts, r, [pose.x, pose.y])
+        && pts
+            .iter()
+            .map(|p| ((p[0] - c[0]).hypot(p[1] - c[1]) - r).powi(2))
+            .sum::<f64>()
+            <= n * PERSON_RMS * PERSON_RMS
     {
         const DR: f64 = 0.01;
         let centre_per_radius = fit_circle_radius(pts, r + DR, [pose.x, pose.y])
@@ -373,6 +390,7 @@ pub fn disc_of(pts: &[[f64; 2]], pose: &PlanarPose, params: &TrackerParams) -> O
             fit_radius: r,
             centre_per_radius,
             body_radius,
+            person: true,
         });
     }
     let circle = if pts.len() >= 3 {
@@ -397,6 +415,7 @@ pub fn disc_of(pts: &[[f64; 2]], pose: &PlanarPose, params: &TrackerParams) -> O
         fit_radius: circle.map_or(0.0, |(_, r)| r),
         centre_per_radius: [0.0, 0.0],
         body_radius: None,
+        person: false,
     })
 }
 
@@ -718,6 +737,7 @@ mod tests {
             fit_radius: 0.25,
             centre_per_radius: [0.0, 0.0],
             body_radius: None,
+            person: false,
         };
         for k in 0..3 {
             tracker.update(0.1 * f64::from(k), &[d]);
@@ -831,10 +851,16 @@ mod tests {
             fit_radius: d.fit_radius,
             centre_per_radius: d.centre_per_radius,
             body_radius: d.body_radius,
+            person: d.person,
         }
         .centre_for(0.3);
         assert!((d.centre[0] - 3.0).abs() > 0.03, "{d:?}");
         assert!((c[0] - 3.0).hypot(c[1]) < 0.01, "{c:?}");
+        // a flat face as wide as a person (the trolley seen end on) is no person
+        let face: Vec<[f64; 2]> = (0..=20)
+            .map(|k| [2.0, -0.275 + 0.0275 * f64::from(k)])
+            .collect();
+        assert!(!disc_of(&face, &pose, &TrackerParams::default()).unwrap().person);
         // no points, no radius, or points at the sensor: no fit
         assert!(fit_circle_radius(&[], 0.25, [0.0, 0.0]).is_none());
         assert!(fit_circle_radius(&pts, 0.0, [0.0, 0.0]).is_none());
@@ -861,6 +887,7 @@ mod tests {
                 fit_radius: d.fit_radius,
                 centre_per_radius: d.centre_per_radius,
                 body_radius: d.body_radius,
+                person: d.person,
             };
             tracker.update(t, &[det]);
             let tr = &tracker.tracks()[0];
@@ -887,6 +914,7 @@ mod tests {
             fit_radius: 0.25,
             centre_per_radius: [0.0, 0.0],
             body_radius: None,
+            person: false,
         };
         let path = |t: f64| [if t <= 1.0 { 1.3 * t } else { 1.3 * (2.0 - t) }, 0.0];
         for (gate, keeps) in [(params.manoeuvre_gate, true), (0.0, false)] {

@@ -12,7 +12,7 @@
 use serde::Serialize;
 
 use super::laser::{LaserParams, OdometryParams, SimulatedLaser, Visible, WheelOdometry};
-use super::world::{TROLLEY_RADIUS, World};
+use super::world::World;
 use crate::control::mission::Stage;
 use crate::control::planner::{CARRIED_TROLLEY_OFFSET, ObstacleDisc};
 use crate::localization::{Amcl, AmclError, AmclParams, Initial, Outcome};
@@ -232,22 +232,11 @@ impl Estimator {
         }
         let p = self.config.tracker;
         let mut dets = detect(&self.field, &scan, &pose, &p);
-        // the trolley being docked is the target, not an obstacle; before docking the
-        // standing trolley is one static disc at the mission's estimate (as the truth gives
-        // it), not tracks: the centre of its visible faces moves as the robot drives round it,
-        // which gave its tracks velocities of 0.5-1.2 m/s towards the robot
-        let standing = match trolley_estimate {
-            Some(tr) if !attached => Some(tr),
-            _ => None,
-        };
-        let before_docking = matches!(stage, Stage::Search | Stage::Approach);
-        if let Some(tr) = standing {
-            let keep = if before_docking {
-                TROLLEY_RADIUS + 0.05
-            } else {
-                1.0
-            };
-            dets.retain(|d| (d.centre[0] - tr.x).hypot(d.centre[1] - tr.y) > keep);
+        // the trolley being docked is the target, not an obstacle
+        if matches!(stage, Stage::Dock | Stage::Catch | Stage::BackOff)
+            && let Some(tr) = trolley_estimate
+        {
+            dets.retain(|d| (d.centre[0] - tr.x).hypot(d.centre[1] - tr.y) > 1.0);
         }
         self.tracker.update(t, &dets);
         for tr in self.tracker.tracks() {
@@ -272,15 +261,6 @@ impl Estimator {
         }
         let mut obstacles = static_obstacles(&self.field, &scan, &pose, attached, &p);
         obstacles.extend(self.tracker.obstacles());
-        if let Some(tr) = standing
-            && before_docking
-        {
-            obstacles.push(ObstacleDisc {
-                centre: [tr.x, tr.y],
-                radius: TROLLEY_RADIUS,
-                velocity: [0.0, 0.0],
-            });
-        }
         Sensed {
             pose,
             obstacles,
@@ -386,62 +366,5 @@ mod tests {
         // everything inside: the scan is kept (blindness is decided elsewhere)
         let all = mask_around(&scan, &pose, [2.0, 1.5], 5.0);
         assert!(all.ranges[0] == 2.0 && all.ranges[1] == 3.0);
-    }
-
-    #[test]
-    fn the_standing_trolley_is_one_static_disc_at_the_estimate_before_docking() {
-        use crate::sim::world::{Person, Rect};
-        let wall = |centre: [f64; 2], half: [f64; 2]| Rect {
-            centre,
-            half,
-            yaw: 0.0,
-        };
-        let world = World {
-            discs: Vec::new(),
-            rects: vec![
-                wall([5.0, -0.1], [5.2, 0.1]),
-                wall([5.0, 6.1], [5.2, 0.1]),
-                wall([-0.1, 3.0], [0.1, 3.2]),
-                wall([10.1, 3.0], [0.1, 3.2]),
-            ],
-            people: vec![Person::new(vec![[6.0, 5.0]], 1.0, 0.0, false)],
-            trolley: PlanarPose::new(6.0, 2.0, 0.4),
-            return_spot: PlanarPose::new(1.0, 1.0, 0.0),
-            time: 0.0,
-        };
-        let start = PlanarPose::new(2.0, 2.5, 0.0);
-        let map = crate::mapping::survey::rasterize(&world, [start.x, start.y], 0.05);
-        let near =
-            |o: &ObstacleDisc, c: [f64; 2]| (o.centre[0] - c[0]).hypot(o.centre[1] - c[1]) < 0.8;
-        let tr = [world.trolley.x, world.trolley.y];
-        for estimate in [Some(world.trolley), None] {
-            let mut est = Estimator::new(EstimationConfig::default(), &map, start, 3).unwrap();
-            let mut sensed = None;
-            for k in 0..6 {
-                let t = 0.1 * f64::from(k);
-                sensed = Some(est.sense(&world, &start, t, false, estimate, Stage::Approach));
-            }
-            let obstacles = sensed.unwrap().obstacles;
-            let at_trolley: Vec<_> = obstacles.iter().filter(|o| near(o, tr)).collect();
-            // the person is tracked either way
-            assert!(
-                obstacles.iter().any(|o| near(o, [6.0, 5.0])),
-                "{obstacles:?}"
-            );
-            match estimate {
-                Some(_) => {
-                    assert_eq!(at_trolley.len(), 1, "{at_trolley:?}");
-                    assert_eq!(at_trolley[0].radius, TROLLEY_RADIUS);
-                    assert_eq!(at_trolley[0].centre, tr);
-                    assert_eq!(at_trolley[0].velocity, [0.0, 0.0]);
-                }
-                // without an estimate the tracker's disc of the trolley's faces stands in
-                None => assert!(
-                    !at_trolley.is_empty()
-                        && at_trolley.iter().all(|o| o.radius < TROLLEY_RADIUS + 0.1),
-                    "{at_trolley:?}"
-                ),
-            }
-        }
     }
 }

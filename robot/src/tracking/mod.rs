@@ -860,7 +860,11 @@ mod tests {
         let face: Vec<[f64; 2]> = (0..=20)
             .map(|k| [2.0, -0.275 + 0.0275 * f64::from(k)])
             .collect();
-        assert!(!disc_of(&face, &pose, &TrackerParams::default()).unwrap().person);
+        assert!(
+            !disc_of(&face, &pose, &TrackerParams::default())
+                .unwrap()
+                .person
+        );
         // no points, no radius, or points at the sensor: no fit
         assert!(fit_circle_radius(&[], 0.25, [0.0, 0.0]).is_none());
         assert!(fit_circle_radius(&pts, 0.0, [0.0, 0.0]).is_none());

@@ -659,6 +659,60 @@ fn print_learned(seed: u64, trials: usize, min_keypoint: Option<f64>) -> Result<
         kp.kept_mean_px,
         100.0 * kp.kept_within_3px
     );
+    let bins = train::detector_breakdown(&chain.detector, &det_set, chain.config.min_detection)
+        .map_err(|e| e.to_string())?;
+    println!(
+        " detector per range (hits / trolleys, misses: low confidence + poor box, of them truncated):{}",
+        bins.iter()
+            .map(|b| format!(
+                " {}-{} m {}/{} ({}+{}, {})",
+                b.from,
+                b.from + 1.0,
+                b.hits,
+                b.positives,
+                b.low_confidence,
+                b.poor_box,
+                b.truncated_misses
+            ))
+            .collect::<String>()
+    );
+    let kb = train::keypoint_breakdown(&chain.keypoints, &kp_set).map_err(|e| e.to_string())?;
+    let cell = |e: &train::ErrorStats| {
+        format!(
+            "{:.2} px / {:.1} % ({})",
+            e.mean(),
+            100.0 * e.within_share(),
+            e.n
+        )
+    };
+    println!(
+        " keypoints (mean / within 3 px (count)): visible {}, hidden {}; per keypoint (RL RR FL FR HL HR):{}",
+        cell(&kb.visible),
+        cell(&kb.hidden),
+        kb.per_keypoint
+            .iter()
+            .map(|e| format!(" {}", cell(e)))
+            .collect::<String>()
+    );
+    println!(
+        " keypoints per view yaw (0 = the back, 180 = the front):{}",
+        kb.per_view
+            .iter()
+            .enumerate()
+            .map(|(i, e)| format!(" {}°: {}", i * 360 / train::VIEW_BINS, cell(e)))
+            .collect::<String>()
+    );
+    let g = |g: &train::GrossErrors| {
+        format!(
+            "left/right {}, front/back {}, diagonal {}, other keypoint {}, elsewhere {}",
+            g.left_right, g.front_back, g.diagonal, g.other_keypoint, g.elsewhere
+        )
+    };
+    println!(
+        " keypoints > 3 px off, on the true position of: visible {}; hidden {}",
+        g(&kb.gross_visible),
+        g(&kb.gross_hidden)
+    );
     let both = compare_sources(&chain, seed, trials, [3.0, 8.0]).map_err(|e| e.to_string())?;
     println!(
         "MONO CHAIN on rendered scenes, 3-8 m, random yaw, people and boxes | {trials} scenes"

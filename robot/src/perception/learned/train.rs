@@ -26,6 +26,9 @@ pub const HELD_OUT_SEED: u64 = 1 << 41;
 /// and training seeds.
 pub const CALIBRATION_SEED: u64 = 3 << 41;
 
+/// Offset of the base seed of the detector's extra close-range training images.
+pub const CLOSE_RANGE_SEED: u64 = 1 << 40;
+
 /// Left/right partner of each keypoint (for the horizontal flip).
 pub const FLIP_PARTNER: [usize; KEYPOINT_COUNT] = [1, 0, 3, 2, 5, 4];
 
@@ -55,6 +58,9 @@ pub struct KeypointSample {
     pub visible: [bool; KEYPOINT_COUNT],
     /// Camera-to-trolley distance (m).
     pub range: f64,
+    /// The trolley's heading relative to the line of sight from the camera, in `(-pi, pi]`:
+    /// 0 shows its back (handle side), ±pi its front, ±pi/2 a side.
+    pub view_yaw: f64,
 }
 
 fn scene_seed(base: u64, i: u64) -> u64 {
@@ -88,6 +94,14 @@ fn par_map<T: Send, F: Fn(u64) -> T + Sync>(n: usize, f: F) -> Vec<T> {
     let mut all: Vec<(usize, T)> = parts.into_iter().flatten().collect();
     all.sort_by_key(|(i, _)| *i);
     all.into_iter().map(|(_, t)| t).collect()
+}
+
+fn view_yaw_of(scene: &crate::perception::render::Scene) -> f64 {
+    scene.trolley.map_or(0.0, |t| {
+        crate::perception::model::wrap_angle(
+            t.theta - (t.y - scene.mount.y).atan2(t.x - scene.mount.x),
+        )
+    })
 }
 
 fn range_of(scene: &crate::perception::render::Scene) -> f64 {
@@ -182,6 +196,7 @@ pub fn keypoint_samples(
                 in_crop,
                 visible: ann.visible,
                 range: range_of(&scene),
+                view_yaw: view_yaw_of(&scene),
             };
         }
     })
@@ -336,6 +351,72 @@ pub fn evaluate_detector(
     Ok(metrics_at(&score_detector(net, samples, range)?, threshold))
 }
 
+/// The detector's held-out results on the trolleys of one range bin (see
+/// [`detector_breakdown`]).
+#[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize)]
+pub struct DetectorBin {
+    /// Lower end of the bin (m); the bin is one metre wide.
+    pub from: f64,
+    /// Trolleys in view in the bin.
+    pub positives: usize,
+    /// Detected with IoU >= 0.5.
+    pub hits: usize,
+    /// Missed: confidence below the threshold.
+    pub low_confidence: usize,
+    /// Missed: confident, but IoU < 0.5.
+    pub poor_box: usize,
+    /// Of the misses, trolleys whose true box touches the image's edge (truncated).
+    pub truncated_misses: usize,
+}
+
+/// The detector's results on the trolleys of `samples` at 1-8 m per one-metre bin, with the
+/// misses by cause.
+///
+/// # Errors
+/// A tensor error.
+pub fn detector_breakdown(
+    net: &DetectorNet,
+    samples: &[DetectorSample],
+    threshold: f64,
+) -> Result<[DetectorBin; 7], LearnedError> {
+    let device = Device::Cpu;
+    let mut bins: [DetectorBin; 7] = std::array::from_fn(|i| DetectorBin {
+        from: 1.0 + i as f64,
+        ..DetectorBin::default()
+    });
+    for chunk in samples.chunks(32) {
+        let imgs: Vec<&Image> = chunk.iter().map(|s| &s.image).collect();
+        let dets = decode_detections(&net.forward(&nets::batch(&imgs, &device)?)?)?;
+        for (s, d) in chunk.iter().zip(&dets) {
+            let Some(b) = s.bbox else { continue };
+            if !(1.0..=8.0).contains(&s.range) {
+                continue;
+            }
+            let bin = &mut bins[((s.range - 1.0) as usize).min(6)];
+            bin.positives += 1;
+            let q = iou(&b, &d.bbox);
+            if d.confidence >= threshold && q >= 0.5 {
+                bin.hits += 1;
+                continue;
+            }
+            if d.confidence < threshold {
+                bin.low_confidence += 1;
+            } else {
+                bin.poor_box += 1;
+            }
+            let (edge, cam) = (0.5, crate::perception::PinholeCamera::REFERENCE);
+            if b.u_min <= edge
+                || b.v_min <= edge
+                || b.u_max >= cam.width - edge
+                || b.v_max >= cam.height - edge
+            {
+                bin.truncated_misses += 1;
+            }
+        }
+    }
+    Ok(bins)
+}
+
 /// Held-out keypoint figures (over the keypoints inside their crops).
 #[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize)]
 pub struct KeypointMetrics {
@@ -414,6 +495,148 @@ pub fn evaluate_keypoints(
     m.kept_within_3px = kept_within as f64 / kept.max(1) as f64;
     m.kept_mean_px = kept_sum / kept.max(1) as f64;
     Ok(m)
+}
+
+/// Count, error sum and count within 3 px of a group of keypoints.
+#[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize)]
+pub struct ErrorStats {
+    /// Keypoints.
+    pub n: usize,
+    /// Sum of the errors (crop px).
+    pub sum: f64,
+    /// Keypoints within 3 crop px.
+    pub within: usize,
+}
+
+impl ErrorStats {
+    fn add(&mut self, e: f64) {
+        self.n += 1;
+        self.sum += e;
+        self.within += usize::from(e <= 3.0);
+    }
+
+    /// Mean error (crop px), 0 for an empty group.
+    #[must_use]
+    pub fn mean(&self) -> f64 {
+        self.sum / self.n.max(1) as f64
+    }
+
+    /// Share within 3 px, 0 for an empty group.
+    #[must_use]
+    pub fn within_share(&self) -> f64 {
+        self.within as f64 / self.n.max(1) as f64
+    }
+}
+
+/// Where a keypoint more than 3 px off landed: within 3 px of another true keypoint of the
+/// crop (its left/right partner, its front/back counterpart, the diagonal wheel, another one)
+/// or elsewhere.
+#[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize)]
+pub struct GrossErrors {
+    /// On the left/right partner ([`FLIP_PARTNER`]).
+    pub left_right: usize,
+    /// On the front/back counterpart (wheels only: rear-left and front-left, ...).
+    pub front_back: usize,
+    /// On the diagonal wheel (rear-left and front-right, ...).
+    pub diagonal: usize,
+    /// On another keypoint (a wheel on a handle end, ...).
+    pub other_keypoint: usize,
+    /// Near no true keypoint.
+    pub elsewhere: usize,
+}
+
+/// Bins of [`KeypointBreakdown::per_view`]: the view yaw in eight 45° sectors centred on 0
+/// (the back), 45°, ..., 180° (the front), ..., -45°.
+pub const VIEW_BINS: usize = 8;
+
+/// The held-out keypoint errors broken down by keypoint, view and visibility, and the gross
+/// errors by where they landed.
+#[derive(Clone, Debug, Default, PartialEq, serde::Serialize)]
+pub struct KeypointBreakdown {
+    /// All keypoints inside their crops.
+    pub all: ErrorStats,
+    /// Per keypoint (rear-left, rear-right, front-left, front-right, handle-left, handle-right).
+    pub per_keypoint: [ErrorStats; KEYPOINT_COUNT],
+    /// Per view-yaw sector ([`VIEW_BINS`]).
+    pub per_view: [ErrorStats; VIEW_BINS],
+    /// Keypoints not hidden by a solid object.
+    pub visible: ErrorStats,
+    /// Keypoints hidden by the trolley's own parts or by a person or box.
+    pub hidden: ErrorStats,
+    /// Where the visible keypoints more than 3 px off landed.
+    pub gross_visible: GrossErrors,
+    /// Where the hidden keypoints more than 3 px off landed.
+    pub gross_hidden: GrossErrors,
+    /// Where the keypoints more than 3 px off landed, per view-yaw sector.
+    pub gross_per_view: [GrossErrors; VIEW_BINS],
+}
+
+/// The view-yaw sector of `view_yaw` (see [`VIEW_BINS`]).
+#[must_use]
+pub fn view_bin(view_yaw: f64) -> usize {
+    let step = std::f64::consts::TAU / VIEW_BINS as f64;
+    ((view_yaw / step).round().rem_euclid(VIEW_BINS as f64) as usize).min(VIEW_BINS - 1)
+}
+
+fn classify_gross(
+    k: usize,
+    pred: [f64; 2],
+    truth: &[[f64; 2]; KEYPOINT_COUNT],
+    in_crop: &[bool; KEYPOINT_COUNT],
+    g: &mut GrossErrors,
+) {
+    let near = (0..KEYPOINT_COUNT)
+        .filter(|&j| j != k && in_crop[j])
+        .map(|j| (j, (pred[0] - truth[j][0]).hypot(pred[1] - truth[j][1])))
+        .filter(|(_, d)| *d <= 3.0)
+        .min_by(|a, b| a.1.total_cmp(&b.1))
+        .map(|(j, _)| j);
+    match near {
+        Some(j) if j == FLIP_PARTNER[k] => g.left_right += 1,
+        Some(j) if k < 4 && j == (k ^ 2) => g.front_back += 1,
+        Some(j) if k < 4 && j == 3 - k => g.diagonal += 1,
+        Some(_) => g.other_keypoint += 1,
+        None => g.elsewhere += 1,
+    }
+}
+
+/// The keypoint errors of `net` on `samples` broken down (see [`KeypointBreakdown`]).
+///
+/// # Errors
+/// A tensor error.
+pub fn keypoint_breakdown(
+    net: &KeypointNet,
+    samples: &[KeypointSample],
+) -> Result<KeypointBreakdown, LearnedError> {
+    let device = Device::Cpu;
+    let mut b = KeypointBreakdown::default();
+    for chunk in samples.chunks(32) {
+        let imgs: Vec<&Image> = chunk.iter().map(|s| &s.image).collect();
+        let kps = decode_keypoints(&net.forward(&nets::batch(&imgs, &device)?)?)?;
+        for (s, k) in chunk.iter().zip(&kps) {
+            for (j, kj) in k.iter().enumerate() {
+                if !s.in_crop[j] {
+                    continue;
+                }
+                let e = (kj.xy[0] - s.keypoints[j][0]).hypot(kj.xy[1] - s.keypoints[j][1]);
+                b.all.add(e);
+                b.per_keypoint[j].add(e);
+                b.per_view[view_bin(s.view_yaw)].add(e);
+                let (group, gross) = if s.visible[j] {
+                    (&mut b.visible, &mut b.gross_visible)
+                } else {
+                    (&mut b.hidden, &mut b.gross_hidden)
+                };
+                group.add(e);
+                if e > 3.0 {
+                    classify_gross(j, kj.xy, &s.keypoints, &s.in_crop, gross);
+                    let per_view = &mut b.gross_per_view[view_bin(s.view_yaw)];
+                    classify_gross(j, kj.xy, &s.keypoints, &s.in_crop, per_view);
+                }
+            }
+        }
+    }
+    Ok(b)
 }
 
 /// The detector's training batch: images (augmented), objectness targets and weights, the box
@@ -617,11 +840,27 @@ pub fn train_detector(
     let device = Device::Cpu;
     let sampler = SceneSampler::default();
     monitor.message(&format!(
-        "rendering {} training, {} held-out and {} calibration images",
-        cfg.samples, cfg.validation, cfg.validation
+        "rendering {} + {} close-range training, {} held-out and {} calibration images",
+        cfg.samples,
+        cfg.samples / 3,
+        cfg.validation,
+        cfg.validation
     ));
     let t_render = std::time::Instant::now();
-    let train = detector_samples(&SceneSampler::detector_training(), cfg.seed, cfg.samples, 2);
+    let mut train = detector_samples(&SceneSampler::detector_training(), cfg.seed, cfg.samples, 2);
+    // close up the trolley is cut by the image's edges and the detector misses most of it:
+    // a third more images at 1-2.5 m
+    let close = SceneSampler {
+        range: [1.0, 2.5],
+        empty_rate: 0.0,
+        ..SceneSampler::default()
+    };
+    train.extend(detector_samples(
+        &close,
+        cfg.seed.wrapping_add(CLOSE_RANGE_SEED),
+        cfg.samples / 3,
+        2,
+    ));
     let val = detector_samples(&sampler, HELD_OUT_SEED, cfg.validation, 2);
     let calib = detector_samples(
         &SceneSampler::calibration(),
@@ -806,6 +1045,91 @@ pub fn train_keypoints(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_flip_partner_is_the_keypoint_of_the_mirrored_pose() {
+        // the camera looks along the robot's x axis with its principal point at the image's
+        // centre: the mirror image of a trolley at (x, y, θ) is the trolley at (x, -y, -θ), its
+        // keypoints relabelled by FLIP_PARTNER, with the same visibility
+        use crate::perception::model::{PlanarPose, SensorMount};
+        use crate::perception::{PinholeCamera, render::Scene};
+        let cam = PinholeCamera::REFERENCE;
+        assert_eq!(cam.cx, 0.5 * cam.width);
+        let look = SceneSampler::default().sample(1).look;
+        let scene = |x, y, th| {
+            Scene::new(
+                Some(PlanarPose::new(x, y, th)),
+                look,
+                Vec::new(),
+                cam,
+                SensorMount::CAMERA,
+                0,
+            )
+            .annotate()
+        };
+        for (x, y, th) in [
+            (5.0, 0.7, 0.4),
+            (4.0, -1.0, 2.5),
+            (7.0, 0.2, -1.6),
+            (3.0, 0.0, 0.0),
+        ] {
+            let (a, b) = (scene(x, y, th), scene(x, -y, -th));
+            let mut hidden = 0;
+            for (k, &partner) in FLIP_PARTNER.iter().enumerate() {
+                let (p, q) = (a.keypoints[k], b.keypoints[partner]);
+                assert!((p[0] - (cam.width - q[0])).abs() < 1e-9, "{k}: {p:?} {q:?}");
+                assert!((p[1] - q[1]).abs() < 1e-9, "{k}: {p:?} {q:?}");
+                assert_eq!(a.visible[k], b.visible[partner], "{k}");
+                hidden += usize::from(!a.visible[k]);
+            }
+            assert!(hidden < KEYPOINT_COUNT);
+        }
+    }
+
+    #[test]
+    fn view_sectors_are_centred_on_the_back_the_sides_and_the_front() {
+        let deg = f64::to_radians;
+        assert_eq!(view_bin(deg(0.0)), 0);
+        assert_eq!(view_bin(deg(-20.0)), 0);
+        assert_eq!(view_bin(deg(30.0)), 1);
+        assert_eq!(view_bin(deg(90.0)), 2);
+        assert_eq!(view_bin(deg(179.0)), 4);
+        assert_eq!(view_bin(deg(-179.0)), 4);
+        assert_eq!(view_bin(deg(-90.0)), 6);
+        assert_eq!(view_bin(deg(-40.0)), 7);
+    }
+
+    #[test]
+    fn a_gross_error_is_classified_by_the_keypoint_it_landed_on() {
+        let truth = [
+            [10.0, 50.0],
+            [30.0, 50.0],
+            [15.0, 40.0],
+            [25.0, 40.0],
+            [10.0, 10.0],
+            [30.0, 10.0],
+        ];
+        let all = [true; KEYPOINT_COUNT];
+        let mut g = GrossErrors::default();
+        classify_gross(0, [29.0, 51.0], &truth, &all, &mut g); // on rear-right
+        classify_gross(0, [15.5, 41.0], &truth, &all, &mut g); // on front-left
+        classify_gross(1, [15.0, 39.0], &truth, &all, &mut g); // rear-right on front-left
+        classify_gross(4, [10.0, 48.0], &truth, &all, &mut g); // handle on a wheel
+        classify_gross(4, [20.0, 25.0], &truth, &all, &mut g); // near nothing
+        let mut outside = all;
+        outside[1] = false;
+        classify_gross(0, [30.0, 50.0], &truth, &outside, &mut g); // partner not in the crop
+        assert_eq!(
+            g,
+            GrossErrors {
+                left_right: 1,
+                front_back: 1,
+                diagonal: 1,
+                other_keypoint: 1,
+                elsewhere: 2,
+            }
+        );
+    }
 
     #[test]
     fn the_threshold_lies_between_empty_and_trolley_confidences() {

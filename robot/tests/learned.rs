@@ -10,18 +10,22 @@ use robot::perception::learned::{
     DETECTOR_FILE, KEYPOINTS_FILE, LearnedChain, LearnedError, load_detector, load_keypoint_net,
     shipped_weights_dir,
 };
-use robot::perception::model::SensorMount;
-use robot::perception::render::{DETECTOR_VIEWPORT, Image, Scene, SceneSampler};
+use robot::perception::model::{PlanarPose, SensorMount};
+use robot::perception::render::{
+    CROP_MARGIN, DETECTOR_VIEWPORT, Image, Scene, SceneSampler, crop_viewport,
+};
 
 // Regression floors a little below the shipped networks' level on these small fixed sets
-// (measured: 5.4 px mean and 78 % within 3 px over 144 keypoints, recall 0.83 over 24 trolleys,
-// no false positive in 24 empty images; on the README's 500-sample held-out sets 6.0 px, 79 %,
-// recall 0.77, false positives 0.11). They are below the targets (2 px, 95 %, 98 %),
-// which the networks trained in the time box do not reach; a chance-level network (about 25 px,
-// 1-2 % within 3 px, recall 0) fails them.
-const KP_MEAN_PX: f64 = 6.5;
-const KP_WITHIN_3PX: f64 = 0.7;
-const DET_RECALL: f64 = 0.75;
+// (measured: 2.35 px mean (1.92 px visible) and 87.5 % within 3 px over 144 keypoints, recall
+// 0.875 over 24 trolleys, 1 false positive in 24 empty images; on the README's 500-sample
+// held-out sets 2.28 px, 90.5 %, recall 0.80, false positives 0.15). They are below the
+// issue's targets (2 px, 95 %, 98 %), which the networks trained in the time box do not reach;
+// the previous networks (6.0 px, 79 %) fail them, a chance-level one (about 25 px, 1-2 %
+// within 3 px, recall 0) by far.
+const KP_MEAN_PX: f64 = 2.8;
+const KP_VISIBLE_MEAN_PX: f64 = 2.4;
+const KP_WITHIN_3PX: f64 = 0.82;
+const DET_RECALL: f64 = 0.8;
 const DET_FALSE_POSITIVES: f64 = 0.1;
 
 fn tmp(name: &str) -> std::path::PathBuf {
@@ -42,8 +46,44 @@ fn shipped_keypoint_network_holds_its_held_out_level() {
     assert!(m.keypoints >= 100, "{m:?}");
     assert!(m.mean_px <= KP_MEAN_PX, "{m:?}");
     assert!(m.within_3px >= KP_WITHIN_3PX, "{m:?}");
+    assert!(m.mean_visible_px <= KP_VISIBLE_MEAN_PX, "{m:?}");
     // the confidence ranks the keypoints: those within 3 px are the more confident ones
     assert!(m.confidence[0] > m.confidence[1] + 0.1, "{m:?}");
+}
+
+#[test]
+fn side_views_are_not_mistaken_for_their_mirror_image() {
+    // a side view and its mirror image differ in where the front is (the basket slopes down to
+    // the nose); the previous trolley model differed only by the handle's 5 cm bend and the
+    // previous network (on the previous model) put a wheel on the diagonal one for 54 of the
+    // 323 held-out keypoints seen from the side, and fails this test (a wheel 40 crop px off
+    // at 4 m)
+    let chain = LearnedChain::shipped().unwrap();
+    let look = SceneSampler::default().sample(11).look;
+    let mount = SensorMount::CAMERA;
+    for (range, theta) in [(4.0, 1.5), (4.0, -1.6), (6.5, 1.6), (6.5, -1.5)] {
+        let trolley = PlanarPose::new(mount.x + range, 0.0, theta);
+        let scene = Scene::new(
+            Some(trolley),
+            look,
+            Vec::new(),
+            PinholeCamera::REFERENCE,
+            mount,
+            1,
+        );
+        let ann = scene.annotate();
+        let crop = crop_viewport(&ann.bbox.unwrap(), CROP_MARGIN);
+        let image = scene.render(&crop, crop.samples(2));
+        let kps = chain.keypoints_in(&image, &crop).unwrap();
+        for (k, (kp, truth)) in kps.iter().zip(&ann.keypoints).take(4).enumerate() {
+            let (p, q) = (crop.from_full(kp.uv), crop.from_full(*truth));
+            let e = (p[0] - q[0]).hypot(p[1] - q[1]);
+            assert!(
+                e <= 4.0,
+                "range {range} yaw {theta}: wheel {k} {e:.1} crop px off"
+            );
+        }
+    }
 }
 
 #[test]

@@ -416,8 +416,13 @@ impl SceneSampler {
     }
 }
 
-/// The trolley model as primitives in the trolley frame: wheels, chassis and basket tubes, the
-/// rear posts and handle, wire-mesh back, side, front and bottom panels.
+/// Height of the basket's front rim (m): the basket slopes from the back frame (0.95 m) down to
+/// it.
+pub const NOSE_Z: f64 = 0.55;
+
+/// The trolley model as primitives in the trolley frame: wheels, chassis and basket tubes (the
+/// rim sloping from the back frame down to the nose), the rear posts and handle, a bumper at
+/// the nose, wire-mesh back, side, front and bottom panels.
 fn trolley_primitives(metal: [f64; 3]) -> Vec<Primitive> {
     let v = Vector3::new;
     let tube = 0.012;
@@ -466,7 +471,7 @@ fn trolley_primitives(metal: [f64; 3]) -> Vec<Primitive> {
     }
     let (xr, xf) = (BACK_PLANE_X, 0.45);
     let (yr, yf) = (0.30, 0.25);
-    let (zb, zt) = (0.22, 0.95);
+    let (zb, zt, zn) = (0.22, 0.95, NOSE_Z);
     // chassis: the bottom frame
     let corners = [v(xr, yr, zb), v(xf, yf, zb), v(xf, -yf, zb), v(xr, -yr, zb)];
     for i in 0..4 {
@@ -480,8 +485,10 @@ fn trolley_primitives(metal: [f64; 3]) -> Vec<Primitive> {
             true,
         );
     }
-    // the top rim of the basket
-    let top = [v(xr, yr, zt), v(xf, yf, zt), v(xf, -yf, zt), v(xr, -yr, zt)];
+    // the top rim of the basket, sloping down from the back frame to the lower nose (as an
+    // airport trolley's: without it the model is front/back symmetric but for the 5 cm handle
+    // bend, and the keypoint network cannot tell a side view from its mirror image)
+    let top = [v(xr, yr, zt), v(xf, yf, zn), v(xf, -yf, zn), v(xr, -yr, zt)];
     for i in 0..4 {
         push(
             Shape::Capsule {
@@ -516,13 +523,23 @@ fn trolley_primitives(metal: [f64; 3]) -> Vec<Primitive> {
         push(
             Shape::Capsule {
                 a: v(xf, s * yf, 0.12),
-                b: v(xf, s * yf, zt),
+                b: v(xf, s * yf, zn),
                 r: tube,
             },
             metal,
             true,
         );
     }
+    // the nose: a dark plastic bumper across the front of the chassis
+    push(
+        Shape::Capsule {
+            a: v(xf + 0.02, yf, zb + 0.03),
+            b: v(xf + 0.02, -yf, zb + 0.03),
+            r: 0.03,
+        },
+        [0.12, 0.12, 0.14],
+        true,
+    );
     // the handle bar (a coloured grip)
     let grip = [0.7, 0.12, 0.1];
     push(
@@ -548,16 +565,17 @@ fn trolley_primitives(metal: [f64; 3]) -> Vec<Primitive> {
         false,
     );
     push(
-        mesh(v(xf, -yf, zb), v(0.0, 2.0 * yf, 0.0), v(0.0, 0.0, zt - zb)),
+        mesh(v(xf, -yf, zb), v(0.0, 2.0 * yf, 0.0), v(0.0, 0.0, zn - zb)),
         metal,
         false,
     );
+    // the sides: mesh up to the nose's height, the sloping rim above it open
     for s in [1.0, -1.0] {
         push(
             mesh(
                 v(xr, s * yr, zb),
                 v(xf - xr, s * (yf - yr), 0.0),
-                v(0.0, 0.0, zt - zb),
+                v(0.0, 0.0, zn - zb),
             ),
             metal,
             false,

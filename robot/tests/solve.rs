@@ -139,3 +139,21 @@ fn every_globalization_converges_and_unknown_names_are_rejected() {
         );
     }
 }
+
+#[test]
+fn a_closed_output_pipe_ends_the_command_quietly() {
+    // The reader goes away before the command writes (as `trolley solve ... | head -0`
+    // would): the command stops without a panic.
+    let mut child = Command::new(env!("CARGO_BIN_EXE_trolley"))
+        .args(["solve", "--instances"])
+        .arg(reference_path())
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    drop(child.stdout.take());
+    let out = child.wait_with_output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{:?}: {stderr}", out.status);
+    assert!(!stderr.contains("panicked"), "{stderr}");
+}

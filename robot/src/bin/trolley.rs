@@ -17,6 +17,22 @@ use robot::solve::{Horizon, SolveRecord, median, quantile, solve_instances, work
 use runtime::qp::WarmStart;
 use runtime::sqp::{Globalization, HessianApproximation, SqpSettings};
 
+/// `println!` for the command's output that ends the program quietly when stdout is closed
+/// (the output piped into `head`), where `println!` would panic, and with a message when
+/// writing fails otherwise.
+macro_rules! say {
+    ($($arg:tt)*) => {{
+        use std::io::Write as _;
+        if let Err(e) = writeln!(std::io::stdout(), $($arg)*) {
+            if e.kind() == std::io::ErrorKind::BrokenPipe {
+                std::process::exit(0);
+            }
+            eprintln!("trolley: cannot write the output: {e}");
+            std::process::exit(1);
+        }
+    }};
+}
+
 /// The trolley-collection robot program.
 #[derive(Debug, Parser)]
 #[command(name = "trolley", version, about)]
@@ -317,7 +333,7 @@ fn run(command: Command) -> Result<(), String> {
             if let Some(path) = dump {
                 let text = serde_json::to_string(&dump_json(&cases)).map_err(|e| e.to_string())?;
                 fs::write(&path, text).map_err(|e| format!("{}: {e}", path.display()))?;
-                println!("wrote {} mono cases to {}", cases.len(), path.display());
+                say!("wrote {} mono cases to {}", cases.len(), path.display());
             }
             Ok(())
         }
@@ -405,10 +421,10 @@ fn run(command: Command) -> Result<(), String> {
 
 fn print_solve(records: &[SolveRecord]) {
     let [a, d, a20, d20] = workspace_sizes();
-    println!(
+    say!(
         "solver workspaces: approach {a} B, dock {d} B (N = 40); approach {a20} B, dock {d20} B (N = 20)"
     );
-    println!(
+    say!(
         "{:<14} {:<14} {:>4} {:>6} {:>6} {:>14} {:>14} {:>9} {:>9} {:>10}",
         "instance",
         "status",
@@ -422,7 +438,7 @@ fn print_solve(records: &[SolveRecord]) {
         "time us"
     );
     for r in records {
-        println!(
+        say!(
             "{:<14} {:<14} {:>4} {:>6} {:>6} {:>14.8} {:>14.8} {:>9.1e} {:>9.1e} {:>10.1}",
             r.name,
             r.status,
@@ -451,7 +467,7 @@ fn print_solve(records: &[SolveRecord]) {
             .count();
         let mut times: Vec<f64> = rows.iter().map(|r| r.solve_time_us).collect();
         let mut iterations: Vec<f64> = rows.iter().map(|r| f64::from(r.iterations)).collect();
-        println!(
+        say!(
             "{stage}: converged {converged}/{n}, objective no worse than IPOPT on {no_worse}/{n}, \
              median iterations {:.1}, time median {:.1} us, p90 {:.1} us, max {:.1} us",
             median(&mut iterations),
@@ -483,18 +499,20 @@ fn bin_line(label: &str, b: &BinStats) -> String {
 
 fn print_estimator(e: &EstimatorStats, unit: &str) {
     if e.mean_cpu_us > 0.0 {
-        println!(
+        say!(
             " {} ({:.1} us CPU, {:.1} us wall per estimate)",
-            e.name, e.mean_cpu_us, e.mean_time_us
+            e.name,
+            e.mean_cpu_us,
+            e.mean_time_us
         );
     } else if e.mean_time_us > 0.0 {
-        println!(" {} ({:.1} us wall per estimate)", e.name, e.mean_time_us);
+        say!(" {} ({:.1} us wall per estimate)", e.name, e.mean_time_us);
     } else {
-        println!(" {}", e.name);
+        say!(" {}", e.name);
     }
-    println!("{}", bin_line("all", &e.overall));
+    say!("{}", bin_line("all", &e.overall));
     for b in &e.bins {
-        println!(
+        say!(
             "{}",
             bin_line(&format!("{:.1}-{:.1} {unit}", b.range[0], b.range[1]), b)
         );
@@ -502,13 +520,15 @@ fn print_estimator(e: &EstimatorStats, unit: &str) {
 }
 
 fn print_perception(r: &PerceptionReport) {
-    println!(
+    say!(
         "eval-perception: seed {}, {} trials per mono scenario, {} LiDAR trials",
-        r.options.seed, r.options.trials, r.options.lidar_trials
+        r.options.seed,
+        r.options.trials,
+        r.options.lidar_trials
     );
     for s in &r.mono {
-        println!();
-        println!(
+        say!();
+        say!(
             "MONO, 3-8 m, {} | keypoints 4/5/6: {}/{}/{}, fewer than 4: {}",
             s.name,
             s.keypoint_counts[0],
@@ -520,8 +540,8 @@ fn print_perception(r: &PerceptionReport) {
             print_estimator(e, "m");
         }
     }
-    println!();
-    println!(
+    say!();
+    say!(
         "LIDAR, 0.3-2 m, 2 cm noise, clutter | {:.0} points per frame, {:.0} in the ROI | edges both/one/none: {}/{}/{}",
         r.lidar.mean_points[0],
         r.lidar.mean_points[1],
@@ -530,19 +550,20 @@ fn print_perception(r: &PerceptionReport) {
         r.lidar.edges[2]
     );
     print_estimator(&r.lidar.estimator, "m");
-    println!("{}", bin_line("both edges", &r.lidar.both_edges));
-    println!();
-    println!(
+    say!("{}", bin_line("both edges", &r.lidar.both_edges));
+    say!();
+    say!(
         "DOCKING SEQUENCES, 2 m -> 0.3 m in {} frames, LiDAR tracked with the filter and 1 % odometry | {} sequences",
-        r.docking.frames, r.docking.sequences
+        r.docking.frames,
+        r.docking.sequences
     );
     print_estimator(&r.docking.tracked, "m");
-    println!("{}", bin_line("at catch", &r.docking.at_catch));
-    println!();
-    println!(
+    say!("{}", bin_line("at catch", &r.docking.at_catch));
+    say!();
+    say!(
         "errors: mono = distance between trolley origins; LiDAR = back-plane centre on the floor; yaw about the floor normal."
     );
-    println!(
+    say!(
         "gross: position error > max({} m, {} x range) or yaw error > {} rad; fail: no estimate (an error returned).",
         robot::eval::GROSS_POSITION,
         robot::eval::GROSS_POSITION_SHARE,
@@ -551,18 +572,26 @@ fn print_perception(r: &PerceptionReport) {
 }
 
 fn print_fork(r: &ForkReport) {
-    println!("eval-fork: seed {}", r.seed);
-    println!(
+    say!("eval-fork: seed {}", r.seed);
+    say!(
         "  lift trials {} ({} with a trolley): confirmed correctly {}, refused correctly {}, wrong or faulted {}",
-        r.lift_trials, r.with_trolley, r.confirmed_correctly, r.refused_correctly, r.wrong
+        r.lift_trials,
+        r.with_trolley,
+        r.confirmed_correctly,
+        r.refused_correctly,
+        r.wrong
     );
-    println!(
+    say!(
         "  decision time after the lift command: mean {:.3} s, max {:.3} s",
-        r.decision_time[0], r.decision_time[1]
+        r.decision_time[0],
+        r.decision_time[1]
     );
-    println!(
+    say!(
         "  jam trials {}: detected {}, latency mean {:.3} s, max {:.3} s",
-        r.jam_trials, r.jams_detected, r.jam_latency[0], r.jam_latency[1]
+        r.jam_trials,
+        r.jams_detected,
+        r.jam_latency[0],
+        r.jam_latency[1]
     );
 }
 
@@ -572,7 +601,7 @@ fn run_map(name: &str, out: Option<&std::path::Path>, seed: u64) -> Result<(), S
     let t0 = std::time::Instant::now();
     let s = robot::mapping::survey::survey(&scenario, &params, seed);
     let g = s.map.geometry;
-    println!(
+    say!(
         "map of {} (seed {seed}): {} x {} cells of {} m, {} scans over {:.1} m in {:.1} s{} ({:.1} s wall)",
         scenario.name,
         g.width,
@@ -588,27 +617,32 @@ fn run_map(name: &str, out: Option<&std::path::Path>, seed: u64) -> Result<(), S
         },
         t0.elapsed().as_secs_f64()
     );
-    println!(
+    say!(
         "  occupied-cell IoU against the ground truth: {:.3} ({} cells built, {} true)",
         s.iou,
         s.map.occupied_count(),
         s.truth.occupied_count()
     );
-    println!(
+    say!(
         "  odometry drift corrected: {:.3} m at the end ({:.3} rad), {:.3} m at most",
-        s.odometry_error[0], s.odometry_yaw_error, s.odometry_error[1]
+        s.odometry_error[0],
+        s.odometry_yaw_error,
+        s.odometry_error[1]
     );
-    println!(
+    say!(
         "  corrected pose error: {:.3} m at the end, {:.3} m at most; {} scans unmatched",
-        s.corrected_error[0], s.corrected_error[1], s.unmatched
+        s.corrected_error[0],
+        s.corrected_error[1],
+        s.unmatched
     );
-    println!(
+    say!(
         "  after the final refinement: pose error of the integrated scans {:.4} m mean, {:.4} m at most",
-        s.keyframe_error[0], s.keyframe_error[1]
+        s.keyframe_error[0],
+        s.keyframe_error[1]
     );
     if let Some(dir) = out {
         let yaml = robot::mapping::io::save(&s.map, dir, "map").map_err(|e| e.to_string())?;
-        println!("wrote {} (+ map.pgm, map.png)", yaml.display());
+        say!("wrote {} (+ map.pgm, map.png)", yaml.display());
     }
     Ok(())
 }
@@ -663,12 +697,16 @@ fn print_learned(seed: u64, trials: usize, min_keypoint: Option<f64>) -> Result<
     let kp_set = train::keypoint_samples(&kp_sampler, train::HELD_OUT_SEED, trials, true, 2);
     let kp = train::evaluate_keypoints(&chain.keypoints, &kp_set, chain.config.min_keypoint)
         .map_err(|e| e.to_string())?;
-    println!();
-    println!(
+    say!();
+    say!(
         "LEARNED, held-out synthetic sets of {trials} | detector recall@IoU0.5 (1-8 m) {:.3} over {} images, mean IoU {:.3}, false positives {:.3} over {} empty images",
-        det.recall, det.positives, det.mean_iou, det.false_positive_rate, det.empties
+        det.recall,
+        det.positives,
+        det.mean_iou,
+        det.false_positive_rate,
+        det.empties
     );
-    println!(
+    say!(
         " keypoints (crops 64x64): mean error {:.2} px, {:.1} % within 3 px, visible only {:.2} px, {:.1} full-image px over {} keypoints; confidence >= {}: {:.1} % kept, {:.2} px, {:.1} % within 3 px",
         kp.mean_px,
         100.0 * kp.within_3px,
@@ -682,7 +720,7 @@ fn print_learned(seed: u64, trials: usize, min_keypoint: Option<f64>) -> Result<
     );
     let bins = train::detector_breakdown(&chain.detector, &det_set, chain.config.min_detection)
         .map_err(|e| e.to_string())?;
-    println!(
+    say!(
         " detector per range (hits / trolleys, misses: low confidence + poor box, of them truncated):{}",
         bins.iter()
             .map(|b| format!(
@@ -706,7 +744,7 @@ fn print_learned(seed: u64, trials: usize, min_keypoint: Option<f64>) -> Result<
             e.n
         )
     };
-    println!(
+    say!(
         " keypoints (mean / within 3 px (count)): visible {}, hidden {}; per keypoint (RL RR FL FR HL HR):{}",
         cell(&kb.visible),
         cell(&kb.hidden),
@@ -715,7 +753,7 @@ fn print_learned(seed: u64, trials: usize, min_keypoint: Option<f64>) -> Result<
             .map(|e| format!(" {}", cell(e)))
             .collect::<String>()
     );
-    println!(
+    say!(
         " keypoints per view yaw (0 = the back, 180 = the front):{}",
         kb.per_view
             .iter()
@@ -729,17 +767,15 @@ fn print_learned(seed: u64, trials: usize, min_keypoint: Option<f64>) -> Result<
             g.left_right, g.front_back, g.diagonal, g.other_keypoint, g.elsewhere
         )
     };
-    println!(
+    say!(
         " keypoints > 3 px off, on the true position of: visible {}; hidden {}",
         g(&kb.gross_visible),
         g(&kb.gross_hidden)
     );
     let both = compare_sources(&chain, seed, trials, [3.0, 8.0]).map_err(|e| e.to_string())?;
-    println!(
-        "MONO CHAIN on rendered scenes, 3-8 m, random yaw, people and boxes | {trials} scenes"
-    );
+    say!("MONO CHAIN on rendered scenes, 3-8 m, random yaw, people and boxes | {trials} scenes");
     for s in &both {
-        println!(
+        say!(
             " {:<42} mean {:.3} m / {:.3} rad, median {:.3} m / {:.3} rad, failures {} ({:.1} %), {:.1} keypoints used{}",
             s.name,
             s.mean_pos,
@@ -846,7 +882,7 @@ fn run_train(network: &str, args: &TrainArgs, out: &std::path::Path) -> Result<(
         let (threshold, m) = train::train_detector(&cfg, init.as_deref(), &path, &mut monitor)
             .map_err(|e| e.to_string())?;
         bar.finish();
-        println!(
+        say!(
             "detector: {} steps in {:.0} s, calibrated threshold {threshold:.2}; at it held-out recall@IoU0.5 (1-8 m) {:.3} over {} images, mean IoU {:.3}, false positives {:.3} over {} empty images -> {}",
             cfg.steps,
             start.elapsed().as_secs_f64(),
@@ -862,7 +898,7 @@ fn run_train(network: &str, args: &TrainArgs, out: &std::path::Path) -> Result<(
         let m = train::train_keypoints(&cfg, init.as_deref(), &path, &mut monitor)
             .map_err(|e| e.to_string())?;
         bar.finish();
-        println!(
+        say!(
             "keypoints: {} steps in {:.0} s, held-out mean error {:.2} crop px ({:.2} visible only, {:.1} full-image px), {:.1} % within 3 px over {} keypoints -> {}",
             cfg.steps,
             start.elapsed().as_secs_f64(),
@@ -894,7 +930,7 @@ fn sim_config(rti: bool, localization: &str, keypoints: &str) -> Result<SimConfi
 }
 
 fn print_estimation(e: &robot::sim::estimation::EstimationMetrics) {
-    println!(
+    say!(
         "  AMCL: mean error {:.1} mm / {:.4} rad, max {:.1} mm, max while docking {:.1} mm; stopped (lost/blind) {} steps",
         e.mean_position_error * 1e3,
         e.mean_heading_error,
@@ -903,12 +939,12 @@ fn print_estimation(e: &robot::sim::estimation::EstimationMetrics) {
         e.lost_steps
     );
     if let (Some(t), Some(err)) = (e.localized_at, e.localized_error) {
-        println!(
+        say!(
             "  localised (covariance below the lost thresholds) at t = {t:.1} s, error then {:.1} mm",
             err * 1e3
         );
     }
-    println!(
+    say!(
         "  people tracks >= 1 s old: {} samples, position error mean {:.1} mm (p95 {:.1}), velocity error mean {:.3} m/s (p95 {:.3})",
         e.track_samples,
         e.track_position_error * 1e3,
@@ -943,13 +979,13 @@ fn run_sim(
         let svg = dir.join("trajectory.svg");
         fs::write(&svg, robot::sim::plot::svg(&sim))
             .map_err(|e| format!("{}: {e}", svg.display()))?;
-        println!("wrote {} and {}", m.display(), svg.display());
+        say!("wrote {} and {}", m.display(), svg.display());
     }
     Ok(())
 }
 
 fn print_metrics(m: &Metrics) {
-    println!(
+    say!(
         "scenario {} (seed {}): {} after {:.1} s, final stage {}{}",
         m.scenario,
         m.seed,
@@ -966,30 +1002,35 @@ fn print_metrics(m: &Metrics) {
         .iter()
         .map(|(k, v)| format!("{k} {v:.1} s"))
         .collect();
-    println!("  time per stage: {}", stages.join(", "));
+    say!("  time per stage: {}", stages.join(", "));
     match m.docking_error {
-        Some([p, y]) => println!(
+        Some([p, y]) => say!(
             "  final docking error: {:.1} mm, {:.4} rad ({} attempts)",
             p * 1e3,
             y,
             m.dock_attempts
         ),
-        None => println!("  final docking error: - (no catch)"),
+        None => say!("  final docking error: - (no catch)"),
     }
-    println!(
+    say!(
         "  minimum clearance {:.3} m; collisions: static {} / people {} (physics steps)",
-        m.min_clearance, m.collisions_static, m.collisions_person
+        m.min_clearance,
+        m.collisions_static,
+        m.collisions_person
     );
-    println!(
+    say!(
         "  trolley in the LiDAR field of view: {:.1} % of the docking time",
         100.0 * m.fov_kept
     );
-    println!(
+    say!(
         "  solver time median {:.2} ms, p99 {:.2} ms, max {:.2} ms; statuses {:?}",
-        m.solver_ms[0], m.solver_ms[1], m.solver_ms[2], m.solver_status
+        m.solver_ms[0],
+        m.solver_ms[1],
+        m.solver_ms[2],
+        m.solver_status
     );
     if !m.events.is_empty() {
-        println!("  events {:?}", m.events);
+        say!("  events {:?}", m.events);
     }
     if let Some(e) = &m.estimation {
         print_estimation(e);
@@ -1045,12 +1086,12 @@ fn run_batch(
             runs.push(m);
         }
         bar.finish_and_clear();
-        println!("== method {}", method.name());
+        say!("== method {}", method.name());
         print_batch(seeds, &runs, &mut all_times);
         results.push((method, runs));
     }
     if results.len() > 1 {
-        println!();
+        say!();
         print_comparison(&results);
     }
     if let Some(path) = json {
@@ -1069,10 +1110,10 @@ fn run_batch(
 
 /// One row per method: success, collisions, clearance, docking error, mean time per stage.
 fn print_comparison(results: &[(Method, Vec<Metrics>)]) {
-    println!(
+    say!(
         "| method | success | runs with a collision | min clearance m (worst / median) | docking error mm, rad (median / max) | mean s: approach / dock / return (runs reaching it) |"
     );
-    println!("|---|---|---|---|---|---|");
+    say!("|---|---|---|---|---|---|");
     for (method, runs) in results {
         let n = runs.len();
         let ok = runs.iter().filter(|m| m.success).count();
@@ -1112,7 +1153,7 @@ fn print_comparison(results: &[(Method, Vec<Metrics>)]) {
                 dock_p.len()
             )
         };
-        println!(
+        say!(
             "| {} | {ok}/{n} ({:.0} %) | {collided} | {:.3} / {:.3} | {dock} | {} / {} / {} |",
             method.name(),
             100.0 * ok as f64 / n.max(1) as f64,
@@ -1126,7 +1167,7 @@ fn print_comparison(results: &[(Method, Vec<Metrics>)]) {
 }
 
 fn print_batch(seeds: &str, runs: &[Metrics], all_times: &mut [f64]) {
-    println!(
+    say!(
         "{:<12} {:>7} {:>8} {:>6} {:>9} {:>9} {:>7} {:>8} {:>8}  failure",
         "scenario",
         "success",
@@ -1142,7 +1183,7 @@ fn print_batch(seeds: &str, runs: &[Metrics], all_times: &mut [f64]) {
         let (p, y) = m
             .docking_error
             .map_or((f64::NAN, f64::NAN), |[p, y]| (p * 1e3, y));
-        println!(
+        say!(
             "{:<12} {:>7} {:>8.1} {:>6} {:>9.1} {:>9.4} {:>7.1} {:>8.3} {:>8.2}  {}",
             m.scenario,
             m.success,
@@ -1185,12 +1226,12 @@ fn print_batch(seeds: &str, runs: &[Metrics], all_times: &mut [f64]) {
         .iter()
         .map(|m| m.min_clearance)
         .fold(f64::INFINITY, f64::min);
-    println!();
-    println!(
+    say!();
+    say!(
         "runs {n} (seeds {seeds}): success {ok} ({:.1} %), runs with a collision {collided}, min clearance {clear_min:.3} m",
         100.0 * ok as f64 / n.max(1) as f64
     );
-    println!(
+    say!(
         "docking error: median {:.1} mm / {:.4} rad, max {:.1} mm / {:.4} rad; within 2 cm and 0.02 rad: {within}/{}",
         median(&mut dock_p),
         median(&mut dock_y),
@@ -1198,12 +1239,12 @@ fn print_batch(seeds: &str, runs: &[Metrics], all_times: &mut [f64]) {
         quantile(&mut dock_y, 1.0),
         dock_p.len()
     );
-    println!(
+    say!(
         "trolley in the LiDAR field of view while docking: mean {:.2} %, worst run {:.2} %",
         100.0 * fov_mean,
         100.0 * fov_min
     );
-    println!(
+    say!(
         "solver time over all steps: median {:.2} ms, p99 {:.2} ms, max {:.2} ms (control period 100 ms)",
         median(all_times),
         quantile(all_times, 0.99),
@@ -1216,7 +1257,7 @@ fn print_batch(seeds: &str, runs: &[Metrics], all_times: &mut [f64]) {
         }
     }
     if !failures.is_empty() {
-        println!("failures: {failures:?}");
+        say!("failures: {failures:?}");
     }
     let est: Vec<&robot::sim::estimation::EstimationMetrics> =
         runs.iter().filter_map(|m| m.estimation.as_ref()).collect();
@@ -1235,7 +1276,7 @@ fn print_batch(seeds: &str, runs: &[Metrics], all_times: &mut [f64]) {
         let max = |f: fn(&robot::sim::estimation::EstimationMetrics) -> f64| {
             est.iter().map(|e| f(e)).fold(0.0, f64::max)
         };
-        println!(
+        say!(
             "AMCL over {steps} steps: mean error {:.1} mm / {:.4} rad, max {:.1} mm, max while docking {:.1} mm; stopped (lost/blind) {} steps",
             1e3 * w(|e| e.mean_position_error),
             w(|e| e.mean_heading_error),
@@ -1243,7 +1284,7 @@ fn print_batch(seeds: &str, runs: &[Metrics], all_times: &mut [f64]) {
             1e3 * max(|e| e.max_docking_error),
             est.iter().map(|e| e.lost_steps).sum::<usize>()
         );
-        println!(
+        say!(
             "people tracks >= 1 s old: {samples} samples, position error mean {:.1} mm (worst run p95 {:.1}), velocity error mean {:.3} m/s (worst run p95 {:.3})",
             1e3 * tw(|e| e.track_position_error),
             1e3 * max(|e| e.track_position_p95),

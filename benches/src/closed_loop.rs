@@ -68,8 +68,8 @@ pub struct LoopSummary {
     pub max_ms: f64,
     /// Median iterations per period.
     pub median_iterations: f64,
-    /// Periods whose returned control was outside the input bounds or not finite (it was
-    /// saturated before it was applied).
+    /// Periods whose returned control was more than [`SATURATION_TOL`] outside the input
+    /// bounds or not finite (it was saturated before it was applied).
     pub saturated: usize,
     /// Smallest distance (m) of a simulated state to an obstacle's disc (negative: inside).
     pub min_clearance_m: f64,
@@ -84,6 +84,10 @@ pub struct LoopSummary {
 /// A state counts as inside an obstacle when it is more than this (m) inside its disc: the
 /// solvers meet the CBF constraints to their tolerances (about `1e-6` in `h = d^2 - r^2`).
 pub const CLEARANCE_TOL: f64 = 1e-6;
+
+/// A returned control counts as saturated when the bounds moved it by more than this (the
+/// solvers meet the bounds only to their tolerances).
+pub const SATURATION_TOL: f64 = 1e-6;
 
 /// The control the robot applies for the returned first control `u0 = [v, w, ..]` on `stage`:
 /// each entry saturated to the input bounds of the generated problem, a non-finite entry
@@ -102,7 +106,8 @@ pub fn applied(stage: Stage, u0: &[f64]) -> ([f64; 2], bool) {
         } else {
             0.0
         };
-        changed |= a != v;
+        let moved = (a - v).abs();
+        changed |= moved.is_nan() || moved > SATURATION_TOL;
         out[i] = a;
     }
     (out, changed)
@@ -327,7 +332,7 @@ pub fn markdown(summaries: &[LoopSummary], periods: usize) -> String {
     }
     let _ = writeln!(
         s,
-        "\nEach solver runs its own loop (its first control drives the model, so the states differ between solvers); the harness re-simulates every loop from the reported first controls (RK4, dt 0.1), each saturated to the input bounds (a non-finite one: 0) as every loop applies it (\"saturated\" counts the periods where that changed it), for the clearance (distance of the robot centre to the nearest obstacle disc, whose radius includes the robot and margin; \"in obstacle\" = more than 1e-6 m inside) and the final distance to the goal. Warm starts as in the warm step above."
+        "\nEach solver runs its own loop (its first control drives the model, so the states differ between solvers); the harness re-simulates every loop from the reported first controls (RK4, dt 0.1), each saturated to the input bounds (a non-finite one: 0) as every loop applies it (\"saturated\" counts the periods where that moved it by more than 1e-6), for the clearance (distance of the robot centre to the nearest obstacle disc, whose radius includes the robot and margin; \"in obstacle\" = more than 1e-6 m inside) and the final distance to the goal. Warm starts as in the warm step above."
     );
     s
 }

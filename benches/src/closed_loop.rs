@@ -192,35 +192,24 @@ fn clearance(inst: &Instance, x: &[f64; 3]) -> f64 {
         .fold(f64::INFINITY, f64::min)
 }
 
-/// The states `x_1 ..` of one loop: `x0` advanced by each period's applied control, in period
-/// order (the dock's slack does not enter the model).
+/// The states `x_1 ..` of one loop: `x0` advanced by each period's applied control with the
+/// generated model, in period order (the dock's slack does not enter the model).
 fn simulate(inst: &Instance, steps: &[&LoopStep]) -> Vec<[f64; 3]> {
+    let p = parameters(inst);
     let mut x = inst.x0;
     let mut states = Vec::with_capacity(steps.len());
     for s in steps {
         let ([v, w], _) = applied(inst.stage, &s.u0);
-        x = rk4(x, v, w);
+        let next = match inst.stage {
+            Stage::Approach => step::<Approach>(&x, &[v, w], &p),
+            Stage::Dock => step::<Dock>(&x, &[v, w, 0.0], &p),
+        };
+        x = next
+            .and_then(|n| <[f64; 3]>::try_from(n).ok())
+            .unwrap_or([f64::NAN; 3]);
         states.push(x);
     }
     states
-}
-
-/// One step of the reference model (`shared/bench/reference_problem.md`): RK4, `dt = 0.1`.
-/// The generated dynamics are the same function; this copy needs no problem type.
-fn rk4(x: [f64; 3], v: f64, w: f64) -> [f64; 3] {
-    const DT: f64 = 0.1;
-    let f = |z: [f64; 3]| [v * z[2].cos(), v * z[2].sin(), w];
-    let add =
-        |z: [f64; 3], k: [f64; 3], h: f64| [z[0] + h * k[0], z[1] + h * k[1], z[2] + h * k[2]];
-    let k1 = f(x);
-    let k2 = f(add(x, k1, DT / 2.0));
-    let k3 = f(add(x, k2, DT / 2.0));
-    let k4 = f(add(x, k3, DT));
-    let mut out = x;
-    for i in 0..3 {
-        out[i] += DT / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i]);
-    }
-    out
 }
 
 /// Summaries per stage and solver (table order), with the states re-simulated from each
@@ -332,7 +321,7 @@ pub fn markdown(summaries: &[LoopSummary], periods: usize) -> String {
     }
     let _ = writeln!(
         s,
-        "\nEach solver runs its own loop (its first control drives the model, so the states differ between solvers); the harness re-simulates every loop from the reported first controls (RK4, dt 0.1), each saturated to the input bounds (a non-finite one: 0) as every loop applies it (\"saturated\" counts the periods where that moved it by more than 1e-6), for the clearance (distance of the robot centre to the nearest obstacle disc, whose radius includes the robot and margin; \"in obstacle\" = more than 1e-6 m inside) and the final distance to the goal. Warm starts as in the warm step above."
+        "\nEach solver runs its own loop (its first control drives the model, so the states differ between solvers); the harness re-simulates every loop from the reported first controls (the generated RK4 model, dt 0.1), each saturated to the input bounds (a non-finite one: 0) as every loop applies it (\"saturated\" counts the periods where that moved it by more than 1e-6), for the clearance (distance of the robot centre to the nearest obstacle disc, whose radius includes the robot and margin; \"in obstacle\" = more than 1e-6 m inside) and the final distance to the goal. Warm starts as in the warm step above."
     );
     s
 }
@@ -344,21 +333,6 @@ mod tests {
     fn instance() -> Instance {
         let set = robot::instances::load(&robot::instances::reference_path()).expect("instances");
         set.instances[0].clone()
-    }
-
-    #[test]
-    fn the_harness_model_is_the_generated_one() {
-        let inst = instance();
-        let p = parameters(&inst);
-        let x = [0.3, -0.2, 0.7];
-        let generated = step::<Approach>(&x, &[0.8, -0.4], &p).expect("kernel");
-        let own = rk4(x, 0.8, -0.4);
-        for i in 0..3 {
-            assert!(
-                (generated[i] - own[i]).abs() < 1e-12,
-                "{generated:?} vs {own:?}"
-            );
-        }
     }
 
     #[test]

@@ -281,11 +281,12 @@ fn sqp_on_the_clarabel_qp_path_reaches_the_same_kkt_points() {
     );
 }
 
-/// Dock runs of one setting: the objective of every instance, SQP and QP iterations in all.
-fn dock_runs(settings: SqpSettings) -> (Vec<f64>, u32, u32) {
+/// Dock runs of one setting: the objective of every instance, and SQP iterations, QP iterations
+/// and QPs solved again with convexified blocks, in all.
+fn dock_runs(settings: SqpSettings) -> (Vec<f64>, u32, u32, u32) {
     let set = load(&reference_path()).expect("reference instances");
     let mut dock = Box::new(Sqp::<Dock, 40, 3, 3, 9, 0>::new(settings).unwrap());
-    let (mut sqp_iterations, mut qp_iterations) = (0, 0);
+    let (mut sqp_iterations, mut qp_iterations, mut resolves) = (0, 0, 0);
     let objectives = set
         .instances
         .iter()
@@ -295,10 +296,11 @@ fn dock_runs(settings: SqpSettings) -> (Vec<f64>, u32, u32) {
             let o = check(&mut dock, inst, &p);
             sqp_iterations += dock.info().iterations;
             qp_iterations += dock.info().qp_iterations;
+            resolves += dock.info().qp_resolves;
             o.objective
         })
         .collect();
-    (objectives, sqp_iterations, qp_iterations)
+    (objectives, sqp_iterations, qp_iterations, resolves)
 }
 
 /// Keeping the exact Hessian blocks whenever the QP is convex without them gives the SQP its
@@ -307,10 +309,17 @@ fn dock_runs(settings: SqpSettings) -> (Vec<f64>, u32, u32) {
 #[test]
 fn exact_blocks_and_inexact_early_qps_save_iterations_at_the_same_kkt_points() {
     let exact = SqpSettings::default().with_inexact_qp(0.0, 0.0);
-    let (objective_exact, sqp_exact, qp_exact) = dock_runs(exact);
-    let (objective_always, sqp_always, _) =
+    let (objective_exact, sqp_exact, qp_exact, resolves_exact) = dock_runs(exact);
+    let (objective_always, sqp_always, _, resolves_always) =
         dock_runs(exact.with_convexification(Convexification::Always));
-    let (objective_default, sqp_default, qp_default) = dock_runs(SqpSettings::default());
+    let (objective_default, sqp_default, qp_default, _) = dock_runs(SqpSettings::default());
+    // Convexifying first never solves a QP twice; trying the exact blocks first sometimes
+    // meets negative curvature and solves again, but not on most iterations.
+    assert_eq!(resolves_always, 0);
+    assert!(
+        resolves_exact > 0 && 2 * resolves_exact < sqp_exact,
+        "{resolves_exact} re-solves in {sqp_exact} iterations"
+    );
     for ((a, b), c) in objective_exact
         .iter()
         .zip(&objective_always)

@@ -118,6 +118,22 @@ pub struct Detection {
     pub person: bool,
 }
 
+impl From<ClusterDisc> for Detection {
+    /// The detection of a cluster's disc (`round` is not carried: a detection is used whatever
+    /// its shape).
+    fn from(d: ClusterDisc) -> Self {
+        Self {
+            centre: d.centre,
+            radius: d.radius,
+            points: d.points,
+            fit_radius: d.fit_radius,
+            centre_per_radius: d.centre_per_radius,
+            body_radius: d.body_radius,
+            person: d.person,
+        }
+    }
+}
+
 impl Detection {
     /// The centre for a body of radius `radius`.
     #[must_use]
@@ -304,15 +320,7 @@ pub fn detect(
         .iter()
         .filter(|c| c.len() >= params.min_points)
         .filter_map(|pts| disc_of(pts, pose, params))
-        .map(|d| Detection {
-            centre: d.centre,
-            radius: d.radius,
-            points: d.points,
-            fit_radius: d.fit_radius,
-            centre_per_radius: d.centre_per_radius,
-            body_radius: d.body_radius,
-            person: d.person,
-        })
+        .map(Detection::from)
         .collect()
 }
 
@@ -844,16 +852,7 @@ mod tests {
         // which the detection's sensitivity predicts
         let pts = scanned_disc([3.0, 0.0], 0.3, 8);
         let d = disc_of(&pts, &pose, &TrackerParams::default()).unwrap();
-        let c = Detection {
-            centre: d.centre,
-            radius: d.radius,
-            points: d.points,
-            fit_radius: d.fit_radius,
-            centre_per_radius: d.centre_per_radius,
-            body_radius: d.body_radius,
-            person: d.person,
-        }
-        .centre_for(0.3);
+        let c = Detection::from(d).centre_for(0.3);
         assert!((d.centre[0] - 3.0).abs() > 0.03, "{d:?}");
         assert!((c[0] - 3.0).hypot(c[1]) < 0.01, "{c:?}");
         // a flat face as wide as a person (the trolley seen end on) is no person
@@ -884,15 +883,7 @@ mod tests {
             let centre = [3.0, -1.5 + t];
             let pts = scanned_disc(centre, 0.3, u64::from(k));
             let d = disc_of(&pts, &pose, &params).unwrap();
-            let det = Detection {
-                centre: d.centre,
-                radius: d.radius,
-                points: d.points,
-                fit_radius: d.fit_radius,
-                centre_per_radius: d.centre_per_radius,
-                body_radius: d.body_radius,
-                person: d.person,
-            };
+            let det = Detection::from(d);
             tracker.update(t, &[det]);
             let tr = &tracker.tracks()[0];
             if t >= 1.0 {

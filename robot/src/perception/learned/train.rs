@@ -9,8 +9,8 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use super::nets::{
-    self, BOX_REF, DetectorNet, GRID_H, GRID_STRIDE, GRID_W, HEATMAP, KeypointNet, crop_to_heatmap,
-    decode_detections, decode_keypoints, spatial_softmax_loss,
+    self, BOX_REF, CropKeypoint, DetectorNet, GRID_H, GRID_STRIDE, GRID_W, HEATMAP, KeypointNet,
+    crop_to_heatmap, decode_detections, decode_keypoints, spatial_softmax_loss,
 };
 use super::{LearnedError, iou};
 use crate::noise::uniform;
@@ -440,6 +440,29 @@ pub struct KeypointMetrics {
     pub kept_mean_px: f64,
 }
 
+/// Runs `net` on `samples` in batches and calls `f(sample, j, prediction, error)` for every
+/// keypoint `j` inside its crop, with the error in crop pixels.
+fn for_each_keypoint_error(
+    net: &KeypointNet,
+    samples: &[KeypointSample],
+    mut f: impl FnMut(&KeypointSample, usize, &CropKeypoint, f64),
+) -> Result<(), LearnedError> {
+    let device = Device::Cpu;
+    for chunk in samples.chunks(32) {
+        let imgs: Vec<&Image> = chunk.iter().map(|s| &s.image).collect();
+        let kps = decode_keypoints(&net.forward(&nets::batch(&imgs, &device)?)?)?;
+        for (s, k) in chunk.iter().zip(&kps) {
+            for (j, kj) in k.iter().enumerate() {
+                if s.in_crop[j] {
+                    let e = (kj.xy[0] - s.keypoints[j][0]).hypot(kj.xy[1] - s.keypoints[j][1]);
+                    f(s, j, kj, e);
+                }
+            }
+        }
+    }
+    Ok(())
+}
+
 /// Evaluates the keypoint network on `samples`; the `kept_*` figures are over the keypoints
 /// whose confidence reaches `min_confidence` (the cut before PnP).
 ///
@@ -451,40 +474,29 @@ pub fn evaluate_keypoints(
     min_confidence: f64,
 ) -> Result<KeypointMetrics, LearnedError> {
     let (mut kept, mut kept_within, mut kept_sum) = (0usize, 0usize, 0.0);
-    let device = Device::Cpu;
     let mut m = KeypointMetrics::default();
     let (mut sum, mut within, mut vis_sum, mut vis_n, mut full) = (0.0, 0usize, 0.0, 0usize, 0.0);
     let mut conf = [(0.0, 0usize); 2];
-    for chunk in samples.chunks(32) {
-        let imgs: Vec<&Image> = chunk.iter().map(|s| &s.image).collect();
-        let kps = decode_keypoints(&net.forward(&nets::batch(&imgs, &device)?)?)?;
-        for (s, k) in chunk.iter().zip(&kps) {
-            for (j, kj) in k.iter().enumerate() {
-                if !s.in_crop[j] {
-                    continue;
-                }
-                let e = (kj.xy[0] - s.keypoints[j][0]).hypot(kj.xy[1] - s.keypoints[j][1]);
-                m.keypoints += 1;
-                sum += e;
-                full += e * s.crop.scale;
-                let near = usize::from(e > 3.0);
-                conf[near].0 += kj.confidence;
-                conf[near].1 += 1;
-                if e <= 3.0 {
-                    within += 1;
-                }
-                if kj.confidence >= min_confidence {
-                    kept += 1;
-                    kept_sum += e;
-                    kept_within += usize::from(e <= 3.0);
-                }
-                if s.visible[j] {
-                    vis_sum += e;
-                    vis_n += 1;
-                }
-            }
+    for_each_keypoint_error(net, samples, |s, j, kj, e| {
+        m.keypoints += 1;
+        sum += e;
+        full += e * s.crop.scale;
+        let near = usize::from(e > 3.0);
+        conf[near].0 += kj.confidence;
+        conf[near].1 += 1;
+        if e <= 3.0 {
+            within += 1;
         }
-    }
+        if kj.confidence >= min_confidence {
+            kept += 1;
+            kept_sum += e;
+            kept_within += usize::from(e <= 3.0);
+        }
+        if s.visible[j] {
+            vis_sum += e;
+            vis_n += 1;
+        }
+    })?;
     let n = m.keypoints.max(1) as f64;
     m.mean_px = sum / n;
     m.within_3px = within as f64 / n;
@@ -608,34 +620,23 @@ pub fn keypoint_breakdown(
     net: &KeypointNet,
     samples: &[KeypointSample],
 ) -> Result<KeypointBreakdown, LearnedError> {
-    let device = Device::Cpu;
     let mut b = KeypointBreakdown::default();
-    for chunk in samples.chunks(32) {
-        let imgs: Vec<&Image> = chunk.iter().map(|s| &s.image).collect();
-        let kps = decode_keypoints(&net.forward(&nets::batch(&imgs, &device)?)?)?;
-        for (s, k) in chunk.iter().zip(&kps) {
-            for (j, kj) in k.iter().enumerate() {
-                if !s.in_crop[j] {
-                    continue;
-                }
-                let e = (kj.xy[0] - s.keypoints[j][0]).hypot(kj.xy[1] - s.keypoints[j][1]);
-                b.all.add(e);
-                b.per_keypoint[j].add(e);
-                b.per_view[view_bin(s.view_yaw)].add(e);
-                let (group, gross) = if s.visible[j] {
-                    (&mut b.visible, &mut b.gross_visible)
-                } else {
-                    (&mut b.hidden, &mut b.gross_hidden)
-                };
-                group.add(e);
-                if e > 3.0 {
-                    classify_gross(j, kj.xy, &s.keypoints, &s.in_crop, gross);
-                    let per_view = &mut b.gross_per_view[view_bin(s.view_yaw)];
-                    classify_gross(j, kj.xy, &s.keypoints, &s.in_crop, per_view);
-                }
-            }
+    for_each_keypoint_error(net, samples, |s, j, kj, e| {
+        b.all.add(e);
+        b.per_keypoint[j].add(e);
+        b.per_view[view_bin(s.view_yaw)].add(e);
+        let (group, gross) = if s.visible[j] {
+            (&mut b.visible, &mut b.gross_visible)
+        } else {
+            (&mut b.hidden, &mut b.gross_hidden)
+        };
+        group.add(e);
+        if e > 3.0 {
+            classify_gross(j, kj.xy, &s.keypoints, &s.in_crop, gross);
+            let per_view = &mut b.gross_per_view[view_bin(s.view_yaw)];
+            classify_gross(j, kj.xy, &s.keypoints, &s.in_crop, per_view);
         }
-    }
+    })?;
     Ok(b)
 }
 

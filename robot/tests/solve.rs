@@ -101,7 +101,7 @@ fn median_and_quantiles() {
 }
 
 #[test]
-fn every_globalization_converges_and_unknown_names_are_rejected() {
+fn every_globalization_and_convexification_converges_and_unknown_names_are_rejected() {
     let dir = std::path::PathBuf::from(env!("CARGO_TARGET_TMPDIR"));
     let text = std::fs::read_to_string(reference_path()).unwrap();
     let mut json: serde_json::Value = serde_json::from_str(&text).unwrap();
@@ -116,20 +116,29 @@ fn every_globalization_converges_and_unknown_names_are_rejected() {
             .output()
             .unwrap()
     };
-    for g in ["filter", "merit", "full-step"] {
-        let run = solve(&["--globalization", g]);
+    for g in [
+        &["--globalization", "filter"][..],
+        &["--globalization", "merit"],
+        &["--globalization", "full-step"],
+        &["--convexify", "always"],
+    ] {
+        let run = solve(g);
         let stdout = String::from_utf8_lossy(&run.stdout);
         assert!(
             run.status.success(),
-            "{g}: {}",
+            "{g:?}: {}",
             String::from_utf8_lossy(&run.stderr)
         );
         assert!(
             stdout.contains("approach: converged 1/1") && stdout.contains("dock: converged 1/1"),
-            "{g}: {stdout}"
+            "{g:?}: {stdout}"
         );
     }
-    for (flag, value) in [("--globalization", "trust-region"), ("--hessian", "bfgs")] {
+    for (flag, value) in [
+        ("--globalization", "trust-region"),
+        ("--hessian", "bfgs"),
+        ("--convexify", "sometimes"),
+    ] {
         let run = solve(&[flag, value]);
         assert!(!run.status.success());
         let stderr = String::from_utf8_lossy(&run.stderr);

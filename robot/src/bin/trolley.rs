@@ -15,7 +15,7 @@ use robot::sim::scenario::Scenario;
 use robot::sim::{Metrics, SimConfig, Simulation};
 use robot::solve::{Horizon, SolveRecord, median, quantile, solve_instances, workspace_sizes};
 use runtime::qp::WarmStart;
-use runtime::sqp::{Globalization, HessianApproximation, SqpSettings};
+use runtime::sqp::{Convexification, Globalization, HessianApproximation, SqpSettings};
 
 /// `println!` for the command's output that ends the program quietly when stdout is closed
 /// (the output piped into `head`), where `println!` would panic, and with a message when
@@ -157,6 +157,10 @@ enum Command {
         /// search), `full-step` (none).
         #[arg(long, default_value = "filter")]
         globalization: String,
+        /// When the Hessian blocks are convexified: `when-needed` (the exact blocks are tried
+        /// first, a QP that fails with them is solved again convexified) or `always`.
+        #[arg(long, default_value = "when-needed")]
+        convexify: String,
         /// Start every QP cold instead of from the previous QP's solution.
         #[arg(long)]
         qp_cold: bool,
@@ -344,6 +348,7 @@ fn run(command: Command) -> Result<(), String> {
             repeats,
             hessian,
             globalization,
+            convexify,
             qp_cold,
         } => {
             let set = robot::instances::load(&instances).map_err(|e| e.to_string())?;
@@ -368,9 +373,19 @@ fn run(command: Command) -> Result<(), String> {
                     ));
                 }
             };
+            let convexification = match convexify.as_str() {
+                "when-needed" => Convexification::WhenNeeded,
+                "always" => Convexification::Always,
+                other => {
+                    return Err(format!(
+                        "unknown --convexify `{other}` (when-needed, always)"
+                    ));
+                }
+            };
             let mut settings = SqpSettings::default()
                 .with_hessian(hessian)
-                .with_globalization(globalization);
+                .with_globalization(globalization)
+                .with_convexification(convexification);
             if qp_cold {
                 settings = settings.with_qp_warm_start(WarmStart::Cold);
             }

@@ -72,6 +72,7 @@ fn output_size(kernel: &Kernel) -> Ident {
     match (&kernel.output, kernel.pattern_name) {
         (KernelOutput::Sparse(_), Some(pattern)) => format_ident!("NNZ_{}", pattern),
         _ if kernel.name == "dynamics" => ident("NX"),
+        _ if kernel.name == "stage_linearization" => ident("STAGE_LINEARIZATION_LEN"),
         _ if kernel.name.starts_with("terminal") => ident("NG_TERMINAL"),
         _ => ident("NG"),
     }
@@ -404,6 +405,13 @@ pub fn emit(ocp: &Ocp, config: &Config) -> Result<TokenStream, CodegenError> {
                     pub const #cols_name: [u16; #nnz_name] = #cols;
                 });
             }
+        }
+        if kernel.name == "stage_linearization" {
+            let len = Literal::usize_unsuffixed(kernel.output_len());
+            sparsity.push(quote! {
+                #[doc = " Number of values written by [`stage_linearization`]."]
+                pub const STAGE_LINEARIZATION_LEN: usize = #len;
+            });
         }
         let lowered = lower(&g, kernel)?;
         functions.push(

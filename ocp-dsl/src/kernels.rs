@@ -152,6 +152,18 @@ fn sparse_hessian(g: &mut ExprGraph, f: Id, wrt: &[SymbolId]) -> KernelOutput {
     KernelOutput::Sparse(SparseExprs::from_dense(g, &rows, wrt.len(), true))
 }
 
+/// The kernels whose outputs `stage_linearization` writes, in this order (all take the stage
+/// arguments; the Hessian also the multipliers and `sigma`).
+pub const STAGE_LINEARIZATION_PARTS: [&str; 7] = [
+    "dynamics",
+    "dynamics_jacobian",
+    "stage_cost",
+    "stage_cost_gradient",
+    "stage_constraints",
+    "stage_constraints_jacobian",
+    "stage_hessian_lagrangian",
+];
+
 /// Derives all kernels of `ocp`.
 pub(crate) fn derive(ocp: &Ocp) -> Vec<Kernel> {
     let graph = ocp.shared_graph().clone();
@@ -272,6 +284,31 @@ pub(crate) fn derive(ocp: &Ocp) -> Vec<Kernel> {
         scalars: vec![("sigma", sigma)],
         output: sparse_hessian(&mut g, lagrangian, &xu),
         pattern_name: Some("HESS_STAGE"),
+    });
+
+    // Everything the SQP evaluates at a stage in one iteration, in one kernel: the values,
+    // Jacobians and the Hessian share most of their subexpressions (the integrator's stages,
+    // their sines and cosines), which the DAG then computes once instead of once per kernel.
+    let linearization: Vec<Id> = STAGE_LINEARIZATION_PARTS
+        .iter()
+        .filter_map(|name| kernels.iter().find(|k| k.name == *name))
+        .flat_map(|k| k.output.exprs().iter().copied())
+        .collect();
+    kernels.push(Kernel {
+        name: "stage_linearization",
+        doc: format!(
+            "The outputs of `{}`, one after the other, computed in one pass that shares \
+             their common subexpressions.",
+            STAGE_LINEARIZATION_PARTS.join("`, `")
+        ),
+        args: kernels
+            .iter()
+            .find(|k| k.name == "stage_hessian_lagrangian")
+            .map(|k| k.args.clone())
+            .unwrap_or_default(),
+        scalars: vec![("sigma", sigma)],
+        output: KernelOutput::Dense(linearization),
+        pattern_name: None,
     });
 
     let scaled_terminal = g.mul(sigma_node, ocp.terminal_cost());

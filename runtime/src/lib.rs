@@ -17,4 +17,7 @@ pub mod qp;
 pub mod reference;
 pub mod sqp;
 
-pub use problem::{KernelError, OcpProblem, as_array, as_array_mut};
+pub use problem::{
+    KernelError, OcpProblem, StageLinearization, as_array, as_array_mut,
+    stage_linearization_by_parts,
+};

@@ -209,4 +209,117 @@ pub trait OcpProblem {
         sigma: f64,
         out: &mut [f64],
     ) -> Result<(), KernelError>;
+
+    /// Everything the SQP evaluates at a stage per iteration, one part after the other in the
+    /// layout of [`StageLinearization`]: `F`, the non-zeros of `dF/d[x; u]`, `l`, the non-zeros
+    /// of `dl/d[x; u]`, `g`, the non-zeros of `dg/d[x; u]` and those of the Hessian of the
+    /// Lagrangian. Generated problems compute it in one pass, sharing the subexpressions of
+    /// the parts; this default calls the separate kernels.
+    ///
+    /// # Errors
+    /// A slice of the wrong length; `out` must have [`StageLinearization::len`] entries.
+    fn stage_linearization(
+        x: &[f64],
+        u: &[f64],
+        p: &[f64],
+        lam_dynamics: &[f64],
+        lam_constraints: &[f64],
+        sigma: f64,
+        out: &mut [f64],
+    ) -> Result<(), KernelError> {
+        stage_linearization_by_parts::<Self>(x, u, p, lam_dynamics, lam_constraints, sigma, out)
+    }
+}
+
+/// [`OcpProblem::stage_linearization`] from the separate kernels of `P`, each writing its part
+/// of `out` in the layout of [`StageLinearization`] (the default of the method).
+///
+/// # Errors
+/// A slice of the wrong length.
+pub fn stage_linearization_by_parts<P: OcpProblem + ?Sized>(
+    x: &[f64],
+    u: &[f64],
+    p: &[f64],
+    lam_dynamics: &[f64],
+    lam_constraints: &[f64],
+    sigma: f64,
+    out: &mut [f64],
+) -> Result<(), KernelError> {
+    let layout = StageLinearization::of::<P>();
+    let expected = layout.len();
+    if out.len() != expected {
+        return Err(KernelError::Dimension {
+            argument: "out",
+            expected,
+            got: out.len(),
+        });
+    }
+    let (f, rest) = out.split_at_mut(layout.jac_dynamics.start);
+    let (jac_f, rest) = rest.split_at_mut(layout.jac_dynamics.len());
+    let (cost, rest) = rest.split_at_mut(1);
+    let (grad, rest) = rest.split_at_mut(layout.grad_cost.len());
+    let (g, rest) = rest.split_at_mut(layout.constraints.len());
+    let (jac_g, hess) = rest.split_at_mut(layout.jac_constraints.len());
+    P::dynamics(x, u, p, f)?;
+    P::dynamics_jacobian(x, u, p, jac_f)?;
+    cost[0] = P::stage_cost(x, u, p)?;
+    P::stage_cost_gradient(x, u, p, grad)?;
+    P::stage_constraints(x, u, p, g)?;
+    P::stage_constraints_jacobian(x, u, p, jac_g)?;
+    P::stage_hessian_lagrangian(x, u, p, lam_dynamics, lam_constraints, sigma, hess)
+}
+
+/// Where each part of [`OcpProblem::stage_linearization`]'s output lies.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct StageLinearization {
+    /// `F(x, u, p)`.
+    pub dynamics: core::ops::Range<usize>,
+    /// Non-zeros of `dF/d[x; u]`.
+    pub jac_dynamics: core::ops::Range<usize>,
+    /// The stage cost (one entry).
+    pub cost: usize,
+    /// Non-zeros of `dl/d[x; u]`.
+    pub grad_cost: core::ops::Range<usize>,
+    /// `g(x, u, p)`.
+    pub constraints: core::ops::Range<usize>,
+    /// Non-zeros of `dg/d[x; u]`.
+    pub jac_constraints: core::ops::Range<usize>,
+    /// Non-zeros of the Hessian of the Lagrangian.
+    pub hessian: core::ops::Range<usize>,
+}
+
+impl StageLinearization {
+    /// The layout of problem `P`, from its sizes and sparsity tables.
+    #[must_use]
+    pub fn of<P: OcpProblem + ?Sized>() -> Self {
+        let dynamics = 0..P::NX;
+        let jac_dynamics = dynamics.end..dynamics.end + P::JAC_DYNAMICS_ROWS.len();
+        let cost = jac_dynamics.end;
+        let grad_cost = cost + 1..cost + 1 + P::GRAD_STAGE_COST_ROWS.len();
+        let constraints = grad_cost.end..grad_cost.end + P::NG;
+        let jac_constraints =
+            constraints.end..constraints.end + P::JAC_STAGE_CONSTRAINTS_ROWS.len();
+        let hessian = jac_constraints.end..jac_constraints.end + P::HESS_STAGE_ROWS.len();
+        Self {
+            dynamics,
+            jac_dynamics,
+            cost,
+            grad_cost,
+            constraints,
+            jac_constraints,
+            hessian,
+        }
+    }
+
+    /// Length of the whole output.
+    #[must_use]
+    pub fn len(&self) -> usize {
+        self.hessian.end
+    }
+
+    /// Whether the output is empty (never, for a problem with states).
+    #[must_use]
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
 }

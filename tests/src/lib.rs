@@ -66,6 +66,15 @@ pub fn call_generated<P: OcpProblem>(
             pt.sigma,
             &mut out,
         )?,
+        "stage_linearization" => P::stage_linearization(
+            x,
+            u,
+            p,
+            &pt.lam_dynamics,
+            &pt.lam_constraints,
+            pt.sigma,
+            &mut out,
+        )?,
         "terminal_hessian_lagrangian" => {
             P::terminal_hessian_lagrangian(x, p, &pt.lam_terminal, pt.sigma, &mut out)?
         }

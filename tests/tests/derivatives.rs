@@ -7,7 +7,7 @@ mod trolley;
 
 use integration_tests::{Point, SplitMix, call_interpreted, check_generated_equals_interpreted};
 use ocp_dsl::{Kernel, Ocp};
-use runtime::{KernelError, OcpProblem};
+use runtime::{KernelError, OcpProblem, StageLinearization, stage_linearization_by_parts};
 
 const POINTS: usize = 100;
 
@@ -161,6 +161,46 @@ fn lagrangian_gradient(ocp: &Ocp, pt: &Point, terminal: bool) -> Vec<f64> {
     out
 }
 
+/// The fused `stage_linearization` writes what the separate generated kernels write, where
+/// [`StageLinearization`] says the solver reads it; a short output is an error.
+fn assert_linearization_is_the_separate_kernels<P: OcpProblem>(pt: &Point) {
+    let len = StageLinearization::of::<P>().len();
+    let (x, u, p) = (&pt.x[..], &pt.u[..], &pt.p[..]);
+    let (lam_f, lam_g) = (&pt.lam_dynamics[..], &pt.lam_constraints[..]);
+    let mut fused = vec![f64::NAN; len];
+    P::stage_linearization(x, u, p, lam_f, lam_g, pt.sigma, &mut fused).unwrap();
+    let mut parts = vec![f64::NAN; len];
+    stage_linearization_by_parts::<P>(x, u, p, lam_f, lam_g, pt.sigma, &mut parts).unwrap();
+    for (i, (f, s)) in fused.iter().zip(&parts).enumerate() {
+        let close = (f - s).abs() <= 1e-12 * (1.0 + s.abs());
+        assert!(
+            close,
+            "{}: stage_linearization[{i}] {f}, by parts {s}",
+            P::NAME
+        );
+    }
+    for wrong in [len - 1, len + 1] {
+        let mut out = vec![0.0; wrong];
+        let err = P::stage_linearization(x, u, p, lam_f, lam_g, pt.sigma, &mut out).unwrap_err();
+        assert!(matches!(
+            err,
+            KernelError::Dimension {
+                argument: "out",
+                ..
+            }
+        ));
+        let err = stage_linearization_by_parts::<P>(x, u, p, lam_f, lam_g, pt.sigma, &mut out)
+            .unwrap_err();
+        assert!(matches!(
+            err,
+            KernelError::Dimension {
+                argument: "out",
+                ..
+            }
+        ));
+    }
+}
+
 fn check_problem<P: OcpProblem>(ocp: &Ocp, seed: u64) {
     assert_eq!(P::NAME, ocp.name());
     assert_eq!(
@@ -178,6 +218,7 @@ fn check_problem<P: OcpProblem>(ocp: &Ocp, seed: u64) {
     for _ in 0..POINTS {
         let pt = random_point(&mut rng, ocp);
         worst = worst.max(check_generated_equals_interpreted::<P>(ocp, &pt));
+        assert_linearization_is_the_separate_kernels::<P>(&pt);
         // first derivatives against differences of values
         for (jac, value, ncols) in [
             ("dynamics_jacobian", "dynamics", nxu),

@@ -47,14 +47,15 @@ pub mod regularize;
 
 use core::marker::PhantomData;
 
-use crate::OcpProblem;
 use crate::linalg::all_finite_slice;
 use crate::qp::{OcpQp, QpBackend, QpSettings, QpSettingsError, QpSolver, QpStatus, WarmStart};
+use crate::{OcpProblem, StageLinearization};
 use globalization::{Filter, FilterStep, MeritTerms, merit_terms};
 use regularize::{Block, BlockGroups, EigenFix, MAX_BLOCK, convexify};
 
-/// Capacity (number of `f64`) of the scratch buffers that receive the sparse kernel outputs;
-/// every `*_ROWS` table of the problem and `NG`, `NGN` must fit ([`Sqp::new`] checks).
+/// Capacity (number of `f64`) of the scratch buffers that receive the kernel outputs; every
+/// `*_ROWS` table of the problem, `NG`, `NGN` and the whole output of
+/// [`OcpProblem::stage_linearization`] must fit ([`Sqp::new`] checks).
 pub const KERNEL_CAPACITY: usize = 512;
 
 /// Largest [`SqpSettings::nonmonotone_memory`].
@@ -279,12 +280,17 @@ pub struct SqpSettings {
     /// Default [`WarmStart::PrimalDual`]: about 40 % fewer interior-point iterations than cold on
     /// the reference instances, with the same SQP iterates.
     pub qp_warm_start: WarmStart,
+    /// Iteration limit of a warm-started QP. A warm start that needs more iterations than
+    /// this is far from the QP's solution (typically after the active set changed); the QP is
+    /// then solved again from a cold start, which takes about 11 iterations on the approach
+    /// instances, instead of running on to [`QpSettings::max_iter`].
+    pub qp_warm_max_iter: u32,
 }
 
 impl SqpSettings {
     /// Defaults: 200 iterations, no time limit, tolerances `1e-6`, exact Hessian with
-    /// projection to `1e-8`, l1 merit line search, warm-started QPs, QP tolerances `1e-9` (complementarity
-    /// `1e-11`).
+    /// projection to `1e-8`, filter line search, warm-started QPs (at most 30 iterations, then
+    /// cold), QP tolerances `1e-9` (complementarity `1e-11`).
     #[must_use]
     pub const fn default() -> Self {
         Self {
@@ -310,9 +316,10 @@ impl SqpSettings {
                 .with_tol_comp(1e-11)
                 .with_max_iter(100),
             qp_tol_factor: 1e-2,
-            qp_tol_max: 1e-4,
+            qp_tol_max: 1e-3,
             reuse_qp_solution: true,
             qp_warm_start: WarmStart::PrimalDual,
+            qp_warm_max_iter: 30,
         }
     }
 
@@ -411,19 +418,27 @@ impl SqpSettings {
         self
     }
 
+    /// Sets [`SqpSettings::qp_warm_max_iter`].
+    #[must_use]
+    pub const fn with_qp_warm_max_iter(mut self, max_iter: u32) -> Self {
+        self.qp_warm_max_iter = max_iter;
+        self
+    }
+
     /// Checks every field (and the QP settings).
     ///
     /// # Errors
     /// The first field out of range.
     pub fn validate(&self) -> Result<(), SqpError> {
         let positive = |v: f64| v.is_finite() && v > 0.0;
-        let checks: [(bool, &'static str, &'static str); 14] = [
+        let checks: [(bool, &'static str, &'static str); 15] = [
             (
                 self.nonmonotone_memory >= 1 && self.nonmonotone_memory <= NONMONOTONE_CAPACITY,
                 "nonmonotone_memory",
                 "in 1..=NONMONOTONE_CAPACITY",
             ),
             (self.max_iter > 0, "max_iter", "> 0"),
+            (self.qp_warm_max_iter > 0, "qp_warm_max_iter", "> 0"),
             (
                 self.max_time > 0.0 && !self.max_time.is_nan(),
                 "max_time",
@@ -769,6 +784,8 @@ pub struct Sqp<
     settings: SqpSettings,
     qp: OcpQp<N, NX, NU, NG, NGN>,
     qp_solver: Q,
+    /// The QP settings of the current iteration (see [`Sqp::set_qp_settings`]).
+    qp_settings: QpSettings,
     iterate: SqpIterate<N, NX, NU, NG, NGN>,
     best: SqpIterate<N, NX, NU, NG, NGN>,
     trial_x: [[f64; NX]; N],
@@ -828,7 +845,13 @@ impl<
                 capacity: MAX_BLOCK,
             });
         }
-        for (what, len) in [("NG", NG), ("NG_TERMINAL", NGN), ("NX", NX), ("NU", NU)] {
+        for (what, len) in [
+            ("NG", NG),
+            ("NG_TERMINAL", NGN),
+            ("NX", NX),
+            ("NU", NU),
+            ("stage_linearization", StageLinearization::of::<P>().len()),
+        ] {
             if len > KERNEL_CAPACITY {
                 return Err(SqpError::Capacity {
                     what,
@@ -908,6 +931,7 @@ impl<
             settings,
             qp: OcpQp::new(),
             qp_solver,
+            qp_settings: settings.qp,
             iterate: SqpIterate::new(),
             best: SqpIterate::new(),
             trial_x: [[0.0; NX]; N],
@@ -956,6 +980,7 @@ impl<
         self.qp_solver
             .set_settings(settings.qp)
             .map_err(SqpError::QpSettings)?;
+        self.qp_settings = settings.qp;
         self.settings = settings;
         Ok(())
     }
@@ -1106,9 +1131,7 @@ impl<
             let exact_first = self.exact_blocks_first();
             self.set_qp_settings(err, exact_first);
             let mut qp_status = if exact_first {
-                let status = self.qp_solver.solve(&self.qp, qp_start);
-                self.info.qp_iterations += self.qp_solver.info().iterations;
-                status
+                self.solve_qp_once(qp_start)
             } else {
                 self.convexify_qp();
                 self.solve_qp(qp_start)
@@ -1314,11 +1337,29 @@ impl<
     /// Solves the QP from `start`, adding its iterations to the info; a warm start that went
     /// wrong (short of an infeasibility certificate) is retried from the cold start.
     fn solve_qp(&mut self, start: WarmStart) -> QpStatus {
-        let mut status = self.qp_solver.solve(&self.qp, start);
-        self.info.qp_iterations += self.qp_solver.info().iterations;
+        let mut status = self.solve_qp_once(start);
         if start != WarmStart::Cold && !status.is_solved() && !status.is_infeasible() {
-            status = self.qp_solver.solve(&self.qp, WarmStart::Cold);
-            self.info.qp_iterations += self.qp_solver.info().iterations;
+            status = self.solve_qp_once(WarmStart::Cold);
+        }
+        status
+    }
+
+    /// One QP solve from `start`, a warm one limited to [`SqpSettings::qp_warm_max_iter`]
+    /// iterations.
+    fn solve_qp_once(&mut self, start: WarmStart) -> QpStatus {
+        let settings = self.qp_settings;
+        let capped = start != WarmStart::Cold && self.settings.qp_warm_max_iter < settings.max_iter;
+        if capped {
+            // Valid settings with a smaller positive limit stay valid.
+            let _ = self.qp_solver.set_settings(QpSettings {
+                max_iter: self.settings.qp_warm_max_iter,
+                ..settings
+            });
+        }
+        let status = self.qp_solver.solve(&self.qp, start);
+        self.info.qp_iterations += self.qp_solver.info().iterations;
+        if capped {
+            let _ = self.qp_solver.set_settings(settings);
         }
         status
     }
@@ -1648,6 +1689,7 @@ impl<
         }
         // The settings were validated with `qp`; loosened tolerances stay valid.
         let _ = self.qp_solver.set_settings(q);
+        self.qp_settings = q;
     }
 
     /// Whether the next QP is tried with the unmodified Hessian blocks first.
@@ -1666,6 +1708,7 @@ impl<
         let zero_gn = [0.0; NGN];
         let mut objective = 0.0;
         let mut finite = true;
+        let layout = StageLinearization::of::<P>();
         let buf = &mut self.scratch;
         let it = &self.iterate;
         for k in 0..N {
@@ -1674,33 +1717,37 @@ impl<
             let uk = &it.u[k];
             let next = it.x.get(k + 1).unwrap_or(&it.x_n);
 
+            // Values, Jacobians and the Hessian of the Lagrangian in one kernel call.
+            let out = buf.get_mut(..layout.len()).ok_or(SqpStatus::InvalidInput)?;
+            if gauss_newton {
+                P::stage_linearization(xk, uk, p, &zero_x, &zero_g, 1.0, out)
+            } else {
+                P::stage_linearization(xk, uk, p, &it.pi[k], &it.nu_g[k], 1.0, out)
+            }
+            .map_err(kernel)?;
+            let out = &*out;
+
             // Dynamics and Jacobian.
-            let mut f = [0.0; NX];
-            P::dynamics(xk, uk, p, &mut f).map_err(kernel)?;
+            let f = &out[layout.dynamics.clone()];
             for i in 0..NX {
                 st.b[i] = f[i] - next[i];
             }
-            let jac = buf
-                .get_mut(..P::JAC_DYNAMICS_ROWS.len())
-                .ok_or(SqpStatus::InvalidInput)?;
-            P::dynamics_jacobian(xk, uk, p, jac).map_err(kernel)?;
             scatter_stage_jacobian(
                 P::JAC_DYNAMICS_ROWS,
                 P::JAC_DYNAMICS_COLS,
-                jac,
+                &out[layout.jac_dynamics.clone()],
                 &mut st.A,
                 &mut st.B,
             );
 
             // Cost and gradient.
-            objective += P::stage_cost(xk, uk, p).map_err(kernel)?;
-            let grad = buf
-                .get_mut(..P::GRAD_STAGE_COST_ROWS.len())
-                .ok_or(SqpStatus::InvalidInput)?;
-            P::stage_cost_gradient(xk, uk, p, grad).map_err(kernel)?;
+            objective += out[layout.cost];
             st.q = [0.0; NX];
             st.r = [0.0; NU];
-            for (&r, &v) in P::GRAD_STAGE_COST_ROWS.iter().zip(grad.iter()) {
+            for (&r, &v) in P::GRAD_STAGE_COST_ROWS
+                .iter()
+                .zip(&out[layout.grad_cost.clone()])
+            {
                 let r = usize::from(r);
                 if r < NX {
                     st.q[r] = v;
@@ -1710,20 +1757,15 @@ impl<
             }
 
             // Constraints and Jacobian.
-            let mut g = [0.0; NG];
-            P::stage_constraints(xk, uk, p, &mut g).map_err(kernel)?;
+            let g = &out[layout.constraints.clone()];
             for i in 0..NG {
                 st.g_lb[i] = P::G_LB[i] - g[i];
                 st.g_ub[i] = P::G_UB[i] - g[i];
             }
-            let jac = buf
-                .get_mut(..P::JAC_STAGE_CONSTRAINTS_ROWS.len())
-                .ok_or(SqpStatus::InvalidInput)?;
-            P::stage_constraints_jacobian(xk, uk, p, jac).map_err(kernel)?;
             scatter_stage_jacobian(
                 P::JAC_STAGE_CONSTRAINTS_ROWS,
                 P::JAC_STAGE_CONSTRAINTS_COLS,
-                jac,
+                &out[layout.jac_constraints.clone()],
                 &mut st.C,
                 &mut st.D,
             );
@@ -1738,16 +1780,8 @@ impl<
                 st.x_ub[i] = P::X_UB[i] - xk[i];
             }
 
-            // Hessian of the Lagrangian, convexified.
-            let hess = buf
-                .get_mut(..P::HESS_STAGE_ROWS.len())
-                .ok_or(SqpStatus::InvalidInput)?;
-            if gauss_newton {
-                P::stage_hessian_lagrangian(xk, uk, p, &zero_x, &zero_g, 1.0, hess)
-            } else {
-                P::stage_hessian_lagrangian(xk, uk, p, &it.pi[k], &it.nu_g[k], 1.0, hess)
-            }
-            .map_err(kernel)?;
+            // Hessian of the Lagrangian (convexified later, see `convexify_qp`).
+            let hess = &out[layout.hessian.clone()];
             let mut h: Block = [[0.0; MAX_BLOCK]; MAX_BLOCK];
             for ((&r, &c), &v) in P::HESS_STAGE_ROWS
                 .iter()

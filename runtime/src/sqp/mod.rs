@@ -1216,6 +1216,9 @@ impl<
         match self.linearize(p) {
             Ok(()) => {
                 self.convexify_qp();
+                // The QP tolerances of `SqpSettings::qp`, not those a previous full solve left
+                // loosened: the real-time iteration takes this QP's step in full.
+                self.set_qp_settings(0.0, false);
                 self.prepared = true;
                 SqpStatus::Unsolved
             }

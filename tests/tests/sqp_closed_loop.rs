@@ -112,6 +112,9 @@ fn run<P: OcpProblem, const NU: usize, const NG: usize>(
     s
 }
 
+/// Every fifth instance of each stage, and approach-004 and -038, whose loops lost convergence
+/// in some periods when the early QPs were solved to 1e-3 instead of 1e-4 (`compare
+/// --closed-loop 80`, 2026-12-15).
 fn instances() -> Vec<Instance> {
     let set = load(&reference_path()).expect("reference instances");
     let pick = |stage: Stage| {
@@ -121,7 +124,15 @@ fn instances() -> Vec<Instance> {
             .step_by(5)
             .cloned()
     };
-    pick(Stage::Approach).chain(pick(Stage::Dock)).collect()
+    let hard = set
+        .instances
+        .iter()
+        .filter(|i| i.name == "approach-004" || i.name == "approach-038")
+        .cloned();
+    pick(Stage::Approach)
+        .chain(hard)
+        .chain(pick(Stage::Dock))
+        .collect()
 }
 
 /// Runs every instance and checks the statuses and the progress; returns the interior-point
@@ -130,7 +141,7 @@ fn closed_loop(rti: bool, settings: SqpSettings) -> u32 {
     let mut approach = Box::new(Sqp::<Approach, 40, 3, 2, 8, 0>::new(settings).unwrap());
     let mut dock = Box::new(Sqp::<Dock, 40, 3, 3, 9, 0>::new(settings).unwrap());
     let list = instances();
-    assert_eq!(list.len(), 8);
+    assert_eq!(list.len(), 10);
     let mut qp_iterations = 0;
     for inst in &list {
         let s = match inst.stage {
@@ -144,12 +155,10 @@ fn closed_loop(rti: bool, settings: SqpSettings) -> u32 {
             }
         };
         println!("{} rti={rti}: {s:?}", inst.name);
-        assert!(
-            s.converged * 10 >= STEPS * 9,
+        assert_eq!(
+            s.converged, STEPS,
             "{}: only {} of {STEPS} steps ended normally: {:?}",
-            inst.name,
-            s.converged,
-            s.other
+            inst.name, s.converged, s.other
         );
         assert!(
             s.final_distance < s.start_distance,
@@ -167,12 +176,13 @@ fn mpc_with_shifted_warm_start_stays_out_of_obstacles() {
 }
 
 /// The QP of each real-time iteration starts from the previous one's solution, shifted with
-/// the trajectory (measured: 4361 interior-point iterations over the 8 x 80 steps, 5758 with
+/// the trajectory (measured: 6187 interior-point iterations over the 10 x 80 steps, 8044 with
 /// every QP started cold).
 #[test]
 fn real_time_iterations_stay_out_of_obstacles_with_warm_started_qps() {
     let settings = SqpSettings::default().with_max_iter(50);
     let warm = closed_loop(true, settings);
     let cold = closed_loop(true, settings.with_reuse_qp_solution(false));
+    println!("interior-point iterations: {warm} warm-started, {cold} cold");
     assert!(10 * warm <= 9 * cold, "{warm} vs {cold} QP iterations");
 }

@@ -316,7 +316,7 @@ impl SqpSettings {
                 .with_tol_comp(1e-11)
                 .with_max_iter(100),
             qp_tol_factor: 1e-2,
-            qp_tol_max: 1e-3,
+            qp_tol_max: 1e-4,
             reuse_qp_solution: true,
             qp_warm_start: WarmStart::PrimalDual,
             qp_warm_max_iter: 30,

@@ -244,6 +244,18 @@ class Problem:
         }
 
 
+def finite_or_null(value):
+    """`value` with every non-finite float (a failed solve's objective or controls) as None,
+    which the harness reads as `null`."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: finite_or_null(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [finite_or_null(v) for v in value]
+    return value
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--instances", required=True)
@@ -282,12 +294,14 @@ def main():
                   file=sys.stderr)
     for r in records:
         del r["w"], r["lam_x"], r["lam_g"]
-    out = {"solver": f"CasADi {ca.__version__} + IPOPT", "N": n, "records": records, "loop": loop}
+    out = finite_or_null({"solver": f"CasADi {ca.__version__} + IPOPT", "N": n, "records": records,
+                          "loop": loop})
+    # allow_nan=False: the output is strict JSON, never `NaN` or `Infinity`.
     if args.json:
         with open(args.json, "w") as fh:
-            json.dump(out, fh)
+            json.dump(out, fh, allow_nan=False)
     else:
-        json.dump(out, sys.stdout)
+        json.dump(out, sys.stdout, allow_nan=False)
 
 
 if __name__ == "__main__":

@@ -146,10 +146,11 @@ struct IpoptRecord {
     status: String,
     success: bool,
     iterations: u32,
-    objective: f64,
+    /// `null` when IPOPT ended at a non-finite point, like the entries below.
+    objective: Option<f64>,
     solve_time_us: f64,
-    u: Vec<Vec<f64>>,
-    slack: Vec<f64>,
+    u: Vec<Vec<Option<f64>>>,
+    slack: Vec<Option<f64>>,
 }
 
 fn read_json<T: for<'de> Deserialize<'de>>(path: &Path) -> Result<T, CompareError> {
@@ -192,6 +193,11 @@ pub fn run_ipopt(
         "casadi_ipopt.py",
     )?;
     let file: IpoptFile = read_json(out_json)?;
+    Ok(ipopt_results(file))
+}
+
+/// The records and closed-loop periods of IPOPT's output.
+fn ipopt_results(file: IpoptFile) -> (Vec<Record>, Vec<LoopStep>) {
     let steps = file
         .periods
         .into_iter()
@@ -205,9 +211,11 @@ pub fn run_ipopt(
                 r.u.iter()
                     .enumerate()
                     .map(|(k, u)| {
-                        let mut v = u.clone();
-                        if let Some(&s) = r.slack.get(k) {
-                            v.push(s);
+                        // A non-finite control replays as NaN, which the evaluation counts
+                        // as an infinite violation.
+                        let mut v: Vec<f64> = u.iter().map(|c| c.unwrap_or(f64::NAN)).collect();
+                        if let Some(s) = r.slack.get(k) {
+                            v.push(s.unwrap_or(f64::NAN));
                         }
                         v
                     })
@@ -222,7 +230,7 @@ pub fn run_ipopt(
                 iterations: r.iterations,
                 inner_iterations: None,
                 solve_time_us: r.solve_time_us,
-                reported_objective: Some(r.objective),
+                reported_objective: r.objective,
                 objective: f64::NAN,
                 max_violation: f64::INFINITY,
                 gap: None,
@@ -230,7 +238,7 @@ pub fn run_ipopt(
             }
         })
         .collect();
-    Ok((records, steps))
+    (records, steps)
 }
 
 #[derive(Deserialize)]
@@ -388,4 +396,30 @@ pub fn run_open(
         });
     }
     Ok((records, steps))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn ipopt_output_with_non_finite_entries_as_null_is_read_as_a_failed_solve() {
+        // What `casadi_ipopt.py` writes for a solve that ended at NaN (`finite_or_null`).
+        let text = r#"{"solver": "CasADi + IPOPT", "N": 2, "records": [
+            {"name": "dock-001", "stage": "dock", "mode": "cold", "status": "Invalid_Number_Detected",
+             "success": false, "iterations": 3, "objective": null, "solve_time_us": 12.5,
+             "u": [[0.1, null], [null, 0.2]], "slack": [null, 0.0]}],
+            "loop": [{"name": "dock-001", "stage": "dock", "t": 0, "status": "x", "success": false,
+                      "iterations": 1, "solve_time_us": 3.0, "u0": [null, 0.5]}]}"#;
+        let file: IpoptFile = serde_json::from_str(text).unwrap();
+        let (records, steps) = ipopt_results(file);
+        assert_eq!(records.len(), 1);
+        let r = &records[0];
+        assert!(!r.success);
+        assert_eq!(r.reported_objective, None);
+        assert_eq!(r.u[0][0], 0.1);
+        assert!(r.u[0][1].is_nan() && r.u[1][0].is_nan() && r.u[0][2].is_nan());
+        assert_eq!(r.u[1][2], 0.0);
+        assert_eq!(steps.len(), 1);
+    }
 }

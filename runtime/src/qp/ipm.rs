@@ -99,15 +99,8 @@ pub(crate) struct StageWork<const NX: usize, const NU: usize, const NG: usize> {
     pub ub: IneqWork<NU>,
     pub xb: IneqWork<NX>,
     pub g: IneqWork<NG>,
-    /// `C x + D u` of the iterate: computed when a solve starts, then moved with every step
-    /// (`+ alpha dvg`), which spares the products in every iteration's residuals.
+    /// `C x + D u`.
     pub vg: [f64; NG],
-    /// `C dx + D du` of the step.
-    pub dvg: [f64; NG],
-    /// `A x + B u` of the iterate, kept like `vg`.
-    pub ax_bu: [f64; NX],
-    /// `A dx + B du` of the step.
-    pub dax_bu: [f64; NX],
     /// Stationarity residuals.
     pub r_x: [f64; NX],
     pub r_u: [f64; NU],
@@ -141,9 +134,6 @@ impl<const NX: usize, const NU: usize, const NG: usize> StageWork<NX, NU, NG> {
             xb: IneqWork::new(),
             g: IneqWork::new(),
             vg: [0.0; NG],
-            dvg: [0.0; NG],
-            ax_bu: [0.0; NX],
-            dax_bu: [0.0; NX],
             r_x: [0.0; NX],
             r_u: [0.0; NU],
             r_dyn: [0.0; NX],
@@ -168,10 +158,7 @@ impl<const NX: usize, const NU: usize, const NG: usize> StageWork<NX, NU, NG> {
 pub(crate) struct TermWork<const NX: usize, const NGN: usize> {
     pub xb: IneqWork<NX>,
     pub g: IneqWork<NGN>,
-    /// `C_N x_N`, kept like [`StageWork::vg`].
     pub vg: [f64; NGN],
-    /// `C_N dx_N`.
-    pub dvg: [f64; NGN],
     pub r_x: [f64; NX],
     pub gx: [f64; NX],
     pub dx: [f64; NX],
@@ -217,7 +204,7 @@ impl Summary {
 
 /// Riccati-based primal-dual interior-point solver for [`OcpQp`], with all storage inline.
 ///
-/// `size_of::<QpSolver<40, 3, 3, 9, 0>>()` (the dock QP) is 152 552 bytes (measured by the
+/// `size_of::<QpSolver<40, 3, 3, 9, 0>>()` (the dock QP) is 147 752 bytes (measured by the
 /// test `workspace_sizes_are_documented`), of which [`QpIterate`] is 27 024. [`QpSolver::new`]
 /// returns it by value: on a small stack, build it once into a `static` or a long-lived frame.
 ///
@@ -256,7 +243,6 @@ impl<const N: usize, const NX: usize, const NU: usize, const NG: usize, const NG
                     xb: IneqWork::new(),
                     g: IneqWork::new(),
                     vg: [0.0; NGN],
-                    dvg: [0.0; NGN],
                     r_x: [0.0; NX],
                     gx: [0.0; NX],
                     dx: [0.0; NX],
@@ -508,11 +494,6 @@ impl<const N: usize, const NX: usize, const NU: usize, const NG: usize, const NG
             let mut vg = [0.0; NG];
             gemv_add(&st.C, x, &mut vg);
             gemv_add(&st.D, u, &mut vg);
-            w.vg = vg;
-            let mut ax_bu = [0.0; NX];
-            gemv_add(&st.A, x, &mut ax_bu);
-            gemv_add(&st.B, u, &mut ax_bu);
-            w.ax_bu = ax_bu;
             if warm {
                 w.ub.init_warm(&mut it.u_bounds[k], u, floor);
                 w.xb.init_warm(&mut it.x_bounds[k], x, floor);
@@ -527,7 +508,6 @@ impl<const N: usize, const NX: usize, const NU: usize, const NG: usize, const NG
         let w = &mut self.work.term;
         let mut vg = [0.0; NGN];
         gemv_add(&t.C, &it.x_n, &mut vg);
-        w.vg = vg;
         if warm {
             w.xb.init_warm(&mut it.x_n_bounds, &it.x_n, floor);
             w.g.init_warm(&mut it.g_n, &vg, floor);
@@ -572,10 +552,14 @@ impl<const N: usize, const NX: usize, const NU: usize, const NG: usize, const NG
             let st = &qp.stages[k];
             let w = &mut self.work.stages[k];
             let (x, u, pi) = (&it.x[k], &it.u[k], &it.pi[k]);
+            let mut vg = [0.0; NG];
+            gemv_add(&st.C, x, &mut vg);
+            gemv_add(&st.D, u, &mut vg);
+            w.vg = vg;
             let blocks = [
                 w.ub.residuals(&it.u_bounds[k], u),
                 w.xb.residuals(&it.x_bounds[k], x),
-                w.g.residuals(&it.g[k], &w.vg),
+                w.g.residuals(&it.g[k], &vg),
             ];
             for b in blocks {
                 s.absorb(b);
@@ -625,8 +609,10 @@ impl<const N: usize, const NX: usize, const NU: usize, const NG: usize, const NG
             // Dynamics A x + B u + b - x_next, and the certificate value.
             let x_next = it.x.get(k + 1).unwrap_or(&it.x_n);
             let mut rd = st.b;
+            gemv_add(&st.A, x, &mut rd);
+            gemv_add(&st.B, u, &mut rd);
             for i in 0..NX {
-                rd[i] += w.ax_bu[i] - x_next[i];
+                rd[i] -= x_next[i];
             }
             s.eq = s.eq.max(norm_inf(&rd));
             w.r_dyn = rd;
@@ -635,9 +621,12 @@ impl<const N: usize, const NX: usize, const NU: usize, const NG: usize, const NG
         let t = &qp.terminal;
         let w = &mut self.work.term;
         let x = &it.x_n;
+        let mut vg = [0.0; NGN];
+        gemv_add(&t.C, x, &mut vg);
+        w.vg = vg;
         for b in [
             w.xb.residuals(&it.x_n_bounds, x),
-            w.g.residuals(&it.g_n, &w.vg),
+            w.g.residuals(&it.g_n, &vg),
         ] {
             s.absorb(b);
         }
@@ -740,13 +729,7 @@ impl<const N: usize, const NX: usize, const NU: usize, const NG: usize, const NG
     fn update(&mut self, alpha: f64) {
         let it = &mut self.iterate;
         for k in 0..N {
-            let w = &mut self.work.stages[k];
-            for i in 0..NG {
-                w.vg[i] += alpha * w.dvg[i];
-            }
-            for i in 0..NX {
-                w.ax_bu[i] += alpha * w.dax_bu[i];
-            }
+            let w = &self.work.stages[k];
             if k > 0 {
                 for i in 0..NX {
                     it.x[k][i] += alpha * w.dx[i];
@@ -762,10 +745,7 @@ impl<const N: usize, const NX: usize, const NU: usize, const NG: usize, const NG
             w.xb.update(&mut it.x_bounds[k], alpha);
             w.g.update(&mut it.g[k], alpha);
         }
-        let w = &mut self.work.term;
-        for i in 0..NGN {
-            w.vg[i] += alpha * w.dvg[i];
-        }
+        let w = &self.work.term;
         for i in 0..NX {
             it.x_n[i] += alpha * w.dx[i];
         }

@@ -248,7 +248,6 @@ pub(crate) fn solve<
             for i in 0..NX {
                 sw.dx[i] += dx[i];
                 sw.dpi[i] += dpi[i];
-                sw.dax_bu[i] += dxn[i] - sw.e[i];
             }
             for i in 0..NU {
                 sw.du[i] += du[i];
@@ -257,9 +256,6 @@ pub(crate) fn solve<
             sw.dx = dx;
             sw.du = du;
             sw.dpi = dpi;
-            for i in 0..NX {
-                sw.dax_bu[i] = dxn[i] - sw.e[i];
-            }
         }
         // Slack and multiplier steps of this stage.
         let (tdx, tdu) = (sw.dx, sw.du);
@@ -271,7 +267,6 @@ pub(crate) fn solve<
             sw.xb.recover(&it.x_bounds[k], &tdx, &mut stats);
         }
         sw.g.recover(&it.g[k], &dv, &mut stats);
-        sw.dvg = dv;
         stats.d_norm = stats.d_norm.max(norm_inf(&tdx)).max(norm_inf(&tdu));
         dx = dxn;
     }
@@ -288,7 +283,6 @@ pub(crate) fn solve<
     gemv_add(&t.C, &tdx, &mut dv);
     tw.xb.recover(&it.x_n_bounds, &tdx, &mut stats);
     tw.g.recover(&it.g_n, &dv, &mut stats);
-    tw.dvg = dv;
     stats.d_norm = stats.d_norm.max(norm_inf(&tdx));
     stats
 }

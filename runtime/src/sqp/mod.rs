@@ -1813,7 +1813,7 @@ impl<
             }
             finite &= all_finite_slice(&st.b) && all_finite_slice(&st.q) && all_finite_slice(&st.r);
             finite &=
-                all_finite_slice(&g) && (0..NX + NU).all(|i| all_finite_slice(&h[i][..NX + NU]));
+                all_finite_slice(g) && (0..NX + NU).all(|i| all_finite_slice(&h[i][..NX + NU]));
             finite &= st.A.iter().chain(st.C.iter()).all(|r| all_finite_slice(r));
             finite &= st.B.iter().chain(st.D.iter()).all(|r| all_finite_slice(r));
         }

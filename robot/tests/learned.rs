@@ -1,7 +1,7 @@
 //! The shipped networks on small fixed held-out sets (CI never trains), and bad inputs.
 #![cfg(feature = "learned")]
 
-use robot::perception::PinholeCamera;
+use robot::perception::camera::{BoundingBox, Keypoint, KeypointFrame};
 use robot::perception::learned::candle_core::Device;
 use robot::perception::learned::train::{
     HELD_OUT_SEED, detector_samples, evaluate_detector, evaluate_keypoints, keypoint_samples,
@@ -14,6 +14,7 @@ use robot::perception::model::{PlanarPose, SensorMount};
 use robot::perception::render::{
     CROP_MARGIN, DETECTOR_VIEWPORT, Image, Scene, SceneSampler, crop_viewport,
 };
+use robot::perception::{MonoConfig, MonoEstimator, PinholeCamera};
 
 // Regression floors a little below the shipped networks' level on these small fixed sets
 // (measured: 2.35 px mean (1.92 px visible) and 87.5 % within 3 px over 144 keypoints, recall
@@ -42,7 +43,13 @@ fn shipped_keypoint_network_holds_its_held_out_level() {
         ..SceneSampler::default()
     };
     let set = keypoint_samples(&sampler, HELD_OUT_SEED, 24, true, 2);
-    let m = evaluate_keypoints(&chain.keypoints, &set, chain.config.min_keypoint).unwrap();
+    let m = evaluate_keypoints(
+        &chain.keypoints,
+        &set,
+        chain.config.min_keypoint,
+        chain.config.flip_test,
+    )
+    .unwrap();
     assert!(m.keypoints >= 100, "{m:?}");
     assert!(m.mean_px <= KP_MEAN_PX, "{m:?}");
     assert!(m.within_3px >= KP_WITHIN_3PX, "{m:?}");
@@ -207,4 +214,121 @@ fn images_of_the_wrong_size_are_an_error() {
         .keypoints_in(&Image::new(160, 96), &DETECTOR_VIEWPORT)
         .unwrap_err();
     assert!(matches!(err, LearnedError::Input(_)), "{err}");
+}
+
+#[test]
+fn the_test_time_flip_is_mirror_symmetric() {
+    // averaging a crop's heatmaps with those of its mirror image makes the prediction
+    // equivariant: the mirrored crop gives the mirrored keypoints, left and right swapped
+    use robot::perception::learned::nets::{FLIP_PARTNER, batch, predict_keypoints};
+    let chain = LearnedChain::shipped().unwrap();
+    let scene = SceneSampler {
+        range: [3.0, 6.0],
+        empty_rate: 0.0,
+        ..SceneSampler::default()
+    }
+    .sample(HELD_OUT_SEED + 5);
+    let crop = crop_viewport(&scene.annotate().bbox.unwrap(), CROP_MARGIN);
+    let image = scene.render(&crop, crop.samples(2));
+    let mirror = image.flipped();
+    let both = batch(&[&image, &mirror], &Device::Cpu).unwrap();
+    let kps = predict_keypoints(&chain.keypoints, &both, true).unwrap();
+    let size = image.width as f64;
+    for (k, &p) in FLIP_PARTNER.iter().enumerate() {
+        let (a, b) = (kps[0][k], kps[1][p]);
+        assert!(
+            (a.xy[0] - (size - b.xy[0])).abs() < 1e-3,
+            "{k}: {a:?} {b:?}"
+        );
+        assert!((a.xy[1] - b.xy[1]).abs() < 1e-3, "{k}: {a:?} {b:?}");
+        assert!(
+            (a.confidence - b.confidence).abs() < 1e-4,
+            "{k}: {a:?} {b:?}"
+        );
+    }
+    // without the flip the network alone is not exactly symmetric
+    let plain = predict_keypoints(&chain.keypoints, &both, false).unwrap();
+    let asym = FLIP_PARTNER
+        .iter()
+        .enumerate()
+        .map(|(k, &p)| (plain[0][k].xy[0] - (size - plain[1][p].xy[0])).abs())
+        .fold(0.0, f64::max);
+    assert!(asym > 1e-3, "{asym}");
+}
+
+/// The frame of exactly projected keypoints and the true box of a trolley at `(x, y, theta)`.
+fn exact_frame(x: f64, y: f64, theta: f64) -> (PlanarPose, KeypointFrame) {
+    let look = SceneSampler::default().sample(11).look;
+    let trolley = PlanarPose::new(SensorMount::CAMERA.x + x, y, theta);
+    let ann = Scene::new(
+        Some(trolley),
+        look,
+        Vec::new(),
+        PinholeCamera::REFERENCE,
+        SensorMount::CAMERA,
+        1,
+    )
+    .annotate();
+    let frame = KeypointFrame {
+        bbox: ann.bbox.unwrap(),
+        keypoints: std::array::from_fn(|k| {
+            ann.in_image[k].then_some(Keypoint {
+                uv: ann.keypoints[k],
+                confidence: 1.0,
+            })
+        }),
+    };
+    (trolley, frame)
+}
+
+#[test]
+fn the_pose_estimator_noise_model_grows_with_the_crop() {
+    let mut chain = LearnedChain::shipped().unwrap();
+    chain.config.crop_sigma = 1.0;
+    let defaults = MonoConfig::default();
+    // far: a small crop (at most 64 full-image px: one full px per crop px) keeps the defaults
+    let (_, far) = exact_frame(9.5, 0.0, 0.0);
+    let scale = crop_viewport(&far.bbox, chain.config.crop_margin).scale;
+    assert!(scale < 2.0, "{scale}");
+    assert_eq!(chain.mono_config(&far), defaults);
+    // near: the noise and the inlier threshold in full-image px are the crop's scale times
+    // the crop px
+    let (_, near) = exact_frame(3.0, 0.0, 0.0);
+    let scale = crop_viewport(&near.bbox, chain.config.crop_margin).scale;
+    assert!(scale > 3.0, "{scale}");
+    let cfg = chain.mono_config(&near);
+    assert!((cfg.pixel_sigma - scale).abs() < 1e-9, "{cfg:?}");
+    assert!(
+        (cfg.robust.inlier_threshold_px - 4.0 * scale).abs() < 1e-9,
+        "{cfg:?}"
+    );
+    chain.config.crop_sigma = 0.0;
+    assert_eq!(chain.mono_config(&near), defaults);
+}
+
+#[test]
+fn an_estimate_that_does_not_explain_the_detected_box_is_rejected() {
+    let mut chain = LearnedChain::shipped().unwrap();
+    chain.config.min_box_iou = 0.5;
+    let mono = MonoEstimator::new(
+        PinholeCamera::REFERENCE,
+        SensorMount::CAMERA,
+        MonoConfig::default(),
+    );
+    let (truth, frame) = exact_frame(5.0, 0.4, 0.7);
+    let est = chain.estimate(&mono, &frame).unwrap();
+    assert!(est.trolley.distance(&truth) < 0.01, "{:?}", est.trolley);
+    // the same keypoints with a box elsewhere (a wrong pose would project there)
+    let w = frame.bbox.width();
+    let shifted = KeypointFrame {
+        bbox: BoundingBox {
+            u_min: frame.bbox.u_min + w,
+            u_max: frame.bbox.u_max + w,
+            ..frame.bbox
+        },
+        ..frame
+    };
+    assert!(chain.estimate(&mono, &shifted).is_none());
+    chain.config.min_box_iou = 0.0;
+    assert!(chain.estimate(&mono, &shifted).is_some());
 }

@@ -134,6 +134,21 @@ enum Command {
         /// (default: the shipped `KEYPOINT_THRESHOLD`).
         #[arg(long)]
         min_keypoint: Option<f64>,
+        /// Run the keypoint network without the test-time flip (the crop alone, not averaged
+        /// with its mirror image).
+        #[arg(long)]
+        no_flip_test: bool,
+        /// Directory of the learned chain's weights (default: the shipped `robot/weights`).
+        #[arg(long)]
+        weights: Option<PathBuf>,
+        /// The learned keypoints' noise in crop pixels for the pose estimator (0: the fixed
+        /// full-image defaults; default: the shipped `CROP_SIGMA`).
+        #[arg(long)]
+        crop_sigma: Option<f64>,
+        /// Reject a learned estimate whose projected box overlaps the detected one less than
+        /// this IoU (0: accept all; default: the shipped `MIN_BOX_IOU`).
+        #[arg(long)]
+        min_box_iou: Option<f64>,
     },
     /// Solve every instance of an instance file (the format of `shared/bench/instances.json`)
     /// with the generated NMPC solvers from the reference cold start.
@@ -294,7 +309,23 @@ fn run(command: Command) -> Result<(), String> {
             dump,
             learned_trials,
             min_keypoint,
+            no_flip_test,
+            weights,
+            crop_sigma,
+            min_box_iou,
         } => {
+            if let Some(b) = min_box_iou
+                && !(0.0..=1.0).contains(&b)
+            {
+                return Err(format!("--min-box-iou must be in [0, 1], got {b}"));
+            }
+            if let Some(c) = crop_sigma
+                && !(c.is_finite() && c >= 0.0)
+            {
+                return Err(format!(
+                    "--crop-sigma must be a non-negative number, got {c}"
+                ));
+            }
             if let Some(k) = min_keypoint
                 && !(0.0..=1.0).contains(&k)
             {
@@ -322,10 +353,24 @@ fn run(command: Command) -> Result<(), String> {
             print_perception(&report);
             #[cfg(feature = "learned")]
             if learned_trials > 0 {
-                print_learned(seed, learned_trials, min_keypoint)?;
+                print_learned(
+                    seed,
+                    learned_trials,
+                    min_keypoint,
+                    !no_flip_test,
+                    weights.as_deref(),
+                    crop_sigma,
+                    min_box_iou,
+                )?;
             }
             #[cfg(not(feature = "learned"))]
-            let _ = (learned_trials, min_keypoint);
+            let _ = (
+                learned_trials,
+                min_keypoint,
+                no_flip_test,
+                weights,
+                crop_sigma,
+            );
             if let Some(path) = json {
                 let text = serde_json::to_string_pretty(&report).map_err(|e| e.to_string())?;
                 fs::write(&path, text).map_err(|e| format!("{}: {e}", path.display()))?;
@@ -674,10 +719,29 @@ fn progress_bar(len: u64, template: &str) -> indicatif::ProgressBar {
 }
 
 #[cfg(feature = "learned")]
-fn print_learned(seed: u64, trials: usize, min_keypoint: Option<f64>) -> Result<(), String> {
+fn print_learned(
+    seed: u64,
+    trials: usize,
+    min_keypoint: Option<f64>,
+    flip_test: bool,
+    weights: Option<&std::path::Path>,
+    crop_sigma: Option<f64>,
+    min_box_iou: Option<f64>,
+) -> Result<(), String> {
     use robot::perception::learned::{LearnedChain, eval::compare_sources, train};
     use robot::perception::render::SceneSampler;
-    let mut chain = LearnedChain::shipped().map_err(|e| e.to_string())?;
+    let mut chain = match weights {
+        Some(dir) => LearnedChain::load(dir, Default::default()),
+        None => LearnedChain::shipped(),
+    }
+    .map_err(|e| e.to_string())?;
+    chain.config.flip_test = flip_test;
+    if let Some(c) = crop_sigma {
+        chain.config.crop_sigma = c;
+    }
+    if let Some(b) = min_box_iou {
+        chain.config.min_box_iou = b;
+    }
     if let Some(k) = min_keypoint {
         chain.config.min_keypoint = k;
     }
@@ -695,8 +759,13 @@ fn print_learned(seed: u64, trials: usize, min_keypoint: Option<f64>) -> Result<
         ..SceneSampler::default()
     };
     let kp_set = train::keypoint_samples(&kp_sampler, train::HELD_OUT_SEED, trials, true, 2);
-    let kp = train::evaluate_keypoints(&chain.keypoints, &kp_set, chain.config.min_keypoint)
-        .map_err(|e| e.to_string())?;
+    let kp = train::evaluate_keypoints(
+        &chain.keypoints,
+        &kp_set,
+        chain.config.min_keypoint,
+        chain.config.flip_test,
+    )
+    .map_err(|e| e.to_string())?;
     say!();
     say!(
         "LEARNED, held-out synthetic sets of {trials} | detector recall@IoU0.5 (1-8 m) {:.3} over {} images, mean IoU {:.3}, false positives {:.3} over {} empty images",
@@ -707,7 +776,8 @@ fn print_learned(seed: u64, trials: usize, min_keypoint: Option<f64>) -> Result<
         det.empties
     );
     say!(
-        " keypoints (crops 64x64): mean error {:.2} px, {:.1} % within 3 px, visible only {:.2} px, {:.1} full-image px over {} keypoints; confidence >= {}: {:.1} % kept, {:.2} px, {:.1} % within 3 px",
+        " keypoints (crops 64x64{}): mean error {:.2} px, {:.1} % within 3 px, visible only {:.2} px, {:.1} full-image px over {} keypoints; confidence >= {}: {:.1} % kept, {:.2} px, {:.1} % within 3 px",
+        if flip_test { ", test-time flip" } else { "" },
         kp.mean_px,
         100.0 * kp.within_3px,
         kp.mean_visible_px,
@@ -735,7 +805,8 @@ fn print_learned(seed: u64, trials: usize, min_keypoint: Option<f64>) -> Result<
             ))
             .collect::<String>()
     );
-    let kb = train::keypoint_breakdown(&chain.keypoints, &kp_set).map_err(|e| e.to_string())?;
+    let kb = train::keypoint_breakdown(&chain.keypoints, &kp_set, chain.config.flip_test)
+        .map_err(|e| e.to_string())?;
     let cell = |e: &train::ErrorStats| {
         format!(
             "{:.2} px / {:.1} % ({})",
@@ -790,6 +861,17 @@ fn print_learned(seed: u64, trials: usize, min_keypoint: Option<f64>) -> Result<
             } else {
                 String::new()
             }
+        );
+        say!(
+            "   yaw error > {} rad: {} (turned by about pi: {}); per view yaw of the truth:{}",
+            robot::perception::learned::eval::GROSS_YAW,
+            s.gross_yaw,
+            s.flipped_yaw,
+            s.gross_per_view
+                .iter()
+                .enumerate()
+                .map(|(i, n)| format!(" {}°: {n}", i * 360 / train::VIEW_BINS))
+                .collect::<String>()
         );
     }
     Ok(())

@@ -1013,63 +1013,7 @@ impl Scene {
                 }
             }
         }
-        // the amodal box: points on every solid part of the trolley and the mesh corners
-        let mut pts: Vec<Point3<f64>> = Vec::new();
-        let model = trolley_primitives(self.look.metal);
-        for prim in &model {
-            match prim.shape {
-                Shape::Capsule { a, b, r } => {
-                    for e in [a, b] {
-                        for d in [
-                            Vector3::x(),
-                            -Vector3::x(),
-                            Vector3::y(),
-                            -Vector3::y(),
-                            Vector3::z(),
-                            -Vector3::z(),
-                        ] {
-                            pts.push(Point3::from(e + d * r));
-                        }
-                    }
-                }
-                Shape::Disc { c, r, .. } => {
-                    for a in 0..12 {
-                        let th = a as f64 * std::f64::consts::TAU / 12.0;
-                        pts.push(Point3::from(c + Vector3::new(th.cos(), 0.0, th.sin()) * r));
-                    }
-                }
-                Shape::Mesh { o, e1, e2, .. } => {
-                    for p in [o, o + e1, o + e2, o + e1 + e2] {
-                        pts.push(Point3::from(p));
-                    }
-                }
-                Shape::Cuboid { .. } => {}
-            }
-        }
-        let (mut u0, mut v0, mut u1, mut v1) = (f64::MAX, f64::MAX, f64::MIN, f64::MIN);
-        for p in &pts {
-            let pc = iso * p;
-            if pc.z < 0.05 {
-                continue;
-            }
-            if let Ok(uv) = self.camera.project(&pc) {
-                u0 = u0.min(uv[0]);
-                v0 = v0.min(uv[1]);
-                u1 = u1.max(uv[0]);
-                v1 = v1.max(uv[1]);
-            }
-        }
-        let (u0, v0) = (u0.max(0.0), v0.max(0.0));
-        let (u1, v1) = (u1.min(self.camera.width), v1.min(self.camera.height));
-        // in view: at least 4 px by 4 px of it inside the image
-        if u1 - u0 >= 4.0 && v1 - v0 >= 4.0 {
-            ann.bbox = Some(BoundingBox {
-                u_min: u0,
-                v_min: v0,
-                u_max: u1,
-                v_max: v1,
-            });
-        }
+        ann.bbox = trolley_box(&self.camera, &iso);
         ann
     }
 
@@ -1112,6 +1056,74 @@ impl Scene {
         }
         best
     }
+}
+
+/// The amodal box of the trolley at `camera_from_trolley` (points on every solid part and the
+/// mesh corners, projected), clipped to the image; `None` when less than 4 x 4 px of it lies
+/// inside.
+#[must_use]
+pub fn trolley_box(
+    camera: &PinholeCamera,
+    camera_from_trolley: &Isometry3<f64>,
+) -> Option<BoundingBox> {
+    let iso = camera_from_trolley;
+    let mut pts: Vec<Point3<f64>> = Vec::new();
+    let model = trolley_primitives([0.5; 3]);
+    for prim in &model {
+        match prim.shape {
+            Shape::Capsule { a, b, r } => {
+                for e in [a, b] {
+                    for d in [
+                        Vector3::x(),
+                        -Vector3::x(),
+                        Vector3::y(),
+                        -Vector3::y(),
+                        Vector3::z(),
+                        -Vector3::z(),
+                    ] {
+                        pts.push(Point3::from(e + d * r));
+                    }
+                }
+            }
+            Shape::Disc { c, r, .. } => {
+                for a in 0..12 {
+                    let th = a as f64 * std::f64::consts::TAU / 12.0;
+                    pts.push(Point3::from(c + Vector3::new(th.cos(), 0.0, th.sin()) * r));
+                }
+            }
+            Shape::Mesh { o, e1, e2, .. } => {
+                for p in [o, o + e1, o + e2, o + e1 + e2] {
+                    pts.push(Point3::from(p));
+                }
+            }
+            Shape::Cuboid { .. } => {}
+        }
+    }
+    let (mut u0, mut v0, mut u1, mut v1) = (f64::MAX, f64::MAX, f64::MIN, f64::MIN);
+    for p in &pts {
+        let pc = iso * p;
+        if pc.z < 0.05 {
+            continue;
+        }
+        if let Ok(uv) = camera.project(&pc) {
+            u0 = u0.min(uv[0]);
+            v0 = v0.min(uv[1]);
+            u1 = u1.max(uv[0]);
+            v1 = v1.max(uv[1]);
+        }
+    }
+    let (u0, v0) = (u0.max(0.0), v0.max(0.0));
+    let (u1, v1) = (u1.min(camera.width), v1.min(camera.height));
+    // in view: at least 4 px by 4 px of it inside the image
+    if u1 - u0 >= 4.0 && v1 - v0 >= 4.0 {
+        return Some(BoundingBox {
+            u_min: u0,
+            v_min: v0,
+            u_max: u1,
+            v_max: v1,
+        });
+    }
+    None
 }
 
 fn segment_point_distance(p: &Vector3<f64>, a: &Vector3<f64>, b: &Vector3<f64>) -> f64 {

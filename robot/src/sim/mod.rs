@@ -436,7 +436,7 @@ impl Simulation {
                 self.metrics.seed ^ self.camera_frames.wrapping_mul(0x9e37_79b9_7f4a_7c15),
             );
             let frame = source.observe(&scene)?;
-            let est = self.mono.estimate(&frame).ok()?;
+            let est = source.chain().estimate(&self.mono, &frame)?;
             return Some(est.in_world(loc));
         }
         let obs = self

@@ -2,7 +2,7 @@
 
 use serde::Serialize;
 
-use super::{LearnedChain, LearnedError};
+use super::{LearnedChain, LearnedError, train};
 use crate::perception::camera::{KeypointNoise, SimulatedKeypoints};
 use crate::perception::mono::{MonoConfig, MonoEstimator};
 use crate::perception::render::SceneSampler;
@@ -29,9 +29,23 @@ pub struct ChainStats {
     /// Mean wall time per frame (ms): rendering excluded for the learned source, whose
     /// detector + keypoint inference alone is timed.
     pub mean_ms: f64,
+    /// Estimates with a yaw error above [`GROSS_YAW`].
+    pub gross_yaw: usize,
+    /// Of those, the ones turned by about π (yaw error above π - [`GROSS_YAW`]): front and back
+    /// swapped.
+    pub flipped_yaw: usize,
+    /// Estimates with a yaw error above [`GROSS_YAW`] per view-yaw sector of the truth
+    /// ([`train::view_bin`]: 0 the back, 4 the front).
+    pub gross_per_view: [usize; train::VIEW_BINS],
 }
 
-fn stats(name: &str, trials: usize, errs: &mut [(f64, f64, usize)], ms: f64) -> ChainStats {
+/// A yaw error above this (rad) is a gross one.
+pub const GROSS_YAW: f64 = 0.3;
+
+/// One estimate's position error (m), yaw error (rad), keypoints used and the true view yaw.
+type Err4 = (f64, f64, usize, f64);
+
+fn stats(name: &str, trials: usize, errs: &mut [Err4], ms: f64) -> ChainStats {
     let n = errs.len();
     let median = |v: &mut Vec<f64>| {
         v.sort_by(f64::total_cmp);
@@ -49,6 +63,16 @@ fn stats(name: &str, trials: usize, errs: &mut [(f64, f64, usize)], ms: f64) -> 
         median_yaw: median(&mut yaw),
         mean_keypoints: errs.iter().map(|e| e.2 as f64).sum::<f64>() / n.max(1) as f64,
         mean_ms: ms,
+        gross_yaw: errs.iter().filter(|e| e.1 > GROSS_YAW).count(),
+        flipped_yaw: errs
+            .iter()
+            .filter(|e| e.1 > std::f64::consts::PI - GROSS_YAW)
+            .count(),
+        gross_per_view: std::array::from_fn(|b| {
+            errs.iter()
+                .filter(|e| e.1 > GROSS_YAW && train::view_bin(e.3) == b)
+                .count()
+        }),
     }
 }
 
@@ -85,6 +109,7 @@ pub fn compare_sources(
     for i in 0..trials as u64 {
         let scene = sampler.sample(seed.wrapping_mul(1_000_003).wrapping_add(i));
         let Some(truth) = scene.trolley else { continue };
+        let view = train::view_yaw_of(&scene);
         let small = scene.render(&super::DETECTOR_VIEWPORT, chain.config.detector_samples);
         let t0 = std::time::Instant::now();
         let det = chain.detect(&small)?;
@@ -107,12 +132,13 @@ pub fn compare_sources(
         }
         infer_s += t0.elapsed().as_secs_f64();
         if let Some(f) = frame
-            && let Ok(e) = mono.estimate(&f)
+            && let Some(e) = chain.estimate(&mono, &f)
         {
             learned.push((
                 e.trolley.distance(&truth),
                 e.trolley.heading_error(&truth),
                 e.used.iter().filter(|u| **u).count(),
+                view,
             ));
         }
         let cam = crate::perception::SensorMount::CAMERA.camera_from_trolley(&truth);
@@ -123,6 +149,7 @@ pub fn compare_sources(
                 e.trolley.distance(&truth),
                 e.trolley.heading_error(&truth),
                 e.used.iter().filter(|u| **u).count(),
+                view,
             ));
         }
     }

@@ -23,9 +23,10 @@ use thiserror::Error;
 
 use super::camera::{BoundingBox, Keypoint, KeypointFrame, KeypointSource};
 use super::model::KEYPOINT_COUNT;
+use super::mono::{MonoConfig, MonoEstimate, MonoEstimator};
 pub use super::render::{CROP_MARGIN, DETECTOR_VIEWPORT, crop_viewport};
-use super::render::{Image, Scene, Viewport};
-use nets::{DetectorNet, KeypointNet, decode_detections, decode_keypoints};
+use super::render::{Image, Scene, Viewport, trolley_box};
+use nets::{DetectorNet, KeypointNet, decode_detections, predict_keypoints};
 
 /// Errors of the learned chain.
 #[derive(Debug, Error)]
@@ -119,6 +120,10 @@ pub const DETECTION_THRESHOLD: f64 = 0.51;
 /// PnP.
 pub const KEYPOINT_THRESHOLD: f64 = 0.35;
 
+/// Whether the chain runs the keypoint network with the test-time flip by default (see
+/// [`nets::keypoint_probabilities`]).
+pub const FLIP_TEST: bool = true;
+
 /// Settings of the learned chain.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct ChainConfig {
@@ -132,7 +137,23 @@ pub struct ChainConfig {
     pub crop_samples: usize,
     /// Rays per axis and detector pixel.
     pub detector_samples: usize,
+    /// Average the keypoint heatmaps of the crop and of its mirror image (left/right keypoints
+    /// swapped back).
+    pub flip_test: bool,
+    /// Expected keypoint noise in crop pixels (per coordinate): the pose estimator's noise model
+    /// and inlier threshold scale with the crop ([`LearnedChain::mono_config`]); 0 keeps
+    /// [`MonoConfig::default`]'s fixed full-image pixels.
+    pub crop_sigma: f64,
+    /// An estimate whose projected box overlaps the detected one less than this (IoU) is
+    /// rejected ([`LearnedChain::estimate`]); 0 accepts every estimate.
+    pub min_box_iou: f64,
 }
+
+/// The shipped chain's [`ChainConfig::min_box_iou`].
+pub const MIN_BOX_IOU: f64 = 0.5;
+
+/// The shipped chain's keypoint noise (crop px per coordinate) for the pose estimator.
+pub const CROP_SIGMA: f64 = 0.0;
 
 impl Default for ChainConfig {
     fn default() -> Self {
@@ -142,6 +163,9 @@ impl Default for ChainConfig {
             crop_margin: CROP_MARGIN,
             crop_samples: 2,
             detector_samples: 2,
+            flip_test: FLIP_TEST,
+            crop_sigma: CROP_SIGMA,
+            min_box_iou: MIN_BOX_IOU,
         }
     }
 }
@@ -205,6 +229,46 @@ impl LearnedChain {
         Self::load(&shipped_weights_dir(), ChainConfig::default())
     }
 
+    /// The pose estimator's settings for a frame of this chain: the learned keypoints' error is
+    /// about constant in crop pixels, so in full-image pixels it grows with the crop's scale
+    /// (side / 64, from the frame's box and the crop margin). The noise model is
+    /// `crop_sigma` crop px and the inlier threshold 4 times that, never below the defaults
+    /// (2 px and 8 px, made for the geometric keypoints' fixed noise).
+    #[must_use]
+    pub fn mono_config(&self, frame: &KeypointFrame) -> MonoConfig {
+        let mut cfg = MonoConfig::default();
+        if self.config.crop_sigma > 0.0 {
+            let scale = crop_viewport(&frame.bbox, self.config.crop_margin).scale;
+            let sigma = self.config.crop_sigma * scale;
+            let base = cfg.robust.inlier_threshold_px / cfg.pixel_sigma;
+            cfg.pixel_sigma = cfg.pixel_sigma.max(sigma);
+            cfg.robust.inlier_threshold_px = cfg.robust.inlier_threshold_px.max(base * sigma);
+        }
+        cfg
+    }
+
+    /// The pose of a frame of this chain: `mono` with [`LearnedChain::mono_config`], and the
+    /// check that the estimated trolley's projected box (the reference camera's, as rendered)
+    /// overlaps the detected box by at least `min_box_iou`. A pose that explains the keypoints
+    /// but not the trolley's outline (a wrong keypoint accepted, the trolley turned) is `None`,
+    /// as is a failed estimate.
+    #[must_use]
+    pub fn estimate(&self, mono: &MonoEstimator, frame: &KeypointFrame) -> Option<MonoEstimate> {
+        let mono = MonoEstimator {
+            config: self.mono_config(frame),
+            ..*mono
+        };
+        let est = mono.estimate(frame).ok()?;
+        if self.config.min_box_iou > 0.0 {
+            let projected =
+                trolley_box(&super::PinholeCamera::REFERENCE, &est.camera_from_trolley)?;
+            if iou(&projected, &frame.bbox) < self.config.min_box_iou {
+                return None;
+            }
+        }
+        Some(est)
+    }
+
     /// Runs the detector on a 160 x 96 downsampled image.
     ///
     /// # Errors
@@ -243,8 +307,7 @@ impl LearnedChain {
             )));
         }
         let x = nets::batch(&[image], &self.device)?;
-        let out = self.keypoints.forward(&x)?;
-        let kps = decode_keypoints(&out)?
+        let kps = predict_keypoints(&self.keypoints, &x, self.config.flip_test)?
             .into_iter()
             .next()
             .ok_or_else(|| LearnedError::Input("no output".into()))?;

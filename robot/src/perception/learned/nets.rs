@@ -320,7 +320,63 @@ pub fn crop_to_heatmap(c: f64) -> f64 {
 pub fn decode_keypoints(
     logits: &Tensor,
 ) -> Result<Vec<[CropKeypoint; KEYPOINT_COUNT]>, LearnedError> {
-    let probs = candle_nn::ops::softmax_last_dim(&logits.flatten_from(2)?)?;
+    decode_probabilities(&candle_nn::ops::softmax_last_dim(&logits.flatten_from(2)?)?)
+}
+
+/// The heatmap distributions `[B, 6, 32 * 32]` of the crops `x` `[B, 3, 64, 64]`. With
+/// `flip_test` (test-time flip, as the stacked-hourglass paper evaluates) the network also sees
+/// each crop mirrored; that heatmap, mirrored back with the left/right keypoints swapped, is
+/// averaged with the first.
+///
+/// # Errors
+/// A candle error (wrong input shape).
+pub fn keypoint_probabilities(
+    net: &KeypointNet,
+    x: &Tensor,
+    flip_test: bool,
+) -> candle_core::Result<Tensor> {
+    if !flip_test {
+        return candle_nn::ops::softmax_last_dim(&net.forward(x)?.flatten_from(2)?);
+    }
+    let b = x.dim(0)?;
+    let both = Tensor::cat(&[x, &x.flip(&[3])?], 0)?;
+    let logits = net.forward(&both)?;
+    let (_, k, h, w) = logits.dims4()?;
+    let probs =
+        candle_nn::ops::softmax_last_dim(&logits.flatten_from(2)?)?.reshape((2 * b, k, h, w))?;
+    let partner: Vec<u32> = FLIP_PARTNER.iter().map(|&p| p as u32).collect();
+    let partner = Tensor::new(partner.as_slice(), x.device())?;
+    let mirrored = probs
+        .narrow(0, b, b)?
+        .flip(&[3])?
+        .index_select(&partner, 1)?;
+    ((probs.narrow(0, 0, b)? + mirrored)? * 0.5)?.flatten_from(2)
+}
+
+/// Runs `net` on the crops `x` `[B, 3, 64, 64]` (with the test-time flip when `flip_test`, see
+/// [`keypoint_probabilities`]) and decodes the keypoints.
+///
+/// # Errors
+/// A candle error (wrong input shape).
+pub fn predict_keypoints(
+    net: &KeypointNet,
+    x: &Tensor,
+    flip_test: bool,
+) -> Result<Vec<[CropKeypoint; KEYPOINT_COUNT]>, LearnedError> {
+    decode_probabilities(&keypoint_probabilities(net, x, flip_test)?)
+}
+
+/// Left/right partner of each keypoint (for the horizontal flip): the model's rear-left/right,
+/// front-left/right and handle-left/right pairs, mirrored in the trolley's plane of symmetry.
+pub const FLIP_PARTNER: [usize; KEYPOINT_COUNT] = [1, 0, 3, 2, 5, 4];
+
+/// Decodes heatmap distributions `[B, 6, 32 * 32]` as [`decode_keypoints`] does.
+///
+/// # Errors
+/// A candle error (wrong shape).
+pub fn decode_probabilities(
+    probs: &Tensor,
+) -> Result<Vec<[CropKeypoint; KEYPOINT_COUNT]>, LearnedError> {
     let v: Vec<Vec<Vec<f32>>> = probs.to_dtype(DType::F32)?.to_vec3()?;
     let n = HEATMAP as i64;
     let mut out = Vec::with_capacity(v.len());

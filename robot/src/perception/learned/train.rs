@@ -10,7 +10,7 @@ use rand_chacha::ChaCha8Rng;
 
 use super::nets::{
     self, BOX_REF, CropKeypoint, DetectorNet, GRID_H, GRID_STRIDE, GRID_W, HEATMAP, KeypointNet,
-    crop_to_heatmap, decode_detections, decode_keypoints, spatial_softmax_loss,
+    crop_to_heatmap, decode_detections, predict_keypoints, spatial_softmax_loss,
 };
 use super::{LearnedError, iou};
 use crate::noise::uniform;
@@ -29,8 +29,7 @@ pub const CALIBRATION_SEED: u64 = 3 << 41;
 /// Offset of the base seed of the detector's extra close-range training images.
 pub const CLOSE_RANGE_SEED: u64 = 1 << 40;
 
-/// Left/right partner of each keypoint (for the horizontal flip).
-pub const FLIP_PARTNER: [usize; KEYPOINT_COUNT] = [1, 0, 3, 2, 5, 4];
+pub use super::nets::FLIP_PARTNER;
 
 /// A detector sample: the downsampled image and the true box (full-image pixels).
 #[derive(Clone, Debug)]
@@ -96,7 +95,7 @@ fn par_map<T: Send, F: Fn(u64) -> T + Sync>(n: usize, f: F) -> Vec<T> {
     all.into_iter().map(|(_, t)| t).collect()
 }
 
-fn view_yaw_of(scene: &crate::perception::render::Scene) -> f64 {
+pub(crate) fn view_yaw_of(scene: &crate::perception::render::Scene) -> f64 {
     scene.trolley.map_or(0.0, |t| {
         crate::perception::model::wrap_angle(
             t.theta - (t.y - scene.mount.y).atan2(t.x - scene.mount.x),
@@ -445,12 +444,13 @@ pub struct KeypointMetrics {
 fn for_each_keypoint_error(
     net: &KeypointNet,
     samples: &[KeypointSample],
+    flip_test: bool,
     mut f: impl FnMut(&KeypointSample, usize, &CropKeypoint, f64),
 ) -> Result<(), LearnedError> {
     let device = Device::Cpu;
     for chunk in samples.chunks(32) {
         let imgs: Vec<&Image> = chunk.iter().map(|s| &s.image).collect();
-        let kps = decode_keypoints(&net.forward(&nets::batch(&imgs, &device)?)?)?;
+        let kps = predict_keypoints(net, &nets::batch(&imgs, &device)?, flip_test)?;
         for (s, k) in chunk.iter().zip(&kps) {
             for (j, kj) in k.iter().enumerate() {
                 if s.in_crop[j] {
@@ -463,8 +463,9 @@ fn for_each_keypoint_error(
     Ok(())
 }
 
-/// Evaluates the keypoint network on `samples`; the `kept_*` figures are over the keypoints
-/// whose confidence reaches `min_confidence` (the cut before PnP).
+/// Evaluates the keypoint network on `samples` (with the test-time flip when `flip_test`, see
+/// [`nets::keypoint_probabilities`]); the `kept_*` figures are over the keypoints whose
+/// confidence reaches `min_confidence` (the cut before PnP).
 ///
 /// # Errors
 /// A tensor error.
@@ -472,12 +473,13 @@ pub fn evaluate_keypoints(
     net: &KeypointNet,
     samples: &[KeypointSample],
     min_confidence: f64,
+    flip_test: bool,
 ) -> Result<KeypointMetrics, LearnedError> {
     let (mut kept, mut kept_within, mut kept_sum) = (0usize, 0usize, 0.0);
     let mut m = KeypointMetrics::default();
     let (mut sum, mut within, mut vis_sum, mut vis_n, mut full) = (0.0, 0usize, 0.0, 0usize, 0.0);
     let mut conf = [(0.0, 0usize); 2];
-    for_each_keypoint_error(net, samples, |s, j, kj, e| {
+    for_each_keypoint_error(net, samples, flip_test, |s, j, kj, e| {
         m.keypoints += 1;
         sum += e;
         full += e * s.crop.scale;
@@ -612,16 +614,18 @@ fn classify_gross(
     }
 }
 
-/// The keypoint errors of `net` on `samples` broken down (see [`KeypointBreakdown`]).
+/// The keypoint errors of `net` on `samples` broken down (see [`KeypointBreakdown`]), with the
+/// test-time flip when `flip_test`.
 ///
 /// # Errors
 /// A tensor error.
 pub fn keypoint_breakdown(
     net: &KeypointNet,
     samples: &[KeypointSample],
+    flip_test: bool,
 ) -> Result<KeypointBreakdown, LearnedError> {
     let mut b = KeypointBreakdown::default();
-    for_each_keypoint_error(net, samples, |s, j, kj, e| {
+    for_each_keypoint_error(net, samples, flip_test, |s, j, kj, e| {
         b.all.add(e);
         b.per_keypoint[j].add(e);
         b.per_view[view_bin(s.view_yaw)].add(e);
@@ -640,10 +644,42 @@ pub fn keypoint_breakdown(
     Ok(b)
 }
 
+/// Indices of the `samples` the detector gets wrong at `threshold` (hard-example mining): a
+/// trolley in view detected below it or with IoU < 0.5, an empty image with a detection at or
+/// above it.
+///
+/// # Errors
+/// A tensor error.
+pub fn hard_examples(
+    net: &DetectorNet,
+    samples: &[DetectorSample],
+    threshold: f64,
+) -> Result<Vec<usize>, LearnedError> {
+    let device = Device::Cpu;
+    let mut hard = Vec::new();
+    for (c, chunk) in samples.chunks(32).enumerate() {
+        let imgs: Vec<&Image> = chunk.iter().map(|s| &s.image).collect();
+        let dets = decode_detections(&net.forward(&nets::batch(&imgs, &device)?)?)?;
+        for (i, (s, d)) in chunk.iter().zip(&dets).enumerate() {
+            let wrong = match s.bbox {
+                Some(b) => d.confidence < threshold || iou(&b, &d.bbox) < 0.5,
+                None => d.confidence >= threshold,
+            };
+            if wrong {
+                hard.push(32 * c + i);
+            }
+        }
+    }
+    Ok(hard)
+}
+
 /// The detector's training batch: images (augmented), objectness targets and weights, the box
-/// targets and the one-hot of the responsible cell.
+/// targets and the one-hot of the responsible cell. Every second image is drawn from `hard`
+/// (indices into `samples`, see [`hard_examples`]) when it is not empty, the others from all
+/// of `samples`.
 fn detector_batch(
     samples: &[DetectorSample],
+    hard: &[usize],
     rng: &mut ChaCha8Rng,
     batch: usize,
     device: &Device,
@@ -657,7 +693,11 @@ fn detector_batch(
     let mut onehot = vec![0f32; batch * cells];
     let mut target = vec![0f32; batch * 4];
     for b in 0..batch {
-        let s = &samples[rng.random_range(0..samples.len())];
+        let i = match hard.get(rng.random_range(0..hard.len().max(1))) {
+            Some(&i) if b % 2 == 1 && i < samples.len() => i,
+            _ => rng.random_range(0..samples.len()),
+        };
+        let s = &samples[i];
         let flip = rng.random::<bool>();
         let img = if flip {
             s.image.flipped()
@@ -881,10 +921,18 @@ pub fn train_detector(
     let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ 0xde7);
     let mut metrics = DetectorMetrics::default();
     let mut threshold = 0.5;
+    // hard-example mining: half of every batch from the training images the current network
+    // gets wrong, refreshed at every validation (from the start when fine-tuning)
+    let mut hard = if init.is_some() {
+        hard_examples(&net, &train, super::DETECTION_THRESHOLD)?
+    } else {
+        Vec::new()
+    };
+    monitor.message(&format!("{} hard examples of {}", hard.len(), train.len()));
     let t_start = std::time::Instant::now();
     for step in 0..cfg.steps {
         opt.set_learning_rate(learning_rate(cfg, step));
-        let t = detector_batch(&train, &mut rng, cfg.batch, &device)?;
+        let t = detector_batch(&train, &hard, &mut rng, cfg.batch, &device)?;
         let loss = detector_loss(&net, &t)?;
         opt.backward_step(&loss)?;
         monitor.step(step, f64::from(loss.to_scalar::<f32>()?));
@@ -909,6 +957,8 @@ pub fn train_detector(
                 metrics.false_positive_rate
             ));
             save(&varmap, out)?;
+            hard = hard_examples(&net, &train, threshold)?;
+            monitor.message(&format!("{} hard examples of {}", hard.len(), train.len()));
         }
     }
     save(&varmap, out)?;
@@ -1023,7 +1073,7 @@ pub fn train_keypoints(
             ));
         }
         if (step + 1) % cfg.validate_every == 0 || step + 1 == cfg.steps {
-            metrics = evaluate_keypoints(&net, &val, super::KEYPOINT_THRESHOLD)?;
+            metrics = evaluate_keypoints(&net, &val, super::KEYPOINT_THRESHOLD, super::FLIP_TEST)?;
             monitor.message(&format!(
                 "step {}: held-out mean error {:.2} px ({:.2} px visible, {:.1} full-image px), {:.1} % within 3 px; confidence >= {}: {:.1} % kept, {:.2} px, {:.1} % within 3 px",
                 step + 1,
@@ -1143,6 +1193,52 @@ mod tests {
         assert_eq!(m.recall, 1.0);
         assert_eq!(m.false_positive_rate, 0.0);
         assert_eq!((m.positives, m.empties), (10, 10));
+    }
+
+    #[test]
+    fn hard_examples_are_the_misses_and_the_false_positives() {
+        let varmap = VarMap::new();
+        let net =
+            DetectorNet::new(&VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu)).unwrap();
+        let mut set = detector_samples(
+            &SceneSampler {
+                empty_rate: 0.0,
+                ..SceneSampler::default()
+            },
+            7,
+            2,
+            1,
+        );
+        set.extend(detector_samples(
+            &SceneSampler {
+                empty_rate: 1.0,
+                ..SceneSampler::default()
+            },
+            7,
+            2,
+            1,
+        ));
+        assert!(set[0].bbox.is_some() && set[1].bbox.is_some());
+        assert!(set[2].bbox.is_none() && set[3].bbox.is_none());
+        // above every confidence: every trolley is missed, no empty image is a false positive
+        assert_eq!(hard_examples(&net, &set, 1.01).unwrap(), vec![0, 1]);
+        // at 0 every empty image is a false positive, a trolley only with a poor box
+        let dets = decode_detections(
+            &net.forward(
+                &nets::batch(
+                    &set.iter().map(|s| &s.image).collect::<Vec<_>>(),
+                    &Device::Cpu,
+                )
+                .unwrap(),
+            )
+            .unwrap(),
+        )
+        .unwrap();
+        let mut expected: Vec<usize> = (0..2)
+            .filter(|&i| iou(&set[i].bbox.unwrap(), &dets[i].bbox) < 0.5)
+            .collect();
+        expected.extend([2, 3]);
+        assert_eq!(hard_examples(&net, &set, 0.0).unwrap(), expected);
     }
 
     #[test]

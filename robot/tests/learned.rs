@@ -17,17 +17,19 @@ use robot::perception::render::{
 use robot::perception::{MonoConfig, MonoEstimator, PinholeCamera};
 
 // Regression floors a little below the shipped networks' level on these small fixed sets
-// (measured: 2.35 px mean (1.92 px visible) and 87.5 % within 3 px over 144 keypoints, recall
-// 0.875 over 24 trolleys, 1 false positive in 24 empty images; on the README's 500-sample
-// held-out sets 2.28 px, 90.5 %, recall 0.80, false positives 0.15). They are below the
-// issue's targets (2 px, 95 %, 98 %), which the networks trained in the time box do not reach;
-// the previous networks (6.0 px, 79 %) fail them, a chance-level one (about 25 px, 1-2 %
-// within 3 px, recall 0) by far.
-const KP_MEAN_PX: f64 = 2.8;
-const KP_VISIBLE_MEAN_PX: f64 = 2.4;
-const KP_WITHIN_3PX: f64 = 0.82;
+// (measured with the test-time flip: 1.37 px mean (0.82 px visible) and 92.4 % within 3 px over
+// 144 keypoints, recall 0.875 over 24 trolleys, no false positive in 24 empty images; on the
+// README's 500-sample held-out sets 1.53 px, 94.4 %, and the detector's figures there). The
+// recall and the share within 3 px are below the targets (98 %, 95 %), which the
+// networks trained in the time box do not reach. The previous keypoint network (2.35 px, 87.5 %
+// here without the flip; 1.96 px with it on the 500-crop set) is above the mean floor, a
+// chance-level one (about 25 px, 1-2 % within 3 px, recall 0) far off. The previous detector
+// also found 21 of these 24 trolleys (its misses were at 1-2 m), so the recall floor stays.
+const KP_MEAN_PX: f64 = 1.7;
+const KP_VISIBLE_MEAN_PX: f64 = 1.1;
+const KP_WITHIN_3PX: f64 = 0.89;
 const DET_RECALL: f64 = 0.8;
-const DET_FALSE_POSITIVES: f64 = 0.1;
+const DET_FALSE_POSITIVES: f64 = 0.05;
 
 fn tmp(name: &str) -> std::path::PathBuf {
     let dir = std::env::temp_dir().join(format!("robot-learned-{}", std::process::id()));

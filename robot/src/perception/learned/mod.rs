@@ -114,7 +114,7 @@ pub fn load_keypoint_net(path: &Path, device: &Device) -> Result<KeypointNet, Le
 
 /// The shipped detector's confidence threshold, calibrated by `trolley train detector` on its
 /// calibration set (the candidate maximising recall minus false-positive rate).
-pub const DETECTION_THRESHOLD: f64 = 0.51;
+pub const DETECTION_THRESHOLD: f64 = 0.39;
 
 /// Keypoints of a lower confidence (probability mass near the heatmap peak) are dropped before
 /// PnP.

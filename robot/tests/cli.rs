@@ -91,8 +91,40 @@ fn bad_options_are_rejected() {
         .unwrap();
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("--min-keypoint"));
+    for (flag, value) in [("--crop-sigma", "-1"), ("--min-box-iou", "1.5")] {
+        let out = trolley()
+            .args(["eval-perception", &format!("{flag}={value}")])
+            .output()
+            .unwrap();
+        assert!(!out.status.success(), "{flag} {value}");
+        assert!(
+            String::from_utf8_lossy(&out.stderr).contains(flag),
+            "{flag}"
+        );
+    }
     #[cfg(feature = "learned")]
     {
+        // weights that are not there: an error naming the file
+        let out = trolley()
+            .args([
+                "eval-perception",
+                "--trials",
+                "1",
+                "--lidar-trials",
+                "1",
+                "--learned-trials",
+                "1",
+                "--weights",
+                "no/such/dir",
+            ])
+            .output()
+            .unwrap();
+        assert!(!out.status.success());
+        assert!(
+            String::from_utf8_lossy(&out.stderr).contains("detector.safetensors"),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
         let out = trolley()
             .args(["train", "keypoints", "--learning-rate", "0"])
             .output()

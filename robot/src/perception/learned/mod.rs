@@ -117,8 +117,10 @@ pub fn load_keypoint_net(path: &Path, device: &Device) -> Result<KeypointNet, Le
 pub const DETECTION_THRESHOLD: f64 = 0.39;
 
 /// Keypoints of a lower confidence (probability mass near the heatmap peak) are dropped before
-/// PnP.
-pub const KEYPOINT_THRESHOLD: f64 = 0.35;
+/// PnP. Chosen of 0.35, 0.5 and 0.65 on the mono chain's rendered scenes (`trolley
+/// eval-perception`, seeds 1 and 2): 0.65 halves the gross yaw errors for 3-6 % more frames
+/// without an estimate.
+pub const KEYPOINT_THRESHOLD: f64 = 0.65;
 
 /// Whether the chain runs the keypoint network with the test-time flip by default (see
 /// [`nets::keypoint_probabilities`]).

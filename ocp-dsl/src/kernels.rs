@@ -280,7 +280,7 @@ pub(crate) fn derive(ocp: &Ocp) -> Vec<Kernel> {
         doc: "Non-zeros (lower triangle) of the Hessian of \
               `sigma * l + lam_dynamics' F + lam_constraints' g` with respect to `[x; u]`."
             .to_owned(),
-        args: stage_hess_args,
+        args: stage_hess_args.clone(),
         scalars: vec![("sigma", sigma)],
         output: sparse_hessian(&mut g, lagrangian, &xu),
         pattern_name: Some("HESS_STAGE"),
@@ -301,11 +301,7 @@ pub(crate) fn derive(ocp: &Ocp) -> Vec<Kernel> {
              their common subexpressions.",
             STAGE_LINEARIZATION_PARTS.join("`, `")
         ),
-        args: kernels
-            .iter()
-            .find(|k| k.name == "stage_hessian_lagrangian")
-            .map(|k| k.args.clone())
-            .unwrap_or_default(),
+        args: stage_hess_args,
         scalars: vec![("sigma", sigma)],
         output: KernelOutput::Dense(linearization),
         pattern_name: None,

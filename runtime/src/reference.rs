@@ -491,6 +491,10 @@ impl<const N: usize, const NX: usize, const NU: usize, const NG: usize, const NG
         Ok(())
     }
 
+    fn settings(&self) -> &QpSettings {
+        &self.settings
+    }
+
     fn solve(&mut self, qp: &OcpQp<N, NX, NU, NG, NGN>, _start: WarmStart) -> QpStatus {
         let set = &self.settings;
         let tol_feas = set.tol_stat.min(set.tol_eq).min(set.tol_ineq);

@@ -383,6 +383,8 @@ fn non_finite_inputs_give_a_status() {
     assert!(Sqp::<Dock, 20, 3, 3, 9, 0>::new(SqpSettings::default()).is_err());
     assert!(Sqp::<Dock, 40, 3, 2, 9, 0>::new(SqpSettings::default()).is_err());
     assert!(Sqp::<Dock, 40, 3, 3, 9, 0>::new(SqpSettings::default().with_tol(f64::NAN)).is_err());
+    let no_warm_iterations = SqpSettings::default().with_qp_warm_max_iter(0);
+    assert!(Sqp::<Dock, 40, 3, 3, 9, 0>::new(no_warm_iterations).is_err());
     for (factor, max) in [(-1.0, 1e-4), (f64::NAN, 1e-4), (1e-2, f64::INFINITY)] {
         let settings = SqpSettings::default().with_inexact_qp(factor, max);
         assert!(

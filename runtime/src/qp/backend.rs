@@ -34,6 +34,9 @@ pub trait QpBackend<
     /// The first invalid field; the old settings stay.
     fn set_settings(&mut self, settings: QpSettings) -> Result<(), QpSettingsError>;
 
+    /// The settings in use.
+    fn settings(&self) -> &QpSettings;
+
     /// Solves `qp` from `start`; the status is also in [`QpBackend::info`].
     fn solve(&mut self, qp: &OcpQp<N, NX, NU, NG, NGN>, start: WarmStart) -> QpStatus;
 
@@ -58,6 +61,10 @@ impl<const N: usize, const NX: usize, const NU: usize, const NG: usize, const NG
 
     fn set_settings(&mut self, settings: QpSettings) -> Result<(), QpSettingsError> {
         QpSolver::set_settings(self, settings)
+    }
+
+    fn settings(&self) -> &QpSettings {
+        QpSolver::settings(self)
     }
 
     fn solve(&mut self, qp: &OcpQp<N, NX, NU, NG, NGN>, start: WarmStart) -> QpStatus {

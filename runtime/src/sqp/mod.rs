@@ -784,8 +784,6 @@ pub struct Sqp<
     settings: SqpSettings,
     qp: OcpQp<N, NX, NU, NG, NGN>,
     qp_solver: Q,
-    /// The QP settings of the current iteration (see [`Sqp::set_qp_settings`]).
-    qp_settings: QpSettings,
     iterate: SqpIterate<N, NX, NU, NG, NGN>,
     best: SqpIterate<N, NX, NU, NG, NGN>,
     trial_x: [[f64; NX]; N],
@@ -931,7 +929,6 @@ impl<
             settings,
             qp: OcpQp::new(),
             qp_solver,
-            qp_settings: settings.qp,
             iterate: SqpIterate::new(),
             best: SqpIterate::new(),
             trial_x: [[0.0; NX]; N],
@@ -980,7 +977,6 @@ impl<
         self.qp_solver
             .set_settings(settings.qp)
             .map_err(SqpError::QpSettings)?;
-        self.qp_settings = settings.qp;
         self.settings = settings;
         Ok(())
     }
@@ -1350,7 +1346,7 @@ impl<
     /// One QP solve from `start`, a warm one limited to [`SqpSettings::qp_warm_max_iter`]
     /// iterations.
     fn solve_qp_once(&mut self, start: WarmStart) -> QpStatus {
-        let settings = self.qp_settings;
+        let settings = *self.qp_solver.settings();
         let capped = start != WarmStart::Cold && self.settings.qp_warm_max_iter < settings.max_iter;
         if capped {
             // Valid settings with a smaller positive limit stay valid.
@@ -1692,7 +1688,6 @@ impl<
         }
         // The settings were validated with `qp`; loosened tolerances stay valid.
         let _ = self.qp_solver.set_settings(q);
-        self.qp_settings = q;
     }
 
     /// Whether the next QP is tried with the unmodified Hessian blocks first.

@@ -227,6 +227,31 @@ fn sqp_reaches_a_kkt_point_on_every_reference_instance_from_the_cold_start() {
     );
 }
 
+/// With every obstacle slot in use, by real obstacles far from the path instead of the parked
+/// ones, the approach problems still converge to KKT points. The parked obstacles' large slacks
+/// had hidden a fault: the inexact QP tolerance, relative to the size of the QP's gradient, let
+/// a QP be solved by the zero step while the iterate was not a KKT point, and 11 of the 20
+/// solves stopped at the iteration limit.
+#[test]
+fn approach_with_every_obstacle_slot_in_use_still_converges() {
+    let set = load(&reference_path()).expect("reference instances");
+    let settings = SqpSettings::default();
+    let mut approach = Box::new(Sqp::<Approach, 40, 3, 2, 8, 0>::new(settings).unwrap());
+    let mut far_slots = 0;
+    for inst in set.instances.iter().filter(|i| i.stage == Stage::Approach) {
+        let mut inst = inst.clone();
+        for (j, o) in inst.obstacles.iter_mut().enumerate() {
+            if o[0] > 900.0 {
+                *o = [15.0 + 3.0 * j as f64, -15.0, 0.3];
+                far_slots += 1;
+            }
+        }
+        let p = approach_parameters(inst.goal, &inst.obstacles);
+        check(&mut approach, &inst, &p);
+    }
+    assert!(far_slots >= 20, "the instances park {far_slots} obstacles");
+}
+
 /// The same SQP with its QP subproblems solved by Clarabel instead of the Riccati interior
 /// point reaches the same KKT points (the comparison path of the benchmarks).
 #[test]

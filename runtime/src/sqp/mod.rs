@@ -264,8 +264,9 @@ pub struct SqpSettings {
     pub qp: QpSettings,
     /// Inexact QP solves far from the solution: the QP of an iterate with KKT error `e` is
     /// solved to `max(qp.tol, min(qp_tol_factor * e, qp_tol_max))` (the complementarity
-    /// tolerance in proportion), so the early QPs stop sooner while the last ones, near the
-    /// solution, are exact. `0` solves every QP to [`SqpSettings::qp`]'s tolerances.
+    /// tolerance in proportion; the stationarity tolerance, which the QP measures relative to
+    /// the size of its gradient, divided by that size), so the early QPs stop sooner while the
+    /// last ones, near the solution, are exact. `0` solves every QP to [`SqpSettings::qp`]'s tolerances.
     pub qp_tol_factor: f64,
     /// See [`SqpSettings::qp_tol_factor`].
     pub qp_tol_max: f64,
@@ -1676,9 +1677,18 @@ impl<
     fn set_qp_settings(&mut self, err: f64, exact_blocks: bool) {
         let base = self.settings.qp;
         let loose = (self.settings.qp_tol_factor * err).min(self.settings.qp_tol_max);
+        // The QP's stationarity tolerance is relative to the size of its gradient (among other
+        // terms); the KKT error `err` is absolute. Divided by that size, the loosened tolerance
+        // stays below `err`, so a QP is never solved by the zero step while the iterate is not.
+        let mut grad: f64 = 1.0;
+        for st in &self.qp.stages {
+            grad = max_abs(&st.q, max_abs(&st.r, grad));
+        }
+        grad = max_abs(&self.qp.terminal.q, grad);
+        let loose_stat = loose / grad;
         let mut q = base;
-        if loose > base.tol_stat && loose.is_finite() {
-            q.tol_stat = loose;
+        if loose_stat > base.tol_stat && loose_stat.is_finite() {
+            q.tol_stat = loose_stat;
             q.tol_eq = base.tol_eq.max(loose);
             q.tol_ineq = base.tol_ineq.max(loose);
             q.tol_comp = base.tol_comp.max(loose * base.tol_comp / base.tol_stat);

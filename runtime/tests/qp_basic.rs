@@ -318,6 +318,6 @@ fn workspace_sizes_are_documented() {
         size_of::<QpIterate<40, 3, 3, 9, 0>>()
     );
     assert_eq!(size_of::<OcpQp<40, 3, 3, 9, 0>>(), 44_328);
-    assert_eq!(size_of::<QpSolver<40, 3, 3, 9, 0>>(), 147_752);
+    assert_eq!(size_of::<QpSolver<40, 3, 3, 9, 0>>(), 144_872);
     assert_eq!(size_of::<QpIterate<40, 3, 3, 9, 0>>(), 27_024);
 }

@@ -99,8 +99,6 @@ pub(crate) struct StageWork<const NX: usize, const NU: usize, const NG: usize> {
     pub ub: IneqWork<NU>,
     pub xb: IneqWork<NX>,
     pub g: IneqWork<NG>,
-    /// `C x + D u`.
-    pub vg: [f64; NG],
     /// Stationarity residuals.
     pub r_x: [f64; NX],
     pub r_u: [f64; NU],
@@ -133,7 +131,6 @@ impl<const NX: usize, const NU: usize, const NG: usize> StageWork<NX, NU, NG> {
             ub: IneqWork::new(),
             xb: IneqWork::new(),
             g: IneqWork::new(),
-            vg: [0.0; NG],
             r_x: [0.0; NX],
             r_u: [0.0; NU],
             r_dyn: [0.0; NX],
@@ -158,7 +155,6 @@ impl<const NX: usize, const NU: usize, const NG: usize> StageWork<NX, NU, NG> {
 pub(crate) struct TermWork<const NX: usize, const NGN: usize> {
     pub xb: IneqWork<NX>,
     pub g: IneqWork<NGN>,
-    pub vg: [f64; NGN],
     pub r_x: [f64; NX],
     pub gx: [f64; NX],
     pub dx: [f64; NX],
@@ -204,7 +200,7 @@ impl Summary {
 
 /// Riccati-based primal-dual interior-point solver for [`OcpQp`], with all storage inline.
 ///
-/// `size_of::<QpSolver<40, 3, 3, 9, 0>>()` (the dock QP) is 147 752 bytes (measured by the
+/// `size_of::<QpSolver<40, 3, 3, 9, 0>>()` (the dock QP) is 144 872 bytes (measured by the
 /// test `workspace_sizes_are_documented`), of which [`QpIterate`] is 27 024. [`QpSolver::new`]
 /// returns it by value: on a small stack, build it once into a `static` or a long-lived frame.
 ///
@@ -242,7 +238,6 @@ impl<const N: usize, const NX: usize, const NU: usize, const NG: usize, const NG
                 term: TermWork {
                     xb: IneqWork::new(),
                     g: IneqWork::new(),
-                    vg: [0.0; NGN],
                     r_x: [0.0; NX],
                     gx: [0.0; NX],
                     dx: [0.0; NX],
@@ -555,7 +550,6 @@ impl<const N: usize, const NX: usize, const NU: usize, const NG: usize, const NG
             let mut vg = [0.0; NG];
             gemv_add(&st.C, x, &mut vg);
             gemv_add(&st.D, u, &mut vg);
-            w.vg = vg;
             let blocks = [
                 w.ub.residuals(&it.u_bounds[k], u),
                 w.xb.residuals(&it.x_bounds[k], x),
@@ -623,7 +617,6 @@ impl<const N: usize, const NX: usize, const NU: usize, const NG: usize, const NG
         let x = &it.x_n;
         let mut vg = [0.0; NGN];
         gemv_add(&t.C, x, &mut vg);
-        w.vg = vg;
         for b in [
             w.xb.residuals(&it.x_n_bounds, x),
             w.g.residuals(&it.g_n, &vg),

@@ -221,6 +221,16 @@ enum Command {
         /// Peak learning rate (default 2e-3; lower to fine-tune from --init).
         #[arg(long)]
         learning_rate: Option<f64>,
+        /// Validate (and save, and refresh the hard crops) every this many steps (default 200).
+        #[arg(long)]
+        validate_every: Option<usize>,
+        /// Keypoints only: loss weight of a hidden keypoint relative to a visible one.
+        #[arg(long)]
+        hidden_weight: Option<f64>,
+        /// Keypoints only: share of every batch drawn from the training crops the current
+        /// network gets wrong (a keypoint more than 3 px off), refreshed at every validation.
+        #[arg(long)]
+        hard_share: Option<f64>,
         /// Write `detector.safetensors` / `keypoints.safetensors` here.
         #[arg(long, default_value = "robot/weights")]
         out: PathBuf,
@@ -453,6 +463,9 @@ fn run(command: Command) -> Result<(), String> {
             validation,
             init,
             learning_rate,
+            validate_every,
+            hidden_weight,
+            hard_share,
             out,
         } => run_train(
             &network,
@@ -464,6 +477,9 @@ fn run(command: Command) -> Result<(), String> {
                 validation,
                 init,
                 learning_rate,
+                validate_every,
+                hidden_weight,
+                hard_share,
             },
             &out,
         ),
@@ -920,6 +936,9 @@ struct TrainArgs {
     validation: Option<usize>,
     init: Option<PathBuf>,
     learning_rate: Option<f64>,
+    validate_every: Option<usize>,
+    hidden_weight: Option<f64>,
+    hard_share: Option<f64>,
 }
 
 #[cfg(feature = "learned")]
@@ -932,6 +951,9 @@ fn run_train(network: &str, args: &TrainArgs, out: &std::path::Path) -> Result<(
         validation,
         ref init,
         learning_rate,
+        validate_every,
+        hidden_weight,
+        hard_share,
     } = *args;
     use robot::perception::learned::{DETECTOR_FILE, KEYPOINTS_FILE, train};
     let mut cfg = match network {
@@ -964,8 +986,25 @@ fn run_train(network: &str, args: &TrainArgs, out: &std::path::Path) -> Result<(
         }
         cfg.learning_rate = lr;
     }
+    let mut emphasis = train::KeypointEmphasis::default();
+    if network == "detector" && (hidden_weight.is_some() || hard_share.is_some()) {
+        return Err("train: --hidden-weight and --hard-share are for the keypoints only".into());
+    }
+    if let Some(w) = hidden_weight {
+        emphasis.hidden_weight = w;
+    }
+    if let Some(h) = hard_share {
+        emphasis.hard_share = h;
+    }
+    emphasis.validate().map_err(|e| format!("train: {e}"))?;
     if cfg.steps == 0 || cfg.samples == 0 || cfg.batch == 0 {
         return Err("train: --steps, --samples and --batch must be positive".into());
+    }
+    if let Some(v) = validate_every {
+        if v == 0 {
+            return Err("train: --validate-every must be positive".into());
+        }
+        cfg.validate_every = v;
     }
     cfg.validate_every = cfg.validate_every.min(cfg.steps);
     let bar = progress_bar(
@@ -992,11 +1031,11 @@ fn run_train(network: &str, args: &TrainArgs, out: &std::path::Path) -> Result<(
         );
     } else {
         let path = out.join(KEYPOINTS_FILE);
-        let m = train::train_keypoints(&cfg, init.as_deref(), &path, &mut monitor)
+        let (at, m) = train::train_keypoints(&cfg, &emphasis, init.as_deref(), &path, &mut monitor)
             .map_err(|e| e.to_string())?;
         bar.finish();
         say!(
-            "keypoints: {} steps in {:.0} s, held-out mean error {:.2} crop px ({:.2} visible only, {:.1} full-image px), {:.1} % within 3 px over {} keypoints -> {}",
+            "keypoints: {} steps in {:.0} s, kept the checkpoint of step {at} (best on the validation set): mean error {:.2} crop px ({:.2} visible only, {:.1} full-image px), {:.1} % within 3 px over {} keypoints -> {}",
             cfg.steps,
             start.elapsed().as_secs_f64(),
             m.mean_px,

@@ -26,6 +26,11 @@ pub const HELD_OUT_SEED: u64 = 1 << 41;
 /// and training seeds.
 pub const CALIBRATION_SEED: u64 = 3 << 41;
 
+/// Base seed of the keypoint network's validation set, on which `trolley train keypoints`
+/// chooses the checkpoint it keeps; disjoint from the held-out set, which is never used to
+/// choose (rounds one to three validated on the held-out set's first crops).
+pub const KEYPOINT_VALIDATION_SEED: u64 = 5 << 41;
+
 /// Offset of the base seed of the detector's extra close-range training images.
 pub const CLOSE_RANGE_SEED: u64 = 1 << 40;
 
@@ -965,10 +970,86 @@ pub fn train_detector(
     Ok((threshold, metrics))
 }
 
+/// What the keypoint network's training emphasises (both off in rounds one to three).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct KeypointEmphasis {
+    /// Loss weight of a keypoint hidden by a solid object (the trolley's own parts, a person,
+    /// a box) relative to a visible one.
+    pub hidden_weight: f64,
+    /// Share of every batch drawn from the training crops the current network gets wrong (a
+    /// keypoint inside the crop more than 3 px off, see [`hard_crops`]), refreshed at every
+    /// validation; 0 draws every crop uniformly.
+    pub hard_share: f64,
+}
+
+impl Default for KeypointEmphasis {
+    fn default() -> Self {
+        Self {
+            hidden_weight: 1.0,
+            hard_share: 0.0,
+        }
+    }
+}
+
+impl KeypointEmphasis {
+    /// Checks the settings.
+    ///
+    /// # Errors
+    /// [`LearnedError::Input`] for a hidden weight that is not a positive number or a hard
+    /// share outside `[0, 1]`.
+    pub fn validate(&self) -> Result<(), LearnedError> {
+        if !(self.hidden_weight.is_finite() && self.hidden_weight > 0.0) {
+            return Err(LearnedError::Input(format!(
+                "the hidden keypoints' loss weight must be a positive number, got {}",
+                self.hidden_weight
+            )));
+        }
+        if !(0.0..=1.0).contains(&self.hard_share) {
+            return Err(LearnedError::Input(format!(
+                "the share of hard crops must be in [0, 1], got {}",
+                self.hard_share
+            )));
+        }
+        Ok(())
+    }
+}
+
+/// Indices of the `samples` on which `net` (without the test-time flip) puts some keypoint
+/// inside the crop more than 3 px from the truth (hard-example mining for the keypoints).
+///
+/// # Errors
+/// A tensor error.
+pub fn hard_crops(
+    net: &KeypointNet,
+    samples: &[KeypointSample],
+) -> Result<Vec<usize>, LearnedError> {
+    let device = Device::Cpu;
+    let mut hard = Vec::new();
+    for (c, chunk) in samples.chunks(32).enumerate() {
+        let imgs: Vec<&Image> = chunk.iter().map(|s| &s.image).collect();
+        let kps = predict_keypoints(net, &nets::batch(&imgs, &device)?, false)?;
+        for (i, (s, k)) in chunk.iter().zip(&kps).enumerate() {
+            let wrong = (0..KEYPOINT_COUNT).any(|j| {
+                s.in_crop[j]
+                    && (k[j].xy[0] - s.keypoints[j][0]).hypot(k[j].xy[1] - s.keypoints[j][1]) > 3.0
+            });
+            if wrong {
+                hard.push(32 * c + i);
+            }
+        }
+    }
+    Ok(hard)
+}
+
 /// The keypoint network's training batch: crops (flipped with the left/right swap, colour
-/// jittered), target distributions and the mask of keypoints inside the crop.
+/// jittered), target distributions and the loss weights: 0 for a keypoint outside the crop,
+/// [`KeypointEmphasis::hidden_weight`] for a hidden one, 1 for a visible one. With
+/// [`KeypointEmphasis::hard_share`] above 0 that share of the crops comes from `hard`
+/// (indices into `samples`) when it is not empty.
 fn keypoint_batch(
     samples: &[KeypointSample],
+    hard: &[usize],
+    emphasis: &KeypointEmphasis,
     rng: &mut ChaCha8Rng,
     batch: usize,
     device: &Device,
@@ -980,7 +1061,20 @@ fn keypoint_batch(
     let mut mask = vec![0f32; batch * KEYPOINT_COUNT];
     let sigma = 1.0;
     for b in 0..batch {
-        let s = &samples[rng.random_range(0..samples.len())];
+        let from_hard = emphasis.hard_share > 0.0
+            && !hard.is_empty()
+            && rng.random::<f64>() < emphasis.hard_share;
+        let i = if from_hard {
+            hard[rng.random_range(0..hard.len())]
+        } else {
+            rng.random_range(0..samples.len())
+        };
+        let Some(s) = samples.get(i) else {
+            return Err(LearnedError::Input(format!(
+                "hard crop {i} of {} training crops",
+                samples.len()
+            )));
+        };
         let flip = rng.random::<bool>();
         let img = if flip {
             s.image.flipped()
@@ -1014,7 +1108,11 @@ fn keypoint_batch(
                 for v in &mut target[base..base + cells] {
                     *v /= total as f32;
                 }
-                mask[b * KEYPOINT_COUNT + k] = 1.0;
+                mask[b * KEYPOINT_COUNT + k] = if s.visible[src] {
+                    1.0
+                } else {
+                    emphasis.hidden_weight as f32
+                };
             }
         }
     }
@@ -1025,28 +1123,40 @@ fn keypoint_batch(
     ])
 }
 
-/// Trains the keypoint network (from `init`'s weights when given); saves the weights to `out` and returns the held-out figures.
+/// Whether validation figures `a` beat `b`: more keypoints within 3 px, then (equal shares) a
+/// lower mean error.
+fn better_keypoints(a: &KeypointMetrics, b: &KeypointMetrics) -> bool {
+    a.within_3px > b.within_3px || (a.within_3px == b.within_3px && a.mean_px < b.mean_px)
+}
+
+/// Trains the keypoint network (from `init`'s weights when given) with `emphasis`; validates
+/// every [`TrainConfig::validate_every`] steps on the validation set
+/// ([`KEYPOINT_VALIDATION_SEED`], with the test-time flip), keeps in `out` the checkpoint best
+/// on it ([`KeypointMetrics::within_3px`], then the mean; when fine-tuning, the initial weights
+/// compete too) and returns its figures with the step it was taken at (0: the initial weights).
 ///
 /// # Errors
-/// A tensor error or an unwritable output.
+/// Invalid `emphasis`, a tensor error or an unwritable output.
 pub fn train_keypoints(
     cfg: &TrainConfig,
+    emphasis: &KeypointEmphasis,
     init: Option<&std::path::Path>,
     out: &std::path::Path,
     monitor: &mut dyn TrainMonitor,
-) -> Result<KeypointMetrics, LearnedError> {
+) -> Result<(usize, KeypointMetrics), LearnedError> {
+    emphasis.validate()?;
     let device = Device::Cpu;
     let sampler = SceneSampler {
         range: [1.5, 10.0],
         ..SceneSampler::default()
     };
     monitor.message(&format!(
-        "rendering {} training and {} held-out crops",
+        "rendering {} training and {} validation crops",
         cfg.samples, cfg.validation
     ));
     let t_render = std::time::Instant::now();
     let train = keypoint_samples(&sampler, cfg.seed, cfg.samples, true, 2);
-    let val = keypoint_samples(&sampler, HELD_OUT_SEED, cfg.validation, true, 2);
+    let val = keypoint_samples(&sampler, KEYPOINT_VALIDATION_SEED, cfg.validation, true, 2);
     monitor.message(&format!(
         "rendered in {:.1} s",
         t_render.elapsed().as_secs_f64()
@@ -1057,11 +1167,36 @@ pub fn train_keypoints(
     load_init(&varmap, init, monitor)?;
     let mut opt = adamw(&varmap, cfg.learning_rate)?;
     let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ 0xce7);
-    let mut metrics = KeypointMetrics::default();
+    let report = |monitor: &mut dyn TrainMonitor, step: usize, m: &KeypointMetrics, tag: &str| {
+        monitor.message(&format!(
+            "step {step}: validation mean error {:.2} px ({:.2} px visible, {:.1} full-image px), {:.1} % within 3 px; confidence >= {}: {:.1} % kept, {:.2} px, {:.1} % within 3 px{tag}",
+            m.mean_px,
+            m.mean_visible_px,
+            m.mean_full_px,
+            100.0 * m.within_3px,
+            super::KEYPOINT_THRESHOLD,
+            100.0 * m.kept,
+            m.kept_mean_px,
+            100.0 * m.kept_within_3px
+        ));
+    };
+    let mut best: Option<(usize, KeypointMetrics)> = None;
+    let mut hard = Vec::new();
+    if init.is_some() {
+        let m = evaluate_keypoints(&net, &val, super::KEYPOINT_THRESHOLD, super::FLIP_TEST)?;
+        report(monitor, 0, &m, " (initial weights)");
+        save(&varmap, out)?;
+        best = Some((0, m));
+        if emphasis.hard_share > 0.0 {
+            hard = hard_crops(&net, &train)?;
+            monitor.message(&format!("{} hard crops of {}", hard.len(), train.len()));
+        }
+    }
     let t_start = std::time::Instant::now();
     for step in 0..cfg.steps {
         opt.set_learning_rate(learning_rate(cfg, step));
-        let [x, target, mask] = keypoint_batch(&train, &mut rng, cfg.batch, &device)?;
+        let [x, target, mask] =
+            keypoint_batch(&train, &hard, emphasis, &mut rng, cfg.batch, &device)?;
         let loss = spatial_softmax_loss(&net.forward(&x)?, &target, &mask)?;
         opt.backward_step(&loss)?;
         monitor.step(step, f64::from(loss.to_scalar::<f32>()?));
@@ -1073,24 +1208,29 @@ pub fn train_keypoints(
             ));
         }
         if (step + 1) % cfg.validate_every == 0 || step + 1 == cfg.steps {
-            metrics = evaluate_keypoints(&net, &val, super::KEYPOINT_THRESHOLD, super::FLIP_TEST)?;
-            monitor.message(&format!(
-                "step {}: held-out mean error {:.2} px ({:.2} px visible, {:.1} full-image px), {:.1} % within 3 px; confidence >= {}: {:.1} % kept, {:.2} px, {:.1} % within 3 px",
+            let m = evaluate_keypoints(&net, &val, super::KEYPOINT_THRESHOLD, super::FLIP_TEST)?;
+            let improved = best.as_ref().is_none_or(|(_, b)| better_keypoints(&m, b));
+            report(
+                monitor,
                 step + 1,
-                metrics.mean_px,
-                metrics.mean_visible_px,
-                metrics.mean_full_px,
-                100.0 * metrics.within_3px,
-                super::KEYPOINT_THRESHOLD,
-                100.0 * metrics.kept,
-                metrics.kept_mean_px,
-                100.0 * metrics.kept_within_3px
-            ));
-            save(&varmap, out)?;
+                &m,
+                if improved {
+                    " (best so far, saved)"
+                } else {
+                    ""
+                },
+            );
+            if improved {
+                save(&varmap, out)?;
+                best = Some((step + 1, m));
+            }
+            if emphasis.hard_share > 0.0 && step + 1 < cfg.steps {
+                hard = hard_crops(&net, &train)?;
+                monitor.message(&format!("{} hard crops of {}", hard.len(), train.len()));
+            }
         }
     }
-    save(&varmap, out)?;
-    Ok(metrics)
+    best.ok_or_else(|| LearnedError::Input("no training step and no initial weights".into()))
 }
 
 #[cfg(test)]
@@ -1135,6 +1275,157 @@ mod tests {
             }
             assert!(hidden < KEYPOINT_COUNT);
         }
+    }
+
+    fn tiny_keypoint_set() -> Vec<KeypointSample> {
+        let sampler = SceneSampler {
+            range: [3.0, 8.0],
+            ..SceneSampler::default()
+        };
+        keypoint_samples(&sampler, 17, 12, true, 1)
+    }
+
+    #[test]
+    fn hidden_keypoints_get_their_loss_weight_and_outside_ones_none() {
+        let set = tiny_keypoint_set();
+        // the set has hidden keypoints inside their crops (the trolley's own parts hide some)
+        assert!(
+            set.iter()
+                .any(|s| (0..KEYPOINT_COUNT).any(|k| s.in_crop[k] && !s.visible[k]))
+        );
+        let emphasis = KeypointEmphasis {
+            hidden_weight: 3.0,
+            hard_share: 0.0,
+        };
+        // one crop per batch, drawn and flipped as the batch does: the same seed replays it
+        for seed in 0..24 {
+            let mut rng = ChaCha8Rng::seed_from_u64(seed);
+            let [_, _, mask] =
+                keypoint_batch(&set, &[], &emphasis, &mut rng, 1, &Device::Cpu).unwrap();
+            let mask: Vec<f32> = mask.flatten_all().unwrap().to_vec1().unwrap();
+            let mut replay = ChaCha8Rng::seed_from_u64(seed);
+            let s = &set[replay.random_range(0..set.len())];
+            let flip = replay.random::<bool>();
+            for (k, m) in mask.iter().enumerate() {
+                let src = if flip { FLIP_PARTNER[k] } else { k };
+                let expected = match (s.in_crop[src], s.visible[src]) {
+                    (false, _) => 0.0,
+                    (true, true) => 1.0,
+                    (true, false) => 3.0,
+                };
+                assert_eq!(*m, expected, "seed {seed} keypoint {k}");
+            }
+        }
+    }
+
+    #[test]
+    fn hard_crops_are_those_with_a_keypoint_off_and_fill_their_share_of_a_batch() {
+        let set = tiny_keypoint_set();
+        let varmap = VarMap::new();
+        let net =
+            KeypointNet::new(&VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu)).unwrap();
+        let hard = hard_crops(&net, &set).unwrap();
+        let mut worst = vec![0.0f64; set.len()];
+        for (i, chunk) in set.chunks(1).enumerate() {
+            for_each_keypoint_error(&net, chunk, false, |_, _, _, e| {
+                worst[i] = worst[i].max(e);
+            })
+            .unwrap();
+        }
+        let expected: Vec<usize> = (0..set.len()).filter(|&i| worst[i] > 3.0).collect();
+        assert_eq!(hard, expected);
+        // an untrained network is off on every crop
+        assert_eq!(hard.len(), set.len());
+        // with a share of 1 every crop of a batch is a hard one: a batch drawn from the one hard
+        // crop [2] equals that crop (up to the flip and the colour jitter, so compare the
+        // targets, which only the flip changes)
+        let one = KeypointEmphasis {
+            hidden_weight: 1.0,
+            hard_share: 1.0,
+        };
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        let [_, target, _] = keypoint_batch(&set, &[2], &one, &mut rng, 8, &Device::Cpu).unwrap();
+        let alone = KeypointEmphasis::default();
+        let only = vec![set[2].clone()];
+        let (mut plain, mut flipped) = (None, None);
+        for seed in 0..16 {
+            let mut r = ChaCha8Rng::seed_from_u64(seed);
+            let [_, t, _] = keypoint_batch(&only, &[], &alone, &mut r, 1, &Device::Cpu).unwrap();
+            let mut replay = ChaCha8Rng::seed_from_u64(seed);
+            let _ = replay.random_range(0..1usize);
+            let t: Vec<f32> = t.flatten_all().unwrap().to_vec1().unwrap();
+            if replay.random::<bool>() {
+                flipped = Some(t);
+            } else {
+                plain = Some(t);
+            }
+        }
+        let (plain, flipped) = (plain.unwrap(), flipped.unwrap());
+        for b in 0..8 {
+            let t: Vec<f32> = target
+                .get(b)
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .to_vec1()
+                .unwrap();
+            assert!(
+                t == plain || t == flipped,
+                "batch crop {b} is not the hard crop"
+            );
+        }
+        // an index past the training set is an error, not a panic
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        assert!(keypoint_batch(&set, &[99], &one, &mut rng, 2, &Device::Cpu).is_err());
+    }
+
+    #[test]
+    fn bad_keypoint_emphasis_is_rejected() {
+        assert!(KeypointEmphasis::default().validate().is_ok());
+        for (w, h) in [
+            (0.0, 0.0),
+            (-1.0, 0.0),
+            (f64::NAN, 0.0),
+            (1.0, -0.1),
+            (1.0, 1.5),
+        ] {
+            let e = KeypointEmphasis {
+                hidden_weight: w,
+                hard_share: h,
+            };
+            assert!(matches!(e.validate(), Err(LearnedError::Input(_))), "{e:?}");
+        }
+        let e = KeypointEmphasis {
+            hidden_weight: f64::INFINITY,
+            hard_share: 0.5,
+        };
+        assert!(e.validate().is_err());
+    }
+
+    #[test]
+    fn the_keypoint_validation_set_is_not_the_held_out_set() {
+        let sampler = SceneSampler {
+            range: [1.5, 10.0],
+            ..SceneSampler::default()
+        };
+        let val = keypoint_samples(&sampler, KEYPOINT_VALIDATION_SEED, 4, false, 1);
+        let held = keypoint_samples(&sampler, HELD_OUT_SEED, 4, false, 1);
+        for v in &val {
+            assert!(held.iter().all(|h| h.keypoints != v.keypoints));
+        }
+    }
+
+    #[test]
+    fn a_checkpoint_is_better_with_more_within_3px_then_a_lower_mean() {
+        let m = |w, e| KeypointMetrics {
+            within_3px: w,
+            mean_px: e,
+            ..KeypointMetrics::default()
+        };
+        assert!(better_keypoints(&m(0.95, 1.6), &m(0.94, 1.4)));
+        assert!(!better_keypoints(&m(0.94, 1.4), &m(0.95, 1.6)));
+        assert!(better_keypoints(&m(0.95, 1.4), &m(0.95, 1.5)));
+        assert!(!better_keypoints(&m(0.95, 1.5), &m(0.95, 1.5)));
     }
 
     #[test]

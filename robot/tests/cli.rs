@@ -131,6 +131,30 @@ fn bad_options_are_rejected() {
             .unwrap();
         assert!(!out.status.success());
         assert!(String::from_utf8_lossy(&out.stderr).contains("--learning-rate"));
+        // the keypoint emphasis and the validation interval: bad values and the detector
+        // (which has no hidden keypoints to weight) are refused before anything is rendered
+        for (net, flag, value) in [
+            ("keypoints", "--hidden-weight", "0"),
+            ("keypoints", "--hidden-weight", "NaN"),
+            ("keypoints", "--hard-share", "1.5"),
+            ("keypoints", "--hard-share", "-0.1"),
+            ("keypoints", "--validate-every", "0"),
+            ("detector", "--hard-share", "0.5"),
+        ] {
+            let out = trolley()
+                .args([
+                    "train",
+                    net,
+                    &format!("{flag}={value}"),
+                    "--out",
+                    "no/such/dir",
+                ])
+                .output()
+                .unwrap();
+            assert!(!out.status.success(), "{net} {flag} {value}");
+            let err = String::from_utf8_lossy(&out.stderr);
+            assert!(err.contains(flag), "{net} {flag} {value}: {err}");
+        }
     }
     let out = trolley().args(["no-such-command"]).output().unwrap();
     assert!(!out.status.success());

@@ -991,9 +991,17 @@ fn run_train(network: &str, args: &TrainArgs, out: &std::path::Path) -> Result<(
         return Err("train: --hidden-weight and --hard-share are for the keypoints only".into());
     }
     if let Some(w) = hidden_weight {
+        if !(w.is_finite() && w > 0.0) {
+            return Err(format!(
+                "train: --hidden-weight must be a positive number, got {w}"
+            ));
+        }
         emphasis.hidden_weight = w;
     }
     if let Some(h) = hard_share {
+        if !(0.0..=1.0).contains(&h) {
+            return Err(format!("train: --hard-share must be in [0, 1], got {h}"));
+        }
         emphasis.hard_share = h;
     }
     emphasis.validate().map_err(|e| format!("train: {e}"))?;

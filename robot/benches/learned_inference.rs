@@ -1,10 +1,10 @@
-//! Inference time of the learned chain per frame: detector on the 160 x 96 image plus the
-//! keypoint network on the 64 x 64 crop (rendering excluded):
-//! `cargo bench -p robot --bench learned_inference`.
+//! Inference time of the learned chain per frame: detector on the 160 x 96 image, the refiner
+//! on the crops of its best candidates, the keypoint network on the 64 x 64 crop (rendering
+//! excluded): `cargo bench -p robot --bench learned_inference`.
 
 use criterion::{Criterion, criterion_group, criterion_main};
 use robot::perception::learned::{LearnedChain, crop_viewport};
-use robot::perception::render::{DETECTOR_VIEWPORT, SceneSampler};
+use robot::perception::render::{DETECTOR_VIEWPORT, Image, SceneSampler, Viewport};
 
 fn bench(c: &mut Criterion) {
     let Ok(chain) = LearnedChain::shipped() else {
@@ -18,19 +18,81 @@ fn bench(c: &mut Criterion) {
     };
     let scene = sampler.sample(5);
     let small = scene.render(&DETECTOR_VIEWPORT, 2);
-    let Some(bbox) = scene.annotate().bbox else {
-        eprintln!("learned_inference: the benchmark scene has no trolley in view");
+    // the refiner's crops, rendered once: the timed runs look them up
+    let mut rendered: Vec<(Viewport, Image)> = Vec::new();
+    let Ok(det) = chain.detect_stage(&small, &mut |vp| {
+        let image = scene.render(vp, vp.samples(2));
+        rendered.push((*vp, image.clone()));
+        image
+    }) else {
+        eprintln!("learned_inference: the detection stage failed");
         return;
     };
-    let crop = crop_viewport(&bbox, chain.config.crop_margin);
+    // the nearest of the rendered crops (the detector's output may differ in the last bits
+    // between calls); counted when none is within a pixel
+    let misses = std::cell::Cell::new(0usize);
+    let lookup = |vp: &Viewport| {
+        let near = rendered
+            .iter()
+            .find(|(v, _)| (v.u0 - vp.u0).abs() < 1.0 && (v.v0 - vp.v0).abs() < 1.0);
+        near.map_or_else(
+            || {
+                misses.set(misses.get() + 1);
+                scene.render(vp, vp.samples(2))
+            },
+            |(_, im)| im.clone(),
+        )
+    };
+    let crop = crop_viewport(&det.bbox, chain.config.crop_margin);
     let image = scene.render(&crop, crop.samples(2));
-    c.bench_function("detector + keypoints per frame", |b| {
+    eprintln!(
+        "learned_inference: {} refiner crops per frame (refining: {})",
+        rendered.len(),
+        chain.refining()
+    );
+    c.bench_function("detection stage + keypoints per frame", |b| {
         b.iter(|| {
-            let det = chain.detect(std::hint::black_box(&small));
+            let det = chain.detect_stage(std::hint::black_box(&small), &mut |vp| lookup(vp));
             let kps = chain.keypoints_in(std::hint::black_box(&image), &crop);
             (det.is_ok(), kps.is_ok())
         });
     });
+    c.bench_function("detection stage (detector + refiner)", |b| {
+        b.iter(|| {
+            chain
+                .detect_stage(std::hint::black_box(&small), &mut |vp| lookup(vp))
+                .is_ok()
+        })
+    });
+    if misses.get() > 0 {
+        eprintln!(
+            "learned_inference: {} refiner crops rendered inside the timing (not found)",
+            misses.get()
+        );
+    }
+    let boxes: Vec<_> = rendered
+        .iter()
+        .map(|(vp, _)| {
+            // the candidate box a refiner viewport was made from: centred, 1 / REFINE_MARGIN
+            let side = vp.scale * vp.width as f64 / robot::perception::learned::nets::REFINE_MARGIN;
+            let (cu, cv) = (
+                vp.u0 + 0.5 * vp.scale * vp.width as f64,
+                vp.v0 + 0.5 * vp.scale * vp.height as f64,
+            );
+            robot::perception::camera::BoundingBox {
+                u_min: cu - 0.5 * side,
+                v_min: cv - 0.5 * side,
+                u_max: cu + 0.5 * side,
+                v_max: cv + 0.5 * side,
+            }
+        })
+        .collect();
+    let crops: Vec<&Image> = rendered.iter().map(|(_, im)| im).collect();
+    if !crops.is_empty() {
+        c.bench_function("refiner", |b| {
+            b.iter(|| chain.refine(std::hint::black_box(&crops), &boxes).is_ok())
+        });
+    }
     c.bench_function("detector", |b| {
         b.iter(|| chain.detect(std::hint::black_box(&small)).is_ok())
     });

@@ -3,12 +3,14 @@
 
 use robot::perception::camera::{BoundingBox, Keypoint, KeypointFrame};
 use robot::perception::learned::candle_core::Device;
+use robot::perception::learned::nets::REFINE_SIZE;
 use robot::perception::learned::train::{
-    HELD_OUT_SEED, detector_samples, evaluate_detector, evaluate_keypoints, keypoint_samples,
+    HELD_OUT_SEED, chain_detections, coarse_detections, detector_samples, evaluate_detections,
+    evaluate_detector, evaluate_keypoints, keypoint_samples,
 };
 use robot::perception::learned::{
-    DETECTOR_FILE, KEYPOINTS_FILE, LearnedChain, LearnedError, load_detector, load_keypoint_net,
-    shipped_weights_dir,
+    DETECTOR_FILE, KEYPOINTS_FILE, LearnedChain, LearnedError, REFINER_FILE, load_detector,
+    load_keypoint_net, load_refiner, shipped_weights_dir,
 };
 use robot::perception::model::{PlanarPose, SensorMount};
 use robot::perception::render::{
@@ -30,6 +32,12 @@ const KP_VISIBLE_MEAN_PX: f64 = 1.1;
 const KP_WITHIN_3PX: f64 = 0.89;
 const DET_RECALL: f64 = 0.8;
 const DET_FALSE_POSITIVES: f64 = 0.05;
+// The whole detection stage (coarse detector, refiner on its best candidate) on the same sets:
+// 22 of the 24 trolleys (the coarse detector alone 21), mean IoU 0.766, no false positive in
+// 24 empty images; on the README's 500-image set the same recall as the coarse detector
+// (0.917) with better boxes, so the floor is the coarse one's level here.
+const STAGE_RECALL: f64 = 0.9;
+const STAGE_FALSE_POSITIVES: f64 = 0.05;
 
 fn tmp(name: &str) -> std::path::PathBuf {
     let dir = std::env::temp_dir().join(format!("robot-learned-{}", std::process::id()));
@@ -111,6 +119,144 @@ fn shipped_detector_holds_its_held_out_recall() {
 }
 
 #[test]
+fn shipped_detection_stage_holds_its_held_out_recall() {
+    let chain = LearnedChain::shipped().unwrap();
+    assert!(chain.refining(), "the shipped chain refines its boxes");
+    let set = detector_samples(&SceneSampler::default(), HELD_OUT_SEED, 32, 2);
+    let stage = evaluate_detections(
+        &set,
+        &chain_detections(&chain, &set).unwrap(),
+        [1.0, 8.0],
+        chain.threshold(),
+    );
+    let coarse = evaluate_detections(
+        &set,
+        &coarse_detections(&chain.detector, &set).unwrap(),
+        [1.0, 8.0],
+        chain.config.min_detection,
+    );
+    assert!(stage.positives >= 15, "{stage:?}");
+    assert!(stage.recall >= STAGE_RECALL, "{stage:?}");
+    assert!(stage.recall >= coarse.recall, "{stage:?} {coarse:?}");
+    // the refined boxes fit better than the coarse ones
+    assert!(stage.mean_iou > coarse.mean_iou, "{stage:?} {coarse:?}");
+}
+
+#[test]
+fn shipped_detection_stage_mostly_answers_no_trolley_on_empty_images() {
+    let chain = LearnedChain::shipped().unwrap();
+    let sampler = SceneSampler {
+        empty_rate: 1.0,
+        ..SceneSampler::default()
+    };
+    let set = detector_samples(&sampler, HELD_OUT_SEED, 24, 2);
+    let m = evaluate_detections(
+        &set,
+        &chain_detections(&chain, &set).unwrap(),
+        [1.0, 8.0],
+        chain.threshold(),
+    );
+    assert_eq!((m.empties, m.positives), (24, 0), "{m:?}");
+    assert!(m.false_positive_rate <= STAGE_FALSE_POSITIVES, "{m:?}");
+}
+
+#[test]
+fn the_refined_box_fits_better_than_the_coarse_one() {
+    // one frame through LearnedChain::detect_stage, as the robot runs it
+    let chain = LearnedChain::shipped().unwrap();
+    let scene = SceneSampler {
+        range: [6.0, 8.0],
+        empty_rate: 0.0,
+        ..SceneSampler::default()
+    }
+    .sample(HELD_OUT_SEED + 2);
+    let truth = scene.annotate().bbox.unwrap();
+    let small = scene.render(&DETECTOR_VIEWPORT, 2);
+    let coarse = chain.detect(&small).unwrap();
+    let mut crops = 0;
+    let refined = chain
+        .detect_stage(&small, &mut |vp| {
+            crops += 1;
+            scene.render(vp, vp.samples(2))
+        })
+        .unwrap();
+    assert!(
+        (1..=chain.config.candidates).contains(&crops),
+        "{crops} crops"
+    );
+    assert!(refined.confidence >= chain.threshold(), "{refined:?}");
+    let (qc, qr) = (
+        robot::perception::learned::iou(&coarse.bbox, &truth),
+        robot::perception::learned::iou(&refined.bbox, &truth),
+    );
+    // measured: the coarse box misses (IoU 0.485), the refined one does not (0.641)
+    assert!(qc < 0.5 && qr >= 0.6, "coarse IoU {qc:.3}, refined {qr:.3}");
+    // without the refiner the stage is the coarse detector
+    let mut plain = LearnedChain::shipped().unwrap();
+    plain.config.refine = false;
+    assert!(!plain.refining());
+    let d = plain
+        .detect_stage(&small, &mut |_| unreachable!("no crop without the refiner"))
+        .unwrap();
+    assert_eq!(d, coarse);
+    assert_eq!(plain.threshold(), plain.config.min_detection);
+}
+
+#[test]
+fn a_chain_without_refiner_weights_uses_the_coarse_box() {
+    let dir = tmp("no-refiner");
+    std::fs::create_dir_all(&dir).unwrap();
+    for f in [DETECTOR_FILE, KEYPOINTS_FILE] {
+        std::fs::copy(shipped_weights_dir().join(f), dir.join(f)).unwrap();
+    }
+    let chain = LearnedChain::load(&dir, Default::default()).unwrap();
+    assert!(chain.refiner.is_none() && !chain.refining());
+    assert_eq!(chain.threshold(), chain.config.min_detection);
+    let image = Image::new(REFINE_SIZE, REFINE_SIZE);
+    let err = chain.refine(&[&image], &[CANDIDATE_BOX]).unwrap_err();
+    assert!(matches!(err, LearnedError::Input(_)), "{err}");
+    // a corrupt refiner file beside them is an error, not a silent fallback
+    std::fs::write(dir.join(REFINER_FILE), b"not safetensors").unwrap();
+    let err = LearnedChain::load(&dir, Default::default()).unwrap_err();
+    assert!(matches!(err, LearnedError::Weights { .. }), "{err}");
+}
+
+const CANDIDATE_BOX: BoundingBox = BoundingBox {
+    u_min: 100.0,
+    v_min: 100.0,
+    u_max: 200.0,
+    v_max: 180.0,
+};
+
+#[test]
+fn the_stage_score_weighs_the_coarse_confidence_and_the_verification() {
+    use robot::perception::learned::stage_score;
+    assert_eq!(stage_score(0.2, 0.9, 0.0), 0.9);
+    assert_eq!(stage_score(0.2, 0.9, 1.0), 0.2);
+    assert!((stage_score(0.25, 0.64, 0.5) - 0.4).abs() < 1e-12);
+    // weights outside [0, 1] are clamped, negative inputs count as 0
+    assert_eq!(stage_score(0.2, 0.9, -1.0), 0.9);
+    assert_eq!(stage_score(0.2, 0.9, 3.0), 0.2);
+    assert_eq!(stage_score(-0.1, 0.9, 0.5), 0.0);
+}
+
+#[test]
+fn refiner_crops_of_the_wrong_size_are_an_error() {
+    let chain = LearnedChain::shipped().unwrap();
+    let vp = CANDIDATE_BOX;
+    let err = chain.refine(&[&Image::new(64, 64)], &[vp]).unwrap_err();
+    assert!(matches!(err, LearnedError::Input(_)), "{err}");
+    // as many crops as viewports
+    let image = Image::new(REFINE_SIZE, REFINE_SIZE);
+    let err = chain.refine(&[&image], &[vp, vp]).unwrap_err();
+    assert!(matches!(err, LearnedError::Input(_)), "{err}");
+    assert!(chain.refine(&[], &[]).is_err());
+    assert_eq!(chain.refine(&[&image], &[vp]).unwrap().len(), 1);
+    let err = load_refiner(&shipped_weights_dir().join(DETECTOR_FILE), &Device::Cpu).unwrap_err();
+    assert!(matches!(err, LearnedError::Weights { .. }), "{err}");
+}
+
+#[test]
 fn shipped_detector_mostly_answers_no_trolley_on_empty_images() {
     let chain = LearnedChain::shipped().unwrap();
     let sampler = SceneSampler {
@@ -174,8 +320,15 @@ fn images_without_a_trolley_score_lower_than_images_with_one() {
 #[test]
 fn below_the_detection_threshold_the_answer_is_no_trolley() {
     let mut chain = LearnedChain::shipped().unwrap();
-    chain.config.min_detection = 1.01;
     let scene = SceneSampler::default().sample(3);
+    assert!(scene.annotate().bbox.is_some());
+    assert!(chain.run(&scene).unwrap().is_some());
+    chain.config.min_refined = 1.01;
+    assert!(chain.run(&scene).unwrap().is_none());
+    // without the refiner the coarse threshold decides
+    chain.config.refine = false;
+    assert!(chain.run(&scene).unwrap().is_some());
+    chain.config.min_detection = 1.01;
     assert!(chain.run(&scene).unwrap().is_none());
 }
 

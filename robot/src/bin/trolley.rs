@@ -194,11 +194,12 @@ enum Command {
         #[arg(long, default_value_t = 1)]
         seed: u64,
     },
-    /// Train the learned detector or keypoint network on freshly rendered synthetic images
-    /// (feature `learned`); prints the held-out validation as it goes.
+    /// Train the learned detector, box refiner or keypoint network on freshly rendered
+    /// synthetic images (feature `learned`); prints the held-out validation as it goes. The
+    /// refiner learns on the candidates of the detector in `--out`.
     #[cfg(feature = "learned")]
     Train {
-        /// `detector` or `keypoints`.
+        /// `detector`, `refiner` or `keypoints`.
         network: String,
         /// Optimiser steps (default: 800 for the detector, 900 for the keypoints).
         #[arg(long)]
@@ -221,7 +222,7 @@ enum Command {
         /// Peak learning rate (default 2e-3; lower to fine-tune from --init).
         #[arg(long)]
         learning_rate: Option<f64>,
-        /// Write `detector.safetensors` / `keypoints.safetensors` here.
+        /// Write `detector.safetensors` / `refiner.safetensors` / `keypoints.safetensors` here.
         #[arg(long, default_value = "robot/weights")]
         out: PathBuf,
     },
@@ -762,13 +763,16 @@ fn print_learned(
     }
     let det_set =
         train::detector_samples(&SceneSampler::default(), train::HELD_OUT_SEED, trials, 2);
-    let det = train::evaluate_detector(
-        &chain.detector,
+    let coarse_dets =
+        train::coarse_detections(&chain.detector, &det_set).map_err(|e| e.to_string())?;
+    let coarse = train::evaluate_detections(
         &det_set,
+        &coarse_dets,
         [1.0, 8.0],
         chain.config.min_detection,
-    )
-    .map_err(|e| e.to_string())?;
+    );
+    let stage_dets = train::chain_detections(&chain, &det_set).map_err(|e| e.to_string())?;
+    let det = train::evaluate_detections(&det_set, &stage_dets, [1.0, 8.0], chain.threshold());
     let kp_sampler = SceneSampler {
         range: [1.5, 10.0],
         ..SceneSampler::default()
@@ -783,13 +787,31 @@ fn print_learned(
     .map_err(|e| e.to_string())?;
     say!();
     say!(
-        "LEARNED, held-out synthetic sets of {trials} | detector recall@IoU0.5 (1-8 m) {:.3} over {} images, mean IoU {:.3}, false positives {:.3} over {} empty images",
+        "LEARNED, held-out synthetic sets of {trials} | detection stage ({}, threshold {:.2}) recall@IoU0.5 (1-8 m) {:.3} over {} images, mean IoU {:.3}, false positives {:.3} over {} empty images",
+        if chain.refining() {
+            format!(
+                "coarse detector, refiner on its best {} candidates >= {}",
+                chain.config.candidates, chain.config.min_candidate
+            )
+        } else {
+            "coarse detector alone".to_owned()
+        },
+        chain.threshold(),
         det.recall,
         det.positives,
         det.mean_iou,
         det.false_positive_rate,
         det.empties
     );
+    if chain.refining() {
+        say!(
+            " coarse detector alone (threshold {:.2}): recall@IoU0.5 {:.3}, mean IoU {:.3}, false positives {:.3}",
+            chain.config.min_detection,
+            coarse.recall,
+            coarse.mean_iou,
+            coarse.false_positive_rate
+        );
+    }
     say!(
         " keypoints (crops 64x64{}): mean error {:.2} px, {:.1} % within 3 px, visible only {:.2} px, {:.1} full-image px over {} keypoints; confidence >= {}: {:.1} % kept, {:.2} px, {:.1} % within 3 px",
         if flip_test { ", test-time flip" } else { "" },
@@ -803,10 +825,9 @@ fn print_learned(
         kp.kept_mean_px,
         100.0 * kp.kept_within_3px
     );
-    let bins = train::detector_breakdown(&chain.detector, &det_set, chain.config.min_detection)
-        .map_err(|e| e.to_string())?;
+    let bins = train::detector_breakdown(&det_set, &stage_dets, chain.threshold());
     say!(
-        " detector per range (hits / trolleys, misses: low confidence + poor box, of them truncated):{}",
+        " detection stage per range (hits / trolleys, misses: low confidence + poor box, of them truncated):{}",
         bins.iter()
             .map(|b| format!(
                 " {}-{} m {}/{} ({}+{}, {})",
@@ -933,13 +954,14 @@ fn run_train(network: &str, args: &TrainArgs, out: &std::path::Path) -> Result<(
         ref init,
         learning_rate,
     } = *args;
-    use robot::perception::learned::{DETECTOR_FILE, KEYPOINTS_FILE, train};
+    use robot::perception::learned::{DETECTOR_FILE, KEYPOINTS_FILE, REFINER_FILE, train};
     let mut cfg = match network {
         "detector" => train::TrainConfig::detector(),
+        "refiner" => train::TrainConfig::refiner(),
         "keypoints" => train::TrainConfig::keypoints(),
         other => {
             return Err(format!(
-                "train: unknown network `{other}` (detector or keypoints)"
+                "train: unknown network `{other}` (detector, refiner or keypoints)"
             ));
         }
     };
@@ -974,7 +996,29 @@ fn run_train(network: &str, args: &TrainArgs, out: &std::path::Path) -> Result<(
     );
     let mut monitor = BarMonitor(bar.clone());
     let start = std::time::Instant::now();
-    if network == "detector" {
+    if network == "refiner" {
+        let detector = robot::perception::learned::load_detector(
+            &out.join(DETECTOR_FILE),
+            &robot::perception::learned::candle_core::Device::Cpu,
+        )
+        .map_err(|e| format!("train refiner: the detector beside it: {e}"))?;
+        let path = out.join(REFINER_FILE);
+        let (threshold, m) =
+            train::train_refiner(&cfg, &detector, init.as_deref(), &path, &mut monitor)
+                .map_err(|e| e.to_string())?;
+        bar.finish();
+        say!(
+            "refiner: {} steps in {:.0} s, calibrated threshold {threshold:.2}; at it the detection stage's held-out recall@IoU0.5 (1-8 m) {:.3} over {} images, mean IoU {:.3}, false positives {:.3} over {} empty images -> {}",
+            cfg.steps,
+            start.elapsed().as_secs_f64(),
+            m.recall,
+            m.positives,
+            m.mean_iou,
+            m.false_positive_rate,
+            m.empties,
+            path.display()
+        );
+    } else if network == "detector" {
         let path = out.join(DETECTOR_FILE);
         let (threshold, m) = train::train_detector(&cfg, init.as_deref(), &path, &mut monitor)
             .map_err(|e| e.to_string())?;

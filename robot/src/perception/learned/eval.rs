@@ -27,7 +27,7 @@ pub struct ChainStats {
     /// Mean keypoints used per estimate.
     pub mean_keypoints: f64,
     /// Mean wall time per frame (ms): rendering excluded for the learned source, whose
-    /// detector + keypoint inference alone is timed.
+    /// detector + refiner + keypoint inference alone is timed.
     pub mean_ms: f64,
     /// Estimates with a yaw error above [`GROSS_YAW`].
     pub gross_yaw: usize,
@@ -112,15 +112,21 @@ pub fn compare_sources(
         let view = train::view_yaw_of(&scene);
         let small = scene.render(&super::DETECTOR_VIEWPORT, chain.config.detector_samples);
         let t0 = std::time::Instant::now();
-        let det = chain.detect(&small)?;
+        let mut render_s = 0.0;
+        let samples = chain.config.crop_samples;
+        let det = chain.detect_stage(&small, &mut |vp| {
+            let t = std::time::Instant::now();
+            let image = scene.render(vp, vp.samples(samples));
+            render_s += t.elapsed().as_secs_f64();
+            image
+        })?;
         let mut frame = None;
-        if det.confidence >= chain.config.min_detection {
+        if det.confidence >= chain.threshold() {
             let crop = super::crop_viewport(&det.bbox, chain.config.crop_margin);
             let t_render = std::time::Instant::now();
             let image = scene.render(&crop, crop.samples(chain.config.crop_samples));
-            let render_s = t_render.elapsed().as_secs_f64();
+            render_s += t_render.elapsed().as_secs_f64();
             let kps = chain.keypoints_in(&image, &crop)?;
-            infer_s -= render_s;
             frame = Some(
                 super::ChainOutput {
                     detection: det,
@@ -130,7 +136,7 @@ pub fn compare_sources(
                 .frame(chain.config.min_keypoint),
             );
         }
-        infer_s += t0.elapsed().as_secs_f64();
+        infer_s += t0.elapsed().as_secs_f64() - render_s;
         if let Some(f) = frame
             && let Some(e) = chain.estimate(&mono, &f)
         {

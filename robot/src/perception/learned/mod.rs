@@ -1,11 +1,12 @@
 //! The learned long-range chain (feature `learned`): a grid detector on the downsampled image,
-//! a crop of the full-resolution image around its box, a hourglass keypoint network on the crop,
+//! a refiner on full-resolution crops around its best candidates (box and verification score),
+//! a crop of the full-resolution image around the refined box, a hourglass keypoint network on the crop,
 //! the keypoints back in full-image coordinates. Networks run on the CPU with candle.
 //!
 //! - [`nets`]: the networks, their decoders and the heatmap loss.
 //! - [`train`]: data sets rendered by [`crate::perception::render`], augmentation, the training
 //!   loops behind `trolley train` and the held-out evaluation.
-//! - [`LearnedChain`]: the trained pair, loaded from safetensors; [`LearnedKeypoints`], the
+//! - [`LearnedChain`]: the trained networks, loaded from safetensors; [`LearnedKeypoints`], the
 //!   [`KeypointSource`] that renders the simulated scene and runs the chain.
 
 pub mod eval;
@@ -26,7 +27,10 @@ use super::model::KEYPOINT_COUNT;
 use super::mono::{MonoConfig, MonoEstimate, MonoEstimator};
 pub use super::render::{CROP_MARGIN, DETECTOR_VIEWPORT, crop_viewport};
 use super::render::{Image, Scene, Viewport, trolley_box};
-use nets::{DetectorNet, KeypointNet, decode_detections, predict_keypoints};
+use nets::{
+    DetectorNet, KeypointNet, REFINE_SIZE, RefineNet, decode_candidates, decode_detections,
+    decode_refinements, predict_keypoints, refine_priors, refine_viewport,
+};
 
 /// Errors of the learned chain.
 #[derive(Debug, Error)]
@@ -65,6 +69,8 @@ pub enum LearnedError {
 
 /// File name of the detector weights.
 pub const DETECTOR_FILE: &str = "detector.safetensors";
+/// File name of the box refiner weights (optional: without it the chain uses the coarse box).
+pub const REFINER_FILE: &str = "refiner.safetensors";
 /// File name of the keypoint network weights.
 pub const KEYPOINTS_FILE: &str = "keypoints.safetensors";
 
@@ -99,6 +105,19 @@ pub fn load_detector(path: &Path, device: &Device) -> Result<DetectorNet, Learne
     })
 }
 
+/// Loads a box refiner from a safetensors file.
+///
+/// # Errors
+/// As [`load_detector`].
+pub fn load_refiner(path: &Path, device: &Device) -> Result<RefineNet, LearnedError> {
+    let ts = load_tensors(path, device)?;
+    let vb = VarBuilder::from_tensors(ts, DType::F32, device);
+    RefineNet::new(&vb).map_err(|e| LearnedError::Weights {
+        path: path.to_owned(),
+        message: e.to_string(),
+    })
+}
+
 /// Loads a keypoint network from a safetensors file.
 ///
 /// # Errors
@@ -116,6 +135,36 @@ pub fn load_keypoint_net(path: &Path, device: &Device) -> Result<KeypointNet, Le
 /// calibration set (the candidate maximising recall minus false-positive rate).
 pub const DETECTION_THRESHOLD: f64 = 0.39;
 
+/// The shipped detection stage's threshold on [`stage_score`]: below it the stage (coarse
+/// candidates, then the refiner) answers "no trolley". Calibrated on the calibration set (as
+/// [`DETECTION_THRESHOLD`] is, the candidate maximising recall minus false-positive rate) at
+/// [`COARSE_WEIGHT`] by `cargo run -p robot --release --example calibrate_stage -- robot/weights`.
+pub const REFINED_THRESHOLD: f64 = 0.51;
+
+/// The shipped chain's [`ChainConfig::coarse_weight`]: of 0, 0.3, 0.5 and 0.7 the one with the
+/// best recall minus false-positive rate on the calibration set (`calibrate_stage`; 0.7 ties
+/// it in recall with more false positives); the refiner's verification alone (0) lets in
+/// more false positives than the coarse detector.
+pub const COARSE_WEIGHT: f64 = 0.5;
+
+/// The score of a refined candidate: `coarse^w * refined^(1 - w)` (a weighted geometric mean of
+/// the coarse detector's confidence and the refiner's verification score), `w` clamped to
+/// `[0, 1]`.
+#[must_use]
+pub fn stage_score(coarse: f64, refined: f64, w: f64) -> f64 {
+    let w = w.clamp(0.0, 1.0);
+    coarse.max(0.0).powf(w) * refined.max(0.0).powf(1.0 - w)
+}
+
+/// Coarse candidates (best grid cells after non-maximum suppression) the refiner sees per frame:
+/// on the calibration set 2 and 3 gave the same figures as 1 (`calibrate_stage`), at twice
+/// and three times the refiner's cost.
+pub const REFINE_CANDIDATES: usize = 1;
+
+/// Coarse candidates of a lower detector confidence are not refined (far below
+/// [`DETECTION_THRESHOLD`]: the refiner's score decides).
+pub const CANDIDATE_FLOOR: f64 = 0.05;
+
 /// Keypoints of a lower confidence (probability mass near the heatmap peak) are dropped before
 /// PnP. Chosen of 0.35, 0.5 and 0.65 on the mono chain's rendered scenes (`trolley
 /// eval-perception`, seeds 1 and 2): 0.65 halves the gross yaw errors for 3-6 % more frames
@@ -129,8 +178,19 @@ pub const FLIP_TEST: bool = true;
 /// Settings of the learned chain.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct ChainConfig {
-    /// Below this detector confidence the answer is "no trolley".
+    /// Below this coarse detector confidence the answer is "no trolley" (without the refiner).
     pub min_detection: f64,
+    /// Run the refiner (when its weights were loaded) on the coarse candidates.
+    pub refine: bool,
+    /// Coarse candidates refined per frame.
+    pub candidates: usize,
+    /// Coarse confidence a candidate needs to be refined.
+    pub min_candidate: f64,
+    /// Below this score of the refined detection the answer is "no trolley".
+    pub min_refined: f64,
+    /// Weight of the coarse confidence in the refined detection's score (see
+    /// [`stage_score`]): 0 keeps the refiner's verification score alone.
+    pub coarse_weight: f64,
     /// Keypoints with a lower confidence are dropped before PnP.
     pub min_keypoint: f64,
     /// Crop side relative to the box's larger side.
@@ -161,6 +221,11 @@ impl Default for ChainConfig {
     fn default() -> Self {
         Self {
             min_detection: DETECTION_THRESHOLD,
+            refine: true,
+            candidates: REFINE_CANDIDATES,
+            min_candidate: CANDIDATE_FLOOR,
+            min_refined: REFINED_THRESHOLD,
+            coarse_weight: COARSE_WEIGHT,
             min_keypoint: KEYPOINT_THRESHOLD,
             crop_margin: CROP_MARGIN,
             crop_samples: 2,
@@ -196,11 +261,13 @@ impl ChainOutput {
     }
 }
 
-/// The trained detector and keypoint network.
+/// The trained detector, box refiner and keypoint network.
 #[derive(Debug)]
 pub struct LearnedChain {
     /// The detector.
     pub detector: DetectorNet,
+    /// The box refiner, `None` when its weights file is absent.
+    pub refiner: Option<RefineNet>,
     /// The keypoint network.
     pub keypoints: KeypointNet,
     /// Settings.
@@ -209,14 +276,22 @@ pub struct LearnedChain {
 }
 
 impl LearnedChain {
-    /// Loads `detector.safetensors` and `keypoints.safetensors` from `dir`.
+    /// Loads `detector.safetensors`, `keypoints.safetensors` and, when present,
+    /// `refiner.safetensors` from `dir`.
     ///
     /// # Errors
-    /// A missing or invalid weights file.
+    /// A missing or invalid detector or keypoint weights file, an invalid refiner file.
     pub fn load(dir: &Path, config: ChainConfig) -> Result<Self, LearnedError> {
         let device = Device::Cpu;
+        let refiner_path = dir.join(REFINER_FILE);
+        let refiner = if refiner_path.exists() {
+            Some(load_refiner(&refiner_path, &device)?)
+        } else {
+            None
+        };
         Ok(Self {
             detector: load_detector(&dir.join(DETECTOR_FILE), &device)?,
+            refiner,
             keypoints: load_keypoint_net(&dir.join(KEYPOINTS_FILE), &device)?,
             config,
             device,
@@ -290,6 +365,106 @@ impl LearnedChain {
             .ok_or_else(|| LearnedError::Input("no output".into()))
     }
 
+    /// Whether the detection stage refines the coarse candidates (refiner loaded and enabled).
+    #[must_use]
+    pub fn refining(&self) -> bool {
+        self.config.refine && self.refiner.is_some()
+    }
+
+    /// The detection stage's threshold: [`ChainConfig::min_refined`] when refining,
+    /// [`ChainConfig::min_detection`] otherwise.
+    #[must_use]
+    pub fn threshold(&self) -> f64 {
+        if self.refining() {
+            self.config.min_refined
+        } else {
+            self.config.min_detection
+        }
+    }
+
+    /// Runs the refiner on the 48 x 48 crops of the candidate boxes `cands`, taken through
+    /// their [`nets::refine_viewport`].
+    ///
+    /// # Errors
+    /// No refiner, crops of the wrong size, a count that differs from `cands`, an empty batch.
+    pub fn refine(
+        &self,
+        images: &[&Image],
+        cands: &[BoundingBox],
+    ) -> Result<Vec<nets::Detection>, LearnedError> {
+        let Some(refiner) = &self.refiner else {
+            return Err(LearnedError::Input("no refiner loaded".into()));
+        };
+        if images
+            .iter()
+            .any(|im| im.width != REFINE_SIZE || im.height != REFINE_SIZE)
+        {
+            return Err(LearnedError::Input(format!(
+                "refiner crops must be {REFINE_SIZE}x{REFINE_SIZE}"
+            )));
+        }
+        if images.len() != cands.len() {
+            return Err(LearnedError::Input(format!(
+                "{} refiner crops for {} candidates",
+                images.len(),
+                cands.len()
+            )));
+        }
+        let x = nets::batch(images, &self.device)?;
+        let prior = refine_priors(cands, &self.device)?;
+        decode_refinements(&refiner.forward(&x, &prior)?, cands)
+    }
+
+    /// The detection stage on a 160 x 96 downsampled image: the coarse detector, then (when
+    /// refining) the refiner on crops of the best [`ChainConfig::candidates`] candidates,
+    /// rendered from the full-resolution image by `render`; the answer is the candidate with
+    /// the best verification score, its box refined. Compare its confidence with
+    /// [`LearnedChain::threshold`]. Without a candidate above [`ChainConfig::min_candidate`]
+    /// the coarse box with confidence 0.
+    ///
+    /// # Errors
+    /// An image of the wrong size, a tensor error.
+    pub fn detect_stage(
+        &self,
+        image: &Image,
+        render: &mut dyn FnMut(&Viewport) -> Image,
+    ) -> Result<nets::Detection, LearnedError> {
+        if !self.refining() {
+            return self.detect(image);
+        }
+        if image.width != DETECTOR_VIEWPORT.width || image.height != DETECTOR_VIEWPORT.height {
+            return Err(LearnedError::Input(format!(
+                "detector image must be {}x{}, got {}x{}",
+                DETECTOR_VIEWPORT.width, DETECTOR_VIEWPORT.height, image.width, image.height
+            )));
+        }
+        let out = self
+            .detector
+            .forward(&nets::batch(&[image], &self.device)?)?;
+        let cands = decode_candidates(&out, self.config.candidates, self.config.min_candidate)?
+            .into_iter()
+            .next()
+            .unwrap_or_default();
+        if cands.is_empty() {
+            let coarse = decode_detections(&out)?
+                .into_iter()
+                .next()
+                .ok_or_else(|| LearnedError::Input("no output".into()))?;
+            return Ok(nets::Detection {
+                confidence: 0.0,
+                ..coarse
+            });
+        }
+        let boxes: Vec<BoundingBox> = cands.iter().map(|c| c.bbox).collect();
+        let images: Vec<Image> = boxes.iter().map(|b| render(&refine_viewport(b))).collect();
+        let refs: Vec<&Image> = images.iter().collect();
+        let mut refined = self.refine(&refs, &boxes)?;
+        for (r, c) in refined.iter_mut().zip(&cands) {
+            r.confidence = stage_score(c.confidence, r.confidence, self.config.coarse_weight);
+        }
+        best_refinement(refined).ok_or_else(|| LearnedError::Input("no output".into()))
+    }
+
     /// Runs the keypoint network on a 64 x 64 crop taken through `crop`, returning full-image
     /// keypoints.
     ///
@@ -319,16 +494,19 @@ impl LearnedChain {
         }))
     }
 
-    /// The whole chain on a simulated scene: render the downsampled image, detect, render the
-    /// crop around the box from the full-resolution image, keypoints, back to full-image pixels.
-    /// `None` when the detector answers "no trolley" (or its box is degenerate).
+    /// The whole chain on a simulated scene: render the downsampled image, detect (and refine,
+    /// see [`LearnedChain::detect_stage`]), render the crop around the box from the
+    /// full-resolution image, keypoints, back to full-image pixels. `None` when the detection
+    /// stage answers "no trolley" (or its box is degenerate).
     ///
     /// # Errors
     /// A tensor error.
     pub fn run(&self, scene: &Scene) -> Result<Option<ChainOutput>, LearnedError> {
         let small = scene.render(&DETECTOR_VIEWPORT, self.config.detector_samples);
-        let detection = self.detect(&small)?;
-        if detection.confidence < self.config.min_detection
+        let samples = self.config.crop_samples;
+        let detection =
+            self.detect_stage(&small, &mut |vp| scene.render(vp, vp.samples(samples)))?;
+        if detection.confidence < self.threshold()
             || detection.bbox.width() < 2.0
             || detection.bbox.height() < 2.0
         {
@@ -395,6 +573,14 @@ impl KeypointSource for LearnedKeypoints {
         self.scene = Some(scene);
         frame
     }
+}
+
+/// The refinement with the best verification score (`None` for none).
+#[must_use]
+pub fn best_refinement(refined: Vec<nets::Detection>) -> Option<nets::Detection> {
+    refined
+        .into_iter()
+        .max_by(|a, b| a.confidence.total_cmp(&b.confidence))
 }
 
 /// Intersection over union of two boxes.

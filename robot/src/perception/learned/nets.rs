@@ -4,17 +4,20 @@
 //!   image. Stride-8 grid of 20 x 12 cells fed by stride-8 and stride-16 features and a global
 //!   context vector; per cell an objectness logit, the centre offset in the cell and the log box
 //!   size. The answer is the most confident cell, or "no trolley" below a threshold.
+//! - [`RefineNet`]: the detection stage's second step on a 48 x 48 crop of the full-resolution
+//!   image around a coarse candidate box: the box in crop coordinates and a verification score
+//!   (two-stage detectors' refinement head).
 //! - [`KeypointNet`]: a one-stack hourglass on the 64 x 64 crop (folded to 16 x 16) predicting
 //!   six 32 x 32 heatmap logits; a spatial softmax turns each into a distribution, decoded by a local soft-argmax
 //!   (sub-pixel) with the probability mass around the peak as the keypoint's confidence.
 
 use candle_core::{D, DType, Device, Module, Tensor};
-use candle_nn::{Conv2d, Conv2dConfig, VarBuilder, conv2d};
+use candle_nn::{Conv2d, Conv2dConfig, Linear, VarBuilder, conv2d, linear};
 
 use super::LearnedError;
 use crate::perception::camera::BoundingBox;
 use crate::perception::model::KEYPOINT_COUNT;
-use crate::perception::render::{CROP_SIZE, DETECTOR_VIEWPORT, Image};
+use crate::perception::render::{CROP_SIZE, DETECTOR_VIEWPORT, Image, Viewport};
 
 /// Detector grid stride (detector-image px).
 pub const GRID_STRIDE: usize = 8;
@@ -150,8 +153,6 @@ fn sigmoid(x: f64) -> f64 {
 /// A candle error (wrong shape).
 pub fn decode_detections(out: &Tensor) -> Result<Vec<Detection>, LearnedError> {
     let v: Vec<Vec<Vec<f32>>> = out.flatten_from(2)?.to_vec3()?;
-    let scale = DETECTOR_VIEWPORT.scale;
-    let (wmax, hmax) = (1280.0, 720.0);
     let mut dets = Vec::with_capacity(v.len());
     for img in &v {
         let obj = &img[0];
@@ -161,24 +162,222 @@ pub fn decode_detections(out: &Tensor) -> Result<Vec<Detection>, LearnedError> {
                 best = i;
             }
         }
-        let (gx, gy) = ((best % GRID_W) as f64, (best / GRID_W) as f64);
-        let s = GRID_STRIDE as f64;
-        let cx = (gx + sigmoid(f64::from(img[1][best]))) * s;
-        let cy = (gy + sigmoid(f64::from(img[2][best]))) * s;
-        let w = BOX_REF * f64::from(img[3][best]).clamp(-6.0, 6.0).exp();
-        let h = BOX_REF * f64::from(img[4][best]).clamp(-6.0, 6.0).exp();
-        let bbox = BoundingBox {
+        dets.push(cell_detection(img, best));
+    }
+    Ok(dets)
+}
+
+/// The best `k` cells of each image of the detector output `[B, 5, 12, 20]` as candidate
+/// boxes, most confident first; a cell whose box overlaps an already chosen one by IoU > 0.4 is
+/// skipped (non-maximum suppression), cells below `min_confidence` are left out.
+///
+/// # Errors
+/// A candle error (wrong shape).
+pub fn decode_candidates(
+    out: &Tensor,
+    k: usize,
+    min_confidence: f64,
+) -> Result<Vec<Vec<Detection>>, LearnedError> {
+    let v: Vec<Vec<Vec<f32>>> = out.flatten_from(2)?.to_vec3()?;
+    let mut all = Vec::with_capacity(v.len());
+    for img in &v {
+        let mut order: Vec<usize> = (0..img[0].len()).collect();
+        order.sort_by(|&a, &b| img[0][b].total_cmp(&img[0][a]));
+        let mut chosen: Vec<Detection> = Vec::with_capacity(k);
+        for &cell in &order {
+            if chosen.len() >= k {
+                break;
+            }
+            let d = cell_detection(img, cell);
+            if d.confidence < min_confidence {
+                break;
+            }
+            if chosen.iter().any(|c| super::iou(&c.bbox, &d.bbox) > 0.4) {
+                continue;
+            }
+            chosen.push(d);
+        }
+        all.push(chosen);
+    }
+    Ok(all)
+}
+
+/// The detection of grid cell `cell` of one image's flattened output `[5][cells]`.
+fn cell_detection(img: &[Vec<f32>], cell: usize) -> Detection {
+    let scale = DETECTOR_VIEWPORT.scale;
+    let (wmax, hmax) = (1280.0, 720.0);
+    let (gx, gy) = ((cell % GRID_W) as f64, (cell / GRID_W) as f64);
+    let s = GRID_STRIDE as f64;
+    let cx = (gx + sigmoid(f64::from(img[1][cell]))) * s;
+    let cy = (gy + sigmoid(f64::from(img[2][cell]))) * s;
+    let w = BOX_REF * f64::from(img[3][cell]).clamp(-6.0, 6.0).exp();
+    let h = BOX_REF * f64::from(img[4][cell]).clamp(-6.0, 6.0).exp();
+    Detection {
+        bbox: BoundingBox {
             u_min: ((cx - 0.5 * w) * scale).clamp(0.0, wmax),
             v_min: ((cy - 0.5 * h) * scale).clamp(0.0, hmax),
             u_max: ((cx + 0.5 * w) * scale).clamp(0.0, wmax),
             v_max: ((cy + 0.5 * h) * scale).clamp(0.0, hmax),
-        };
-        dets.push(Detection {
-            bbox,
-            confidence: sigmoid(f64::from(obj[best])),
-        });
+        },
+        confidence: sigmoid(f64::from(img[0][cell])),
     }
-    Ok(dets)
+}
+
+/// Side of the refinement crop (px).
+pub const REFINE_SIZE: usize = 48;
+/// Side of the refinement crop relative to the candidate box's larger side.
+pub const REFINE_MARGIN: f64 = 1.5;
+
+/// The square refinement crop around a candidate box: centred on it, side
+/// [`REFINE_MARGIN`] times its larger side (at least 16 full-image px), [`REFINE_SIZE`] px.
+#[must_use]
+pub fn refine_viewport(bbox: &BoundingBox) -> Viewport {
+    let side = (bbox.width().max(bbox.height()) * REFINE_MARGIN).max(16.0);
+    let cu = 0.5 * (bbox.u_min + bbox.u_max);
+    let cv = 0.5 * (bbox.v_min + bbox.v_max);
+    Viewport {
+        u0: cu - 0.5 * side,
+        v0: cv - 0.5 * side,
+        scale: side / REFINE_SIZE as f64,
+        width: REFINE_SIZE,
+        height: REFINE_SIZE,
+    }
+}
+
+/// Width of the refiner at 12 x 12 (channels).
+const REF_CH: usize = 32;
+/// Width of the refiner at 6 x 6 and 3 x 3 (channels).
+const REF_CH2: usize = 64;
+
+/// Hidden units of the refiner's head.
+const REF_HIDDEN: usize = 64;
+
+/// The box refiner and verifier: the 48 x 48 crop folded 4 x 4 into 48 channels (12 x 12),
+/// four convolutions down to 3 x 3, a hidden layer that also sees the candidate box's size in
+/// the crop ([`refine_prior`]) and five outputs: the verification logit and the correction of
+/// the candidate box (R-CNN's box deltas): the centre shift in crop sides and the log ratios of
+/// the width and height to the candidate's. Zero corrections keep the candidate box.
+#[derive(Debug)]
+pub struct RefineNet {
+    c1: Conv2d,
+    c2: Conv2d,
+    c3: Conv2d,
+    c4: Conv2d,
+    fc: Linear,
+    out: Linear,
+}
+
+impl RefineNet {
+    /// The network with its parameters taken from (or created in) `vb`.
+    ///
+    /// # Errors
+    /// A missing or mis-shaped parameter.
+    pub fn new(vb: &VarBuilder<'_>) -> candle_core::Result<Self> {
+        Ok(Self {
+            c1: conv(vb.pp("c1"), 48, REF_CH, 3, 1)?,
+            c2: conv(vb.pp("c2"), REF_CH, REF_CH, 3, 1)?,
+            c3: conv(vb.pp("c3"), REF_CH, REF_CH2, 3, 2)?,
+            c4: conv(vb.pp("c4"), REF_CH2, REF_CH2, 3, 2)?,
+            fc: linear(REF_CH2 * 9 + 2, REF_HIDDEN, vb.pp("fc"))?,
+            out: linear(REF_HIDDEN, 5, vb.pp("out"))?,
+        })
+    }
+
+    /// Crops `[B, 3, 48, 48]` and their candidates' [`refine_prior`] `[B, 2]` → `[B, 5]`:
+    /// verification logit, centre shifts, log size ratios.
+    ///
+    /// # Errors
+    /// A candle error (wrong input shape).
+    pub fn forward(&self, x: &Tensor, prior: &Tensor) -> candle_core::Result<Tensor> {
+        let x = space_to_depth(x, 4)?;
+        let x = self.c1.forward(&x)?.relu()?;
+        let x = self.c2.forward(&x)?.relu()?;
+        let x = self.c3.forward(&x)?.relu()?;
+        let x = self.c4.forward(&x)?.relu()?;
+        let x = Tensor::cat(&[&x.flatten_from(1)?, prior], 1)?;
+        let x = self.fc.forward(&x)?.relu()?;
+        self.out.forward(&x)
+    }
+}
+
+/// The refiner's second input for a candidate box: the log of its width and height in sides
+/// of its crop ([`refine_viewport`]).
+#[must_use]
+pub fn refine_prior(cand: &BoundingBox) -> [f64; 2] {
+    let side = refine_viewport(cand).scale * REFINE_SIZE as f64;
+    [
+        (cand.width().max(0.5) / side).ln(),
+        (cand.height().max(0.5) / side).ln(),
+    ]
+}
+
+/// The [`refine_prior`] of the candidates as a `[B, 2]` tensor.
+///
+/// # Errors
+/// An empty list, or a candle error.
+pub fn refine_priors(cands: &[BoundingBox], device: &Device) -> Result<Tensor, LearnedError> {
+    if cands.is_empty() {
+        return Err(LearnedError::Input("empty batch".into()));
+    }
+    let v: Vec<f32> = cands
+        .iter()
+        .flat_map(|c| refine_prior(c).map(|p| p as f32))
+        .collect();
+    Ok(Tensor::from_vec(v, (cands.len(), 2), device)?)
+}
+
+/// Decodes the refiner output `[B, 5]` for the candidate boxes whose crops
+/// ([`refine_viewport`]) it saw: the corrected box in full-image pixels (clipped to the image)
+/// and the verification score as the confidence.
+///
+/// # Errors
+/// A candle error (wrong shape), or a candidate count that differs from the batch.
+pub fn decode_refinements(
+    out: &Tensor,
+    cands: &[BoundingBox],
+) -> Result<Vec<Detection>, LearnedError> {
+    let v: Vec<Vec<f32>> = out.to_vec2()?;
+    if v.len() != cands.len() {
+        return Err(LearnedError::Input(format!(
+            "{} refiner outputs for {} candidates",
+            v.len(),
+            cands.len()
+        )));
+    }
+    let (wmax, hmax) = (1280.0, 720.0);
+    Ok(v.iter()
+        .zip(cands)
+        .map(|(o, c)| {
+            let side = refine_viewport(c).scale * REFINE_SIZE as f64;
+            let cx = 0.5 * (c.u_min + c.u_max) + side * f64::from(o[1]).clamp(-2.0, 2.0);
+            let cy = 0.5 * (c.v_min + c.v_max) + side * f64::from(o[2]).clamp(-2.0, 2.0);
+            let w = c.width().max(0.5) * f64::from(o[3]).clamp(-4.0, 4.0).exp();
+            let h = c.height().max(0.5) * f64::from(o[4]).clamp(-4.0, 4.0).exp();
+            Detection {
+                bbox: BoundingBox {
+                    u_min: (cx - 0.5 * w).clamp(0.0, wmax),
+                    v_min: (cy - 0.5 * h).clamp(0.0, hmax),
+                    u_max: (cx + 0.5 * w).clamp(0.0, wmax),
+                    v_max: (cy + 0.5 * h).clamp(0.0, hmax),
+                },
+                confidence: sigmoid(f64::from(o[0])),
+            }
+        })
+        .collect())
+}
+
+/// The refiner's training targets for a candidate box and the true box: the centre shift in
+/// sides of the candidate's crop and the log ratios of the true width and height to the
+/// candidate's (as [`decode_refinements`] reads them).
+#[must_use]
+pub fn refine_target(cand: &BoundingBox, truth: &BoundingBox) -> [f64; 4] {
+    let side = refine_viewport(cand).scale * REFINE_SIZE as f64;
+    [
+        (0.5 * (truth.u_min + truth.u_max - cand.u_min - cand.u_max)) / side,
+        (0.5 * (truth.v_min + truth.v_max - cand.v_min - cand.v_max)) / side,
+        (truth.width().max(0.5) / cand.width().max(0.5)).ln(),
+        (truth.height().max(0.5) / cand.height().max(0.5)).ln(),
+    ]
 }
 
 /// A residual block: two 3x3 convolutions and the identity.
@@ -440,6 +639,70 @@ pub fn spatial_softmax_loss(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_refiner_output_at_the_target_decodes_to_the_true_box() {
+        let truth = BoundingBox {
+            u_min: 400.0,
+            v_min: 300.0,
+            u_max: 560.0,
+            v_max: 420.0,
+        };
+        // a coarse box too small and shifted
+        let cand = BoundingBox {
+            u_min: 430.0,
+            v_min: 290.0,
+            u_max: 540.0,
+            v_max: 380.0,
+        };
+        let vp = refine_viewport(&cand);
+        assert!((vp.scale * REFINE_SIZE as f64 - 1.5 * 110.0).abs() < 1e-9);
+        let p = refine_prior(&cand);
+        assert!((p[0] - (1.0f64 / 1.5).ln()).abs() < 1e-9, "{p:?}");
+        let t = refine_target(&cand, &truth);
+        let out = Tensor::new(
+            &[[3.0f32, t[0] as f32, t[1] as f32, t[2] as f32, t[3] as f32]],
+            &Device::Cpu,
+        )
+        .unwrap();
+        let d = decode_refinements(&out, &[cand]).unwrap();
+        assert_eq!(d.len(), 1);
+        assert!(super::super::iou(&d[0].bbox, &truth) > 0.999, "{d:?}");
+        assert!((d[0].confidence - sigmoid(3.0)).abs() < 1e-6);
+        // one output for two crops is an error
+        assert!(decode_refinements(&out, &[cand, cand]).is_err());
+        // zero corrections keep the candidate
+        let zero = Tensor::zeros((1, 5), DType::F32, &Device::Cpu).unwrap();
+        let d = decode_refinements(&zero, &[cand]).unwrap();
+        assert!(super::super::iou(&d[0].bbox, &cand) > 0.999, "{d:?}");
+    }
+
+    #[test]
+    fn candidates_are_the_best_cells_without_overlapping_boxes() {
+        // objectness -10 everywhere but three cells: two neighbours with the same box size
+        // (overlapping boxes) and one far away
+        let cells = GRID_W * GRID_H;
+        let mut v = vec![0f32; 5 * cells];
+        for o in &mut v[..cells] {
+            *o = -10.0;
+        }
+        let (a, b, far) = (5 * GRID_W + 5, 5 * GRID_W + 6, 2 * GRID_W + 16);
+        v[a] = 2.0;
+        v[b] = 1.5;
+        v[far] = 0.5;
+        let out = Tensor::from_vec(v, (1, 5, GRID_H, GRID_W), &Device::Cpu).unwrap();
+        let c = decode_candidates(&out, 3, 0.01).unwrap();
+        assert_eq!(c.len(), 1);
+        let conf: Vec<f64> = c[0].iter().map(|d| d.confidence).collect();
+        // the neighbour is suppressed; the third best cell (objectness -10) is below the floor
+        assert_eq!(conf.len(), 2, "{conf:?}");
+        assert!((conf[0] - sigmoid(2.0)).abs() < 1e-6 && (conf[1] - sigmoid(0.5)).abs() < 1e-6);
+        // the best candidate is the best cell of decode_detections
+        assert_eq!(decode_detections(&out).unwrap()[0], c[0][0]);
+        // k bounds the count, and a floor above every confidence leaves none
+        assert_eq!(decode_candidates(&out, 1, 0.0).unwrap()[0].len(), 1);
+        assert!(decode_candidates(&out, 3, 0.99).unwrap()[0].is_empty());
+    }
 
     #[test]
     fn depth_to_space_undoes_space_to_depth() {

@@ -9,15 +9,17 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use super::nets::{
-    self, BOX_REF, CropKeypoint, DetectorNet, GRID_H, GRID_STRIDE, GRID_W, HEATMAP, KeypointNet,
-    crop_to_heatmap, decode_detections, predict_keypoints, spatial_softmax_loss,
+    self, BOX_REF, CropKeypoint, Detection, DetectorNet, GRID_H, GRID_STRIDE, GRID_W, HEATMAP,
+    KeypointNet, REFINE_SIZE, RefineNet, crop_to_heatmap, decode_candidates, decode_detections,
+    decode_refinements, predict_keypoints, refine_priors, refine_target, refine_viewport,
+    spatial_softmax_loss,
 };
 use super::{LearnedError, iou};
-use crate::noise::uniform;
+use crate::noise::{standard_normal, uniform};
 use crate::perception::camera::BoundingBox;
 use crate::perception::model::KEYPOINT_COUNT;
 use crate::perception::render::{
-    CROP_MARGIN, CROP_SIZE, DETECTOR_VIEWPORT, Image, SceneSampler, Viewport, crop_viewport,
+    CROP_MARGIN, CROP_SIZE, DETECTOR_VIEWPORT, Image, Scene, SceneSampler, Viewport, crop_viewport,
 };
 
 /// Base seed of the held-out sets.
@@ -28,6 +30,9 @@ pub const CALIBRATION_SEED: u64 = 3 << 41;
 
 /// Offset of the base seed of the detector's extra close-range training images.
 pub const CLOSE_RANGE_SEED: u64 = 1 << 40;
+
+/// Offset of the base seed of the refiner's training scenes (disjoint from the detector's).
+pub const REFINER_SEED: u64 = 5 << 40;
 
 pub use super::nets::FLIP_PARTNER;
 
@@ -40,6 +45,8 @@ pub struct DetectorSample {
     pub bbox: Option<BoundingBox>,
     /// Camera-to-trolley distance (m), 0 without a trolley.
     pub range: f64,
+    /// The scene (for the refiner's full-resolution crops).
+    pub scene: Scene,
 }
 
 /// A keypoint sample: the crop and the true keypoints in crop pixels.
@@ -128,6 +135,7 @@ pub fn detector_samples(
             } else {
                 0.0
             },
+            scene,
         }
     })
 }
@@ -244,6 +252,20 @@ impl TrainConfig {
             learning_rate: 2e-3,
             seed: 1,
             validate_every: 200,
+        }
+    }
+
+    /// Defaults for the box refiner.
+    #[must_use]
+    pub fn refiner() -> Self {
+        Self {
+            steps: 3000,
+            batch: 32,
+            samples: 3000,
+            validation: 300,
+            learning_rate: 2e-3,
+            seed: 1,
+            validate_every: 250,
         }
     }
 
@@ -369,51 +391,151 @@ pub struct DetectorBin {
 }
 
 /// The detector's results on the trolleys of `samples` at 1-8 m per one-metre bin, with the
-/// misses by cause.
-///
-/// # Errors
-/// A tensor error.
+/// misses by cause; `dets` are the detections of the samples, in order ([`coarse_detections`]
+/// or [`stage_detections`]).
+#[must_use]
 pub fn detector_breakdown(
-    net: &DetectorNet,
     samples: &[DetectorSample],
+    dets: &[Detection],
     threshold: f64,
-) -> Result<[DetectorBin; 7], LearnedError> {
-    let device = Device::Cpu;
+) -> [DetectorBin; 7] {
     let mut bins: [DetectorBin; 7] = std::array::from_fn(|i| DetectorBin {
         from: 1.0 + i as f64,
         ..DetectorBin::default()
     });
-    for chunk in samples.chunks(32) {
-        let imgs: Vec<&Image> = chunk.iter().map(|s| &s.image).collect();
-        let dets = decode_detections(&net.forward(&nets::batch(&imgs, &device)?)?)?;
-        for (s, d) in chunk.iter().zip(&dets) {
-            let Some(b) = s.bbox else { continue };
-            if !(1.0..=8.0).contains(&s.range) {
-                continue;
-            }
-            let bin = &mut bins[((s.range - 1.0) as usize).min(6)];
-            bin.positives += 1;
-            let q = iou(&b, &d.bbox);
-            if d.confidence >= threshold && q >= 0.5 {
-                bin.hits += 1;
-                continue;
-            }
-            if d.confidence < threshold {
-                bin.low_confidence += 1;
-            } else {
-                bin.poor_box += 1;
-            }
-            let (edge, cam) = (0.5, crate::perception::PinholeCamera::REFERENCE);
-            if b.u_min <= edge
-                || b.v_min <= edge
-                || b.u_max >= cam.width - edge
-                || b.v_max >= cam.height - edge
-            {
-                bin.truncated_misses += 1;
-            }
+    for (s, d) in samples.iter().zip(dets) {
+        let Some(b) = s.bbox else { continue };
+        if !(1.0..=8.0).contains(&s.range) {
+            continue;
+        }
+        let bin = &mut bins[((s.range - 1.0) as usize).min(6)];
+        bin.positives += 1;
+        let q = iou(&b, &d.bbox);
+        if d.confidence >= threshold && q >= 0.5 {
+            bin.hits += 1;
+            continue;
+        }
+        if d.confidence < threshold {
+            bin.low_confidence += 1;
+        } else {
+            bin.poor_box += 1;
+        }
+        let (edge, cam) = (0.5, crate::perception::PinholeCamera::REFERENCE);
+        if b.u_min <= edge
+            || b.v_min <= edge
+            || b.u_max >= cam.width - edge
+            || b.v_max >= cam.height - edge
+        {
+            bin.truncated_misses += 1;
         }
     }
-    Ok(bins)
+    bins
+}
+
+/// The coarse detector's best cell per sample.
+///
+/// # Errors
+/// A tensor error.
+pub fn coarse_detections(
+    net: &DetectorNet,
+    samples: &[DetectorSample],
+) -> Result<Vec<Detection>, LearnedError> {
+    let device = Device::Cpu;
+    let mut out = Vec::with_capacity(samples.len());
+    for chunk in samples.chunks(32) {
+        let imgs: Vec<&Image> = chunk.iter().map(|s| &s.image).collect();
+        out.extend(decode_detections(
+            &net.forward(&nets::batch(&imgs, &device)?)?,
+        )?);
+    }
+    Ok(out)
+}
+
+/// The whole detection stage per sample with `config`'s settings: the coarse detector's best
+/// `candidates` cells of at least `min_candidate` confidence, each refined by `refiner` on its
+/// crop (rendered from the sample's scene), the one with the best score ([`super::stage_score`],
+/// as [`super::LearnedChain::detect_stage`]); the coarse box with confidence 0 without a
+/// candidate.
+///
+/// # Errors
+/// A tensor error.
+pub fn stage_detections(
+    detector: &DetectorNet,
+    refiner: &RefineNet,
+    samples: &[DetectorSample],
+    config: &super::ChainConfig,
+) -> Result<Vec<Detection>, LearnedError> {
+    let (candidates, min_candidate) = (config.candidates, config.min_candidate);
+    let device = Device::Cpu;
+    let mut out = Vec::with_capacity(samples.len());
+    for chunk in samples.chunks(32) {
+        let imgs: Vec<&Image> = chunk.iter().map(|s| &s.image).collect();
+        let raw = detector.forward(&nets::batch(&imgs, &device)?)?;
+        let coarse = decode_detections(&raw)?;
+        let cands = decode_candidates(&raw, candidates, min_candidate)?;
+        let jobs: Vec<(usize, BoundingBox, f64)> = cands
+            .iter()
+            .enumerate()
+            .flat_map(|(i, c)| c.iter().map(move |d| (i, d.bbox, d.confidence)))
+            .collect();
+        let crops = par_map(jobs.len(), |j| {
+            let (i, b, _) = jobs[j as usize];
+            let vp = refine_viewport(&b);
+            chunk[i].scene.render(&vp, vp.samples(2))
+        });
+        let mut best: Vec<Detection> = coarse
+            .iter()
+            .map(|d| Detection {
+                confidence: 0.0,
+                ..*d
+            })
+            .collect();
+        if !jobs.is_empty() {
+            let refs: Vec<&Image> = crops.iter().collect();
+            let boxes: Vec<BoundingBox> = jobs.iter().map(|j| j.1).collect();
+            let x = nets::batch(&refs, &device)?;
+            let prior = refine_priors(&boxes, &device)?;
+            let refined = decode_refinements(&refiner.forward(&x, &prior)?, &boxes)?;
+            let mut seen = vec![false; chunk.len()];
+            for ((i, _, coarse), mut d) in jobs.iter().zip(refined) {
+                d.confidence = super::stage_score(*coarse, d.confidence, config.coarse_weight);
+                if !seen[*i] || d.confidence > best[*i].confidence {
+                    best[*i] = d;
+                    seen[*i] = true;
+                }
+            }
+        }
+        out.extend(best);
+    }
+    Ok(out)
+}
+
+/// The detections of `chain`'s detection stage on `samples`: [`stage_detections`] with its
+/// settings when it refines, [`coarse_detections`] otherwise; compare with
+/// [`super::LearnedChain::threshold`].
+///
+/// # Errors
+/// A tensor error.
+pub fn chain_detections(
+    chain: &super::LearnedChain,
+    samples: &[DetectorSample],
+) -> Result<Vec<Detection>, LearnedError> {
+    match &chain.refiner {
+        Some(r) if chain.refining() => stage_detections(&chain.detector, r, samples, &chain.config),
+        _ => coarse_detections(&chain.detector, samples),
+    }
+}
+
+/// The detection figures of `dets` (the detections of `samples`, in order) at `threshold` for
+/// trolleys at `range`.
+#[must_use]
+pub fn evaluate_detections(
+    samples: &[DetectorSample],
+    dets: &[Detection],
+    range: [f64; 2],
+    threshold: f64,
+) -> DetectorMetrics {
+    metrics_at(&score_detections(samples, dets, range), threshold)
 }
 
 /// Held-out keypoint figures (over the keypoints inside their crops).
@@ -818,22 +940,27 @@ fn score_detector(
     samples: &[DetectorSample],
     range: [f64; 2],
 ) -> Result<Scored, LearnedError> {
-    let device = Device::Cpu;
+    Ok(score_detections(
+        samples,
+        &coarse_detections(net, samples)?,
+        range,
+    ))
+}
+
+/// [`Scored`] of the detections `dets` of `samples` (in order) for trolleys at `range`.
+#[must_use]
+pub fn score_detections(samples: &[DetectorSample], dets: &[Detection], range: [f64; 2]) -> Scored {
     let mut out = Vec::with_capacity(samples.len());
-    for chunk in samples.chunks(32) {
-        let imgs: Vec<&Image> = chunk.iter().map(|s| &s.image).collect();
-        let dets = decode_detections(&net.forward(&nets::batch(&imgs, &device)?)?)?;
-        for (s, d) in chunk.iter().zip(&dets) {
-            match s.bbox {
-                Some(b) if s.range >= range[0] && s.range <= range[1] => {
-                    out.push((d.confidence, Some(iou(&b, &d.bbox))));
-                }
-                Some(_) => {}
-                None => out.push((d.confidence, None)),
+    for (s, d) in samples.iter().zip(dets) {
+        match s.bbox {
+            Some(b) if s.range >= range[0] && s.range <= range[1] => {
+                out.push((d.confidence, Some(iou(&b, &d.bbox))));
             }
+            Some(_) => {}
+            None => out.push((d.confidence, None)),
         }
     }
-    Ok(out)
+    out
 }
 
 /// The detector figures of `scored` at `threshold`.
@@ -959,6 +1086,263 @@ pub fn train_detector(
             save(&varmap, out)?;
             hard = hard_examples(&net, &train, threshold)?;
             monitor.message(&format!("{} hard examples of {}", hard.len(), train.len()));
+        }
+    }
+    save(&varmap, out)?;
+    Ok((threshold, metrics))
+}
+
+/// A refiner sample: the crop around a candidate box and, when the candidate is the trolley,
+/// the true box in the refiner's crop terms.
+#[derive(Clone, Debug)]
+pub struct RefineSample {
+    /// The 48 x 48 crop.
+    pub image: Image,
+    /// The candidate box the crop was taken around ([`nets::refine_viewport`]).
+    pub cand: BoundingBox,
+    /// [`nets::refine_target`] of the true box when the candidate overlaps it by at least
+    /// [`REFINE_POSITIVE_IOU`] (verification target 1), `None` otherwise (target 0).
+    pub target: Option<[f64; 4]>,
+}
+
+/// Crops around jittered true boxes per training scene with a trolley in view.
+pub const REFINE_JITTERED: usize = 1;
+
+/// A candidate overlapping the true box by at least this IoU is the trolley for the refiner.
+pub const REFINE_POSITIVE_IOU: f64 = 0.3;
+
+/// A true box perturbed as a coarse detector's box: the centre by 12 % of the larger side, the
+/// width and height by a factor of about exp(±0.25) (normal, clamped at 2.5 sigma).
+fn jittered_box(b: &BoundingBox, rng: &mut ChaCha8Rng) -> BoundingBox {
+    let side = b.width().max(b.height());
+    let mut n = || standard_normal(rng).clamp(-2.5, 2.5);
+    let (cu, cv) = (
+        0.5 * (b.u_min + b.u_max) + 0.12 * side * n(),
+        0.5 * (b.v_min + b.v_max) + 0.12 * side * n(),
+    );
+    let (hw, hh) = (
+        0.5 * b.width().max(2.0) * (0.25 * n()).exp(),
+        0.5 * b.height().max(2.0) * (0.25 * n()).exp(),
+    );
+    BoundingBox {
+        u_min: cu - hw,
+        v_min: cv - hh,
+        u_max: cu + hw,
+        v_max: cv + hh,
+    }
+}
+
+/// The refiner's training crops from `n` scenes of `sampler` seeded by `base`: around the best
+/// `candidates` cells of `detector` on each scene's downsampled image (its own error
+/// distribution, false positives included) and, with a trolley in view, around
+/// [`REFINE_JITTERED`] jittered true boxes ([`jittered_box`]).
+///
+/// # Errors
+/// A tensor error.
+pub fn refine_samples(
+    detector: &DetectorNet,
+    sampler: &SceneSampler,
+    base: u64,
+    n: usize,
+    candidates: usize,
+) -> Result<Vec<RefineSample>, LearnedError> {
+    let scenes = detector_samples(sampler, base, n, 2);
+    let device = Device::Cpu;
+    let mut jobs: Vec<(usize, BoundingBox)> = Vec::new();
+    for (c, chunk) in scenes.chunks(32).enumerate() {
+        let imgs: Vec<&Image> = chunk.iter().map(|s| &s.image).collect();
+        let raw = detector.forward(&nets::batch(&imgs, &device)?)?;
+        for (k, cands) in decode_candidates(&raw, candidates, 0.0)?.iter().enumerate() {
+            let i = 32 * c + k;
+            jobs.extend(cands.iter().map(|d| (i, d.bbox)));
+            if let Some(b) = scenes[i].bbox {
+                let mut rng = ChaCha8Rng::seed_from_u64(scene_seed(base, i as u64) ^ 0x7e1);
+                for _ in 0..REFINE_JITTERED {
+                    jobs.push((i, jittered_box(&b, &mut rng)));
+                }
+            }
+        }
+    }
+    Ok(par_map(jobs.len(), |j| {
+        let (i, bbox) = jobs[j as usize];
+        let s = &scenes[i];
+        let crop = refine_viewport(&bbox);
+        let target = s
+            .bbox
+            .filter(|t| iou(t, &bbox) >= REFINE_POSITIVE_IOU)
+            .map(|t| refine_target(&bbox, &t));
+        RefineSample {
+            image: s.scene.render(&crop, crop.samples(2)),
+            cand: bbox,
+            target,
+        }
+    }))
+}
+
+/// The refiner's training batch: crops (flipped, colour jittered), their candidates'
+/// [`nets::refine_prior`], verification targets, box targets and the mask of the samples with a
+/// box.
+fn refine_batch(
+    samples: &[RefineSample],
+    rng: &mut ChaCha8Rng,
+    batch: usize,
+    device: &Device,
+) -> Result<[Tensor; 5], LearnedError> {
+    let plane = REFINE_SIZE * REFINE_SIZE;
+    let mut cands = Vec::with_capacity(batch);
+    let mut x = Vec::with_capacity(batch * 3 * plane);
+    let mut score = vec![0f32; batch];
+    let mut target = vec![0f32; batch * 4];
+    let mut mask = vec![0f32; batch];
+    for b in 0..batch {
+        let s = &samples[rng.random_range(0..samples.len())];
+        let flip = rng.random::<bool>();
+        let img = if flip {
+            s.image.flipped()
+        } else {
+            s.image.clone()
+        };
+        let mut data = img.data;
+        colour_jitter(&mut data, plane, rng);
+        x.extend(data.iter().map(|v| v - 0.5));
+        cands.push(s.cand);
+        if let Some(t) = s.target {
+            score[b] = 1.0;
+            mask[b] = 1.0;
+            let dx = if flip { -t[0] } else { t[0] };
+            for (k, v) in [dx, t[1], t[2], t[3]].iter().enumerate() {
+                target[b * 4 + k] = *v as f32;
+            }
+        }
+    }
+    Ok([
+        Tensor::from_vec(x, (batch, 3, REFINE_SIZE, REFINE_SIZE), device)?,
+        refine_priors(&cands, device)?,
+        Tensor::from_vec(score, batch, device)?,
+        Tensor::from_vec(target, (batch, 4), device)?,
+        Tensor::from_vec(mask, (batch, 1), device)?,
+    ])
+}
+
+/// The refiner's loss: binary cross-entropy of the verification logit, plus twice the L1
+/// error of the box (summed over its four terms, mean over the samples with a box).
+fn refine_loss(net: &RefineNet, t: &[Tensor; 5]) -> candle_core::Result<Tensor> {
+    let [x, prior, score, target, mask] = t;
+    let out = net.forward(x, prior)?;
+    let logit = out.narrow(1, 0, 1)?.squeeze(1)?;
+    let bce =
+        ((logit.relu()? - (&logit * score)?)? + (logit.abs()?.neg()?.exp()? + 1.0)?.log()?)?;
+    let l1 = (out.narrow(1, 1, 4)? - target)?
+        .abs()?
+        .broadcast_mul(mask)?;
+    let npos = mask.sum_all()?.maximum(1.0)?;
+    bce.mean_all()? + (l1.sum_all()? * 2.0)?.div(&npos)?
+}
+
+/// Trains the box refiner (from `init`'s weights when given) on the candidates of `detector`;
+/// saves the weights to `out` and returns the verification threshold calibrated on the
+/// calibration set and the held-out figures of the whole detection stage (1-8 m) at it.
+///
+/// # Errors
+/// A tensor error or an unwritable output.
+pub fn train_refiner(
+    cfg: &TrainConfig,
+    detector: &DetectorNet,
+    init: Option<&std::path::Path>,
+    out: &std::path::Path,
+    monitor: &mut dyn TrainMonitor,
+) -> Result<(f64, DetectorMetrics), LearnedError> {
+    let device = Device::Cpu;
+    let stage = super::ChainConfig::default();
+    monitor.message(&format!(
+        "rendering {} + {} close-range training scenes (crops around 3 candidates and {REFINE_JITTERED} jittered true boxes each), {} held-out and {} calibration images",
+        cfg.samples,
+        cfg.samples / 3,
+        cfg.validation,
+        cfg.validation
+    ));
+    let t_render = std::time::Instant::now();
+    let base = cfg.seed.wrapping_add(REFINER_SEED);
+    let mut train = refine_samples(
+        detector,
+        &SceneSampler::detector_training(),
+        base,
+        cfg.samples,
+        3,
+    )?;
+    let close = SceneSampler {
+        range: [1.0, 2.5],
+        empty_rate: 0.0,
+        ..SceneSampler::default()
+    };
+    train.extend(refine_samples(
+        detector,
+        &close,
+        base.wrapping_add(CLOSE_RANGE_SEED),
+        cfg.samples / 3,
+        3,
+    )?);
+    let val = detector_samples(&SceneSampler::default(), HELD_OUT_SEED, cfg.validation, 2);
+    let calib = detector_samples(
+        &SceneSampler::calibration(),
+        CALIBRATION_SEED,
+        cfg.validation,
+        2,
+    );
+    let positives = train.iter().filter(|s| s.target.is_some()).count();
+    monitor.message(&format!(
+        "rendered {} crops ({positives} on the trolley) in {:.1} s",
+        train.len(),
+        t_render.elapsed().as_secs_f64()
+    ));
+    let coarse = evaluate_detections(
+        &val,
+        &coarse_detections(detector, &val)?,
+        [1.0, 8.0],
+        super::DETECTION_THRESHOLD,
+    );
+    monitor.message(&format!(
+        "coarse detector alone: held-out recall@IoU0.5 (1-8 m) {:.3}, mean IoU {:.3}, false positives {:.3}",
+        coarse.recall, coarse.mean_iou, coarse.false_positive_rate
+    ));
+    let varmap = VarMap::new();
+    let vb = VarBuilder::from_varmap(&varmap, DType::F32, &device);
+    let net = RefineNet::new(&vb)?;
+    load_init(&varmap, init, monitor)?;
+    let mut opt = adamw(&varmap, cfg.learning_rate)?;
+    let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ 0x4ef);
+    let mut metrics = DetectorMetrics::default();
+    let mut threshold = 0.5;
+    let t_start = std::time::Instant::now();
+    for step in 0..cfg.steps {
+        opt.set_learning_rate(learning_rate(cfg, step));
+        let t = refine_batch(&train, &mut rng, cfg.batch, &device)?;
+        let loss = refine_loss(&net, &t)?;
+        opt.backward_step(&loss)?;
+        monitor.step(step, f64::from(loss.to_scalar::<f32>()?));
+        if step == 0 || step == 9 {
+            monitor.message(&format!(
+                "step {}: {:.1} s since the data was rendered",
+                step + 1,
+                t_start.elapsed().as_secs_f64()
+            ));
+        }
+        if (step + 1) % cfg.validate_every == 0 || step + 1 == cfg.steps {
+            let dets = stage_detections(detector, &net, &calib, &stage)?;
+            let (t, c) = best_threshold(&score_detections(&calib, &dets, [1.0, 8.0]));
+            threshold = t;
+            let dets = stage_detections(detector, &net, &val, &stage)?;
+            metrics = evaluate_detections(&val, &dets, [1.0, 8.0], t);
+            monitor.message(&format!(
+                "step {}: threshold {t:.2} (calibration recall {:.3}, false positives {:.3}); held-out detection stage recall@IoU0.5 (1-8 m) {:.3}, mean IoU {:.3}, false positives {:.3}",
+                step + 1,
+                c.recall,
+                c.false_positive_rate,
+                metrics.recall,
+                metrics.mean_iou,
+                metrics.false_positive_rate
+            ));
+            save(&varmap, out)?;
         }
     }
     save(&varmap, out)?;

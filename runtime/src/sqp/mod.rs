@@ -266,7 +266,8 @@ pub struct SqpSettings {
     /// solved to `max(qp.tol, min(qp_tol_factor * e, qp_tol_max))` (the complementarity
     /// tolerance in proportion; the stationarity tolerance, which the QP measures relative to
     /// the size of its gradient, divided by that size), so the early QPs stop sooner while the
-    /// last ones, near the solution, are exact. `0` solves every QP to [`SqpSettings::qp`]'s tolerances.
+    /// last ones, near the solution, are exact. `0` solves every QP to [`SqpSettings::qp`]'s
+    /// tolerances.
     pub qp_tol_factor: f64,
     /// See [`SqpSettings::qp_tol_factor`].
     pub qp_tol_max: f64,

@@ -1214,9 +1214,9 @@ impl<
         match self.linearize(p) {
             Ok(()) => {
                 self.convexify_qp();
-                // Solved as inexactly as a full solve's QP at this KKT error (see
-                // `SqpSettings::qp_tol_factor`), not to the tolerances a previous solve left.
-                self.set_qp_settings(self.residuals.max(), false);
+                // The QP tolerances of `SqpSettings::qp`, not those a previous full solve left
+                // loosened: the real-time iteration takes this QP's step in full.
+                self.set_qp_settings(0.0, false);
                 self.prepared = true;
                 SqpStatus::Unsolved
             }

@@ -1043,35 +1043,31 @@ fn run_train(network: &str, args: &TrainArgs, out: &std::path::Path) -> Result<(
     );
     let mut monitor = BarMonitor(bar.clone());
     let start = std::time::Instant::now();
-    if network == "refiner" {
-        let detector = robot::perception::learned::load_detector(
-            &out.join(DETECTOR_FILE),
-            &robot::perception::learned::candle_core::Device::Cpu,
-        )
-        .map_err(|e| format!("train refiner: the detector beside it: {e}"))?;
-        let path = out.join(REFINER_FILE);
-        let (threshold, m) =
-            train::train_refiner(&cfg, &detector, init.as_deref(), &path, &mut monitor)
-                .map_err(|e| e.to_string())?;
+    if network == "refiner" || network == "detector" {
+        let (path, trained) = if network == "refiner" {
+            let detector = robot::perception::learned::load_detector(
+                &out.join(DETECTOR_FILE),
+                &robot::perception::learned::candle_core::Device::Cpu,
+            )
+            .map_err(|e| format!("train refiner: the detector beside it: {e}"))?;
+            let path = out.join(REFINER_FILE);
+            let trained =
+                train::train_refiner(&cfg, &detector, init.as_deref(), &path, &mut monitor);
+            (path, trained)
+        } else {
+            let path = out.join(DETECTOR_FILE);
+            let trained = train::train_detector(&cfg, init.as_deref(), &path, &mut monitor);
+            (path, trained)
+        };
+        let (threshold, m) = trained.map_err(|e| e.to_string())?;
         bar.finish();
+        let measured = if network == "refiner" {
+            "the detection stage's held-out"
+        } else {
+            "held-out"
+        };
         say!(
-            "refiner: {} steps in {:.0} s, calibrated threshold {threshold:.2}; at it the detection stage's held-out recall@IoU0.5 (1-8 m) {:.3} over {} images, mean IoU {:.3}, false positives {:.3} over {} empty images -> {}",
-            cfg.steps,
-            start.elapsed().as_secs_f64(),
-            m.recall,
-            m.positives,
-            m.mean_iou,
-            m.false_positive_rate,
-            m.empties,
-            path.display()
-        );
-    } else if network == "detector" {
-        let path = out.join(DETECTOR_FILE);
-        let (threshold, m) = train::train_detector(&cfg, init.as_deref(), &path, &mut monitor)
-            .map_err(|e| e.to_string())?;
-        bar.finish();
-        say!(
-            "detector: {} steps in {:.0} s, calibrated threshold {threshold:.2}; at it held-out recall@IoU0.5 (1-8 m) {:.3} over {} images, mean IoU {:.3}, false positives {:.3} over {} empty images -> {}",
+            "{network}: {} steps in {:.0} s, calibrated threshold {threshold:.2}; at it {measured} recall@IoU0.5 (1-8 m) {:.3} over {} images, mean IoU {:.3}, false positives {:.3} over {} empty images -> {}",
             cfg.steps,
             start.elapsed().as_secs_f64(),
             m.recall,

@@ -176,8 +176,9 @@ fn mpc_with_shifted_warm_start_stays_out_of_obstacles() {
 }
 
 /// The QP of each real-time iteration starts from the previous one's solution, shifted with
-/// the trajectory (measured: 6187 interior-point iterations over the 10 x 80 steps, 8044 with
-/// every QP started cold).
+/// the trajectory (measured: 4529 interior-point iterations over the 10 x 80 steps, 6042 with
+/// every QP started cold; 6185 and 8043 with every QP solved to the tightest tolerances instead
+/// of in proportion to the KKT error, with final distances to the goal within 2e-4 m of these).
 #[test]
 fn real_time_iterations_stay_out_of_obstacles_with_warm_started_qps() {
     let settings = SqpSettings::default().with_max_iter(50);

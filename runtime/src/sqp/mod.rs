@@ -1214,9 +1214,9 @@ impl<
         match self.linearize(p) {
             Ok(()) => {
                 self.convexify_qp();
-                // The QP tolerances of `SqpSettings::qp`, not those a previous full solve left
-                // loosened: the real-time iteration takes this QP's step in full.
-                self.set_qp_settings(0.0, false);
+                // Solved as inexactly as a full solve's QP at this KKT error (see
+                // `SqpSettings::qp_tol_factor`), not to the tolerances a previous solve left.
+                self.set_qp_settings(self.residuals.max(), false);
                 self.prepared = true;
                 SqpStatus::Unsolved
             }

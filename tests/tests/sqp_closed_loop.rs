@@ -7,7 +7,7 @@
 use generated::{Approach, Dock, approach_parameters, dock_parameters};
 use robot::instances::{Instance, Stage, load, reference_path};
 use runtime::OcpProblem;
-use runtime::sqp::{Sqp, SqpSettings, SqpStart, SqpStatus};
+use runtime::sqp::{Convexification, Sqp, SqpSettings, SqpStart, SqpStatus};
 
 const STEPS: usize = 80;
 const DT: f64 = 0.1;
@@ -43,6 +43,8 @@ struct Summary {
     start_distance: f64,
     /// Interior-point iterations over all steps.
     qp_iterations: u32,
+    /// QPs solved a second time with convexified blocks.
+    qp_resolves: u32,
 }
 
 /// Runs the loop; `rti` selects one real-time iteration per period instead of a full solve.
@@ -83,6 +85,7 @@ fn run<P: OcpProblem, const NU: usize, const NG: usize>(
         };
         assert_eq!(sqp.info().status, status);
         s.qp_iterations += sqp.info().qp_iterations;
+        s.qp_resolves += sqp.info().qp_resolves;
         assert_ne!(status, SqpStatus::Unsolved);
         let ok = if rti {
             SqpStatus::RealTimeStep
@@ -136,13 +139,13 @@ fn instances() -> Vec<Instance> {
 }
 
 /// Runs every instance and checks the statuses and the progress; returns the interior-point
-/// iterations of all steps.
-fn closed_loop(rti: bool, settings: SqpSettings) -> u32 {
+/// iterations and the QPs solved again with convexified blocks of all steps.
+fn closed_loop(rti: bool, settings: SqpSettings) -> (u32, u32) {
     let mut approach = Box::new(Sqp::<Approach, 40, 3, 2, 8, 0>::new(settings).unwrap());
     let mut dock = Box::new(Sqp::<Dock, 40, 3, 3, 9, 0>::new(settings).unwrap());
     let list = instances();
     assert_eq!(list.len(), 10);
-    let mut qp_iterations = 0;
+    let (mut qp_iterations, mut qp_resolves) = (0, 0);
     for inst in &list {
         let s = match inst.stage {
             Stage::Approach => {
@@ -166,8 +169,9 @@ fn closed_loop(rti: bool, settings: SqpSettings) -> u32 {
             inst.name
         );
         qp_iterations += s.qp_iterations;
+        qp_resolves += s.qp_resolves;
     }
-    qp_iterations
+    (qp_iterations, qp_resolves)
 }
 
 #[test]
@@ -176,14 +180,33 @@ fn mpc_with_shifted_warm_start_stays_out_of_obstacles() {
 }
 
 /// The QP of each real-time iteration starts from the previous one's solution, shifted with
-/// the trajectory (measured: 4529 interior-point iterations over the 10 x 80 steps, 6042 with
-/// every QP started cold; 6185 and 8043 with every QP solved to the tightest tolerances instead
-/// of in proportion to the KKT error, with final distances to the goal within 2e-4 m of these).
+/// the trajectory (measured: 4540 interior-point iterations over the 10 x 80 steps, 6143 with
+/// every QP started cold; with every QP solved to the tightest tolerances instead of in
+/// proportion to the KKT error and with convexified blocks, 6185 and 8043).
 #[test]
 fn real_time_iterations_stay_out_of_obstacles_with_warm_started_qps() {
     let settings = SqpSettings::default().with_max_iter(50);
-    let warm = closed_loop(true, settings);
-    let cold = closed_loop(true, settings.with_reuse_qp_solution(false));
+    let (warm, _) = closed_loop(true, settings);
+    let (cold, _) = closed_loop(true, settings.with_reuse_qp_solution(false));
     println!("interior-point iterations: {warm} warm-started, {cold} cold");
     assert!(10 * warm <= 9 * cold, "{warm} vs {cold} QP iterations");
+}
+
+/// Under `Convexification::WhenNeeded` (the default) a real-time iteration solves its QP with
+/// the exact Hessian blocks and convexifies them only when that QP is not convex (measured:
+/// 72 of the 800 periods); under `Always` the preparation convexifies and no QP is solved
+/// twice. Both loops keep every period a real-time step outside the obstacles.
+#[test]
+fn real_time_iterations_convexify_only_when_the_exact_qp_fails() {
+    let settings = SqpSettings::default().with_max_iter(50);
+    let (_, when_needed) = closed_loop(true, settings);
+    let (_, always) = closed_loop(true, settings.with_convexification(Convexification::Always));
+    println!("QPs solved again: {when_needed} when needed, {always} always convexified");
+    assert!(when_needed > 0, "no period met a non-convex exact QP");
+    assert!(
+        usize::try_from(when_needed).unwrap() < 10 * STEPS / 2,
+        "{when_needed} of {} periods solved twice",
+        10 * STEPS
+    );
+    assert_eq!(always, 0);
 }

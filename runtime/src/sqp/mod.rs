@@ -28,10 +28,11 @@
 //! - [`Sqp::solve`] / [`Sqp::solve_with_clock`]: a full solve from a cold, warm or shifted
 //!   start ([`SqpStart`]), with iteration and wall-time limits (the time source is injected
 //!   through [`Clock`], so the solver stays `no_std`).
-//! - Real-time iterations: [`Sqp::rti_preparation`] (shift, linearise, convexify, build the QP:
+//! - Real-time iterations: [`Sqp::rti_preparation`] (shift, linearise, build the QP:
 //!   everything that does not need the new `x_0`) then [`Sqp::rti_feedback`] (embed `x_0`,
 //!   solve the QP, take the full step). The interior-point factorisations depend on the QP's
-//!   own iterates, so they are not part of the preparation.
+//!   own iterates, so they are not part of the preparation; nor is the convexification under
+//!   [`Convexification::WhenNeeded`], which only the failed solve of a non-convex QP needs.
 //!
 //! The solver never allocates and never panics: every outcome is an [`SqpStatus`]; when a solve
 //! does not converge, the iterate with the smallest KKT error seen is restored.
@@ -89,8 +90,9 @@ pub enum Convexification {
     /// or the solve fails otherwise (short of a certificate of
     /// primal infeasibility), the blocks are convexified and the QP is solved again. This
     /// keeps the exact Hessian, and with it the fast local convergence of the SQP, wherever
-    /// the problem allows. Backends with [`QpBackend::NEEDS_CONVEX_BLOCKS`] and the real-time
-    /// iterations (whose feedback phase must not solve twice) always get convex blocks.
+    /// the problem allows. Backends with [`QpBackend::NEEDS_CONVEX_BLOCKS`] always get convex
+    /// blocks. In a real-time iteration the second solve, when needed, falls into the feedback
+    /// phase; [`Convexification::Always`] convexifies in the preparation instead.
     WhenNeeded,
 }
 
@@ -1128,20 +1130,12 @@ impl<
             };
             let exact_first = self.exact_blocks_first();
             self.set_qp_settings(err, exact_first);
-            let mut qp_status = if exact_first {
-                self.solve_qp_once(qp_start)
+            let qp_status = if exact_first {
+                self.solve_qp_exact_first(err, qp_start)
             } else {
                 self.convexify_qp();
                 self.solve_qp(qp_start)
             };
-            if exact_first && !qp_status.is_solved() && qp_status != QpStatus::PrimalInfeasible {
-                // Negative curvature on the null space of the dynamics (or a solve that went
-                // wrong on the way): convexify, solve again.
-                self.info.qp_resolves += 1;
-                self.convexify_qp();
-                self.set_qp_settings(err, false);
-                qp_status = self.solve_qp(qp_start);
-            }
             self.qp_solution_valid = qp_status.is_solved();
             iter += 1;
             self.info.iterations = iter;
@@ -1191,7 +1185,8 @@ impl<
     }
 
     /// Real-time iteration, preparation phase: optionally shifts the iterate (MPC), linearises
-    /// the problem at it, convexifies the Hessian and builds the QP; everything except the new
+    /// the problem at it and builds the QP (with [`Convexification::Always`], or a backend that
+    /// needs convex blocks, also convexifies its Hessian blocks); everything except the new
     /// initial state. Returns [`SqpStatus::Unsolved`] when the QP is ready, otherwise the reason
     /// it is not ([`SqpStatus::InvalidInput`], [`SqpStatus::NonFinite`]). Before the first call,
     /// [`Sqp::reset`] sets the cold start.
@@ -1213,10 +1208,13 @@ impl<
         }
         match self.linearize(p) {
             Ok(()) => {
-                self.convexify_qp();
+                let exact_first = self.exact_blocks_first();
+                if !exact_first {
+                    self.convexify_qp();
+                }
                 // Solved as inexactly as a full solve's QP at this KKT error (see
                 // `SqpSettings::qp_tol_factor`), not to the tolerances a previous solve left.
-                self.set_qp_settings(self.residuals.max(), false);
+                self.set_qp_settings(self.residuals.max(), exact_first);
                 self.prepared = true;
                 SqpStatus::Unsolved
             }
@@ -1225,7 +1223,9 @@ impl<
     }
 
     /// Real-time iteration, feedback phase: embeds the measured `x0` into the prepared QP, solves
-    /// it and takes the full step. Returns [`SqpStatus::RealTimeStep`] on success; without a
+    /// it and takes the full step. Under [`Convexification::WhenNeeded`] the QP is solved with
+    /// the exact Hessian blocks first and, if that fails short of an infeasibility certificate,
+    /// convexified and solved again, as in [`Sqp::solve`]. Returns [`SqpStatus::RealTimeStep`] on success; without a
     /// preceding successful [`Sqp::rti_preparation`] it returns [`SqpStatus::Unsolved`] and does
     /// nothing.
     pub fn rti_feedback(&mut self, x0: &[f64; NX]) -> SqpStatus {
@@ -1259,7 +1259,13 @@ impl<
         } else {
             WarmStart::Cold
         };
-        let qp_status = self.solve_qp(start);
+        // The preparation convexified the blocks unless they are to be tried exact first.
+        let qp_status = if self.exact_blocks_first() {
+            self.solve_qp_exact_first(self.residuals.max(), start)
+        } else {
+            self.solve_qp(start)
+        };
+        self.info.regularized_blocks = self.regularized;
         self.qp_solution_valid = qp_status.is_solved();
         self.info.iterations = 1;
         match qp_status {
@@ -1343,6 +1349,21 @@ impl<
             status = self.solve_qp_once(WarmStart::Cold);
         }
         status
+    }
+
+    /// Solves the QP with the exact Hessian blocks from `start` (the QP settings already set
+    /// for the KKT error `err`); if that fails short of a certificate of primal infeasibility
+    /// (negative curvature on the null space of the dynamics, or a solve that went wrong on
+    /// the way), convexifies the blocks and solves again.
+    fn solve_qp_exact_first(&mut self, err: f64, start: WarmStart) -> QpStatus {
+        let status = self.solve_qp_once(start);
+        if status.is_solved() || status == QpStatus::PrimalInfeasible {
+            return status;
+        }
+        self.info.qp_resolves += 1;
+        self.convexify_qp();
+        self.set_qp_settings(err, false);
+        self.solve_qp(start)
     }
 
     /// One QP solve from `start`, a warm one limited to [`SqpSettings::qp_warm_max_iter`]

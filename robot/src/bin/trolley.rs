@@ -232,6 +232,18 @@ enum Command {
         /// network gets wrong (a keypoint more than 3 px off), refreshed at every validation.
         #[arg(long)]
         hard_share: Option<f64>,
+        /// Keypoints only: share of the training crops rendered at the back, side and front
+        /// views at 4-8 m, where the errors were largest.
+        #[arg(long)]
+        focus_share: Option<f64>,
+        /// Keypoints only: refresh the hard crops every this many steps (at a validation;
+        /// default: at every validation).
+        #[arg(long)]
+        hard_every: Option<usize>,
+        /// Keypoints only: validate and keep an exponential moving average of the weights
+        /// with this decay per step (e.g. 0.998) instead of the current weights.
+        #[arg(long)]
+        ema: Option<f64>,
         /// Write `detector.safetensors` / `refiner.safetensors` / `keypoints.safetensors` here.
         #[arg(long, default_value = "robot/weights")]
         out: PathBuf,
@@ -467,6 +479,9 @@ fn run(command: Command) -> Result<(), String> {
             validate_every,
             hidden_weight,
             hard_share,
+            focus_share,
+            hard_every,
+            ema,
             out,
         } => run_train(
             &network,
@@ -481,6 +496,9 @@ fn run(command: Command) -> Result<(), String> {
                 validate_every,
                 hidden_weight,
                 hard_share,
+                focus_share,
+                hard_every,
+                ema,
             },
             &out,
         ),
@@ -960,6 +978,9 @@ struct TrainArgs {
     validate_every: Option<usize>,
     hidden_weight: Option<f64>,
     hard_share: Option<f64>,
+    focus_share: Option<f64>,
+    hard_every: Option<usize>,
+    ema: Option<f64>,
 }
 
 #[cfg(feature = "learned")]
@@ -975,6 +996,9 @@ fn run_train(network: &str, args: &TrainArgs, out: &std::path::Path) -> Result<(
         validate_every,
         hidden_weight,
         hard_share,
+        focus_share,
+        hard_every,
+        ema,
     } = *args;
     use robot::perception::learned::{DETECTOR_FILE, KEYPOINTS_FILE, REFINER_FILE, train};
     let mut cfg = match network {
@@ -1025,6 +1049,20 @@ fn run_train(network: &str, args: &TrainArgs, out: &std::path::Path) -> Result<(
             return Err(format!("train: --hard-share must be in [0, 1], got {h}"));
         }
         emphasis.hard_share = h;
+    }
+    if network != "keypoints" && (focus_share.is_some() || hard_every.is_some() || ema.is_some()) {
+        return Err(
+            "train: --focus-share, --hard-every and --ema are for the keypoints only".into(),
+        );
+    }
+    if let Some(h) = hard_every {
+        emphasis.hard_every = h;
+    }
+    if let Some(f) = focus_share {
+        emphasis.focus_share = f;
+    }
+    if let Some(d) = ema {
+        emphasis.ema_decay = d;
     }
     emphasis.validate().map_err(|e| format!("train: {e}"))?;
     if cfg.steps == 0 || cfg.samples == 0 || cfg.batch == 0 {

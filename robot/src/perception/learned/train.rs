@@ -156,6 +156,48 @@ pub fn keypoint_samples(
     jitter: bool,
     cap: usize,
 ) -> Vec<KeypointSample> {
+    keypoint_samples_where(sampler, base, n, jitter, cap, |_| true)
+}
+
+/// View-yaw sectors ([`view_bin`]) of the keypoint network's focused training crops
+/// ([`KeypointEmphasis::focus_share`]): the back (0°), the sides (90°, 270°) and the front
+/// (180°), where the held-out errors were largest (a side and its mirror image are one view to
+/// the flip augmentation).
+pub const FOCUS_VIEWS: [usize; 4] = [0, 2, 4, 6];
+
+/// Camera-to-trolley distances (m) of the focused training crops.
+pub const FOCUS_RANGE: [f64; 2] = [4.0, 8.0];
+
+/// Offset of the base seed of the focused training crops (disjoint from the uniform ones).
+pub const FOCUS_SEED: u64 = 7 << 40;
+
+/// `n` keypoint samples as [`keypoint_samples`] but with the trolley at [`FOCUS_RANGE`] and
+/// its view in one of the [`FOCUS_VIEWS`] sectors (other scenes are drawn again).
+#[must_use]
+pub fn focused_keypoint_samples(
+    sampler: &SceneSampler,
+    base: u64,
+    n: usize,
+    cap: usize,
+) -> Vec<KeypointSample> {
+    let sampler = SceneSampler {
+        range: FOCUS_RANGE,
+        ..*sampler
+    };
+    keypoint_samples_where(&sampler, base, n, true, cap, |scene| {
+        FOCUS_VIEWS.contains(&view_bin(view_yaw_of(scene)))
+    })
+}
+
+/// [`keypoint_samples`] of the scenes `accept` takes (the others are drawn again).
+fn keypoint_samples_where(
+    sampler: &SceneSampler,
+    base: u64,
+    n: usize,
+    jitter: bool,
+    cap: usize,
+    accept: impl Fn(&Scene) -> bool + Sync,
+) -> Vec<KeypointSample> {
     let sampler = SceneSampler {
         empty_rate: 0.0,
         ..*sampler
@@ -166,6 +208,9 @@ pub fn keypoint_samples(
             let seed = scene_seed(base, i).wrapping_add(k << 48);
             k += 1;
             let scene = sampler.sample(seed);
+            if !accept(&scene) {
+                continue;
+            }
             let ann = scene.annotate();
             let Some(bbox) = ann.bbox else { continue };
             let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5eed);
@@ -1107,6 +1152,15 @@ pub struct KeypointEmphasis {
     /// keypoint inside the crop more than 3 px off, see [`hard_crops`]), refreshed at every
     /// validation; 0 draws every crop uniformly.
     pub hard_share: f64,
+    /// Refresh the hard crops every this many steps (at a validation); 0 at every validation.
+    pub hard_every: usize,
+    /// Share of the rendered training crops taken at the views and distances where the errors
+    /// were largest ([`focused_keypoint_samples`]); 0 renders them all as the validation set.
+    pub focus_share: f64,
+    /// Decay per step of an exponential moving average of the weights (0: none). With it the
+    /// validation, the checkpoint and the saved weights are those of the average; the
+    /// optimiser and the hard crops keep working on the current weights.
+    pub ema_decay: f64,
 }
 
 impl Default for KeypointEmphasis {
@@ -1114,6 +1168,9 @@ impl Default for KeypointEmphasis {
         Self {
             hidden_weight: 1.0,
             hard_share: 0.0,
+            hard_every: 0,
+            focus_share: 0.0,
+            ema_decay: 0.0,
         }
     }
 }
@@ -1122,9 +1179,21 @@ impl KeypointEmphasis {
     /// Checks the settings.
     ///
     /// # Errors
-    /// [`LearnedError::Input`] for a hidden weight that is not a positive number or a hard
-    /// share outside `[0, 1]`.
+    /// [`LearnedError::Input`] for a hidden weight that is not a positive number, a hard or
+    /// focus share outside `[0, 1]` or a moving-average decay outside `[0, 1)`.
     pub fn validate(&self) -> Result<(), LearnedError> {
+        if !(0.0..=1.0).contains(&self.focus_share) {
+            return Err(LearnedError::Input(format!(
+                "the share of focused training crops must be in [0, 1], got {}",
+                self.focus_share
+            )));
+        }
+        if !(0.0..1.0).contains(&self.ema_decay) {
+            return Err(LearnedError::Input(format!(
+                "the weights' moving-average decay must be in [0, 1), got {}",
+                self.ema_decay
+            )));
+        }
         if !(self.hidden_weight.is_finite() && self.hidden_weight > 0.0) {
             return Err(LearnedError::Input(format!(
                 "the hidden keypoints' loss weight must be a positive number, got {}",
@@ -1507,6 +1576,56 @@ fn keypoint_batch(
     ])
 }
 
+/// An exponential moving average of a network's weights (Polyak averaging), updated after
+/// every optimiser step: `average = decay * average + (1 - decay) * weights`.
+struct WeightAverage {
+    vars: Vec<candle_core::Var>,
+    average: Vec<Tensor>,
+    decay: f64,
+}
+
+impl WeightAverage {
+    /// Starts the average at the current weights of `varmap`.
+    fn new(varmap: &VarMap, decay: f64) -> Result<Self, LearnedError> {
+        let vars = varmap.all_vars();
+        let average = vars
+            .iter()
+            .map(|v| v.as_tensor().detach().copy())
+            .collect::<candle_core::Result<_>>()?;
+        Ok(Self {
+            vars,
+            average,
+            decay,
+        })
+    }
+
+    /// Moves the average towards the current weights.
+    fn update(&mut self) -> Result<(), LearnedError> {
+        for (v, a) in self.vars.iter().zip(self.average.iter_mut()) {
+            *a = ((&*a * self.decay)? + (v.as_tensor().detach() * (1.0 - self.decay))?)?;
+        }
+        Ok(())
+    }
+
+    /// Puts the average into the variables and returns the weights it replaced.
+    fn swap_in(&self) -> Result<Vec<Tensor>, LearnedError> {
+        let mut current = Vec::with_capacity(self.vars.len());
+        for (v, a) in self.vars.iter().zip(&self.average) {
+            current.push(v.as_tensor().detach().copy()?);
+            v.set(a)?;
+        }
+        Ok(current)
+    }
+
+    /// Puts `weights` (from [`WeightAverage::swap_in`]) back into the variables.
+    fn restore(&self, weights: &[Tensor]) -> Result<(), LearnedError> {
+        for (v, w) in self.vars.iter().zip(weights) {
+            v.set(w)?;
+        }
+        Ok(())
+    }
+}
+
 /// Whether validation figures `a` beat `b`: more keypoints within 3 px, then (equal shares) a
 /// lower mean error.
 fn better_keypoints(a: &KeypointMetrics, b: &KeypointMetrics) -> bool {
@@ -1539,7 +1658,14 @@ pub fn train_keypoints(
         cfg.samples, cfg.validation
     ));
     let t_render = std::time::Instant::now();
-    let train = keypoint_samples(&sampler, cfg.seed, cfg.samples, true, 2);
+    let focused = ((cfg.samples as f64 * emphasis.focus_share).round() as usize).min(cfg.samples);
+    let mut train = keypoint_samples(&sampler, cfg.seed, cfg.samples - focused, true, 2);
+    train.extend(focused_keypoint_samples(
+        &sampler,
+        cfg.seed ^ FOCUS_SEED,
+        focused,
+        2,
+    ));
     let val = keypoint_samples(&sampler, KEYPOINT_VALIDATION_SEED, cfg.validation, true, 2);
     monitor.message(&format!(
         "rendered in {:.1} s",
@@ -1550,6 +1676,9 @@ pub fn train_keypoints(
     let net = KeypointNet::new(&vb)?;
     load_init(&varmap, init, monitor)?;
     let mut opt = adamw(&varmap, cfg.learning_rate)?;
+    let mut ema = (emphasis.ema_decay > 0.0)
+        .then(|| WeightAverage::new(&varmap, emphasis.ema_decay))
+        .transpose()?;
     let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ 0xce7);
     let report = |monitor: &mut dyn TrainMonitor, step: usize, m: &KeypointMetrics, tag: &str| {
         monitor.message(&format!(
@@ -1583,6 +1712,9 @@ pub fn train_keypoints(
             keypoint_batch(&train, &hard, emphasis, &mut rng, cfg.batch, &device)?;
         let loss = spatial_softmax_loss(&net.forward(&x)?, &target, &mask)?;
         opt.backward_step(&loss)?;
+        if let Some(ema) = ema.as_mut() {
+            ema.update()?;
+        }
         monitor.step(step, f64::from(loss.to_scalar::<f32>()?));
         if step == 0 || step == 9 {
             monitor.message(&format!(
@@ -1592,6 +1724,9 @@ pub fn train_keypoints(
             ));
         }
         if (step + 1) % cfg.validate_every == 0 || step + 1 == cfg.steps {
+            // With the moving average, the average's weights are validated (and saved) in
+            // place of the current ones, which come back afterwards.
+            let current = ema.as_ref().map(WeightAverage::swap_in).transpose()?;
             let m = evaluate_keypoints(&net, &val, super::KEYPOINT_THRESHOLD, super::FLIP_TEST)?;
             let improved = best.as_ref().is_none_or(|(_, b)| better_keypoints(&m, b));
             report(
@@ -1608,7 +1743,11 @@ pub fn train_keypoints(
                 save(&varmap, out)?;
                 best = Some((step + 1, m));
             }
-            if emphasis.hard_share > 0.0 && step + 1 < cfg.steps {
+            if let (Some(ema), Some(current)) = (ema.as_ref(), current) {
+                ema.restore(&current)?;
+            }
+            let refresh = emphasis.hard_every == 0 || (step + 1) % emphasis.hard_every == 0;
+            if emphasis.hard_share > 0.0 && refresh && step + 1 < cfg.steps {
                 hard = hard_crops(&net, &train)?;
                 monitor.message(&format!("{} hard crops of {}", hard.len(), train.len()));
             }
@@ -1679,7 +1818,7 @@ mod tests {
         );
         let emphasis = KeypointEmphasis {
             hidden_weight: 3.0,
-            hard_share: 0.0,
+            ..KeypointEmphasis::default()
         };
         // one crop per batch, drawn and flipped as the batch does: the same seed replays it
         for seed in 0..24 {
@@ -1724,8 +1863,8 @@ mod tests {
         // crop [2] equals that crop (up to the flip and the colour jitter, so compare the
         // targets, which only the flip changes)
         let one = KeypointEmphasis {
-            hidden_weight: 1.0,
             hard_share: 1.0,
+            ..KeypointEmphasis::default()
         };
         let mut rng = ChaCha8Rng::seed_from_u64(5);
         let [_, target, _] = keypoint_batch(&set, &[2], &one, &mut rng, 8, &Device::Cpu).unwrap();
@@ -1776,14 +1915,100 @@ mod tests {
             let e = KeypointEmphasis {
                 hidden_weight: w,
                 hard_share: h,
+                ..KeypointEmphasis::default()
             };
             assert!(matches!(e.validate(), Err(LearnedError::Input(_))), "{e:?}");
         }
         let e = KeypointEmphasis {
             hidden_weight: f64::INFINITY,
             hard_share: 0.5,
+            ..KeypointEmphasis::default()
         };
         assert!(e.validate().is_err());
+        for (focus_share, ema_decay) in [
+            (-0.1, 0.0),
+            (1.5, 0.0),
+            (f64::NAN, 0.0),
+            (0.5, 1.0),
+            (0.5, -0.5),
+            (0.5, f64::NAN),
+        ] {
+            let e = KeypointEmphasis {
+                focus_share,
+                ema_decay,
+                ..KeypointEmphasis::default()
+            };
+            assert!(matches!(e.validate(), Err(LearnedError::Input(_))), "{e:?}");
+        }
+        let e = KeypointEmphasis {
+            focus_share: 1.0,
+            ema_decay: 0.998,
+            hard_every: 400,
+            ..KeypointEmphasis::default()
+        };
+        assert!(e.validate().is_ok());
+    }
+
+    #[test]
+    fn focused_crops_are_at_the_focus_views_and_distances() {
+        let sampler = SceneSampler {
+            range: [1.5, 10.0],
+            ..SceneSampler::default()
+        };
+        let set = focused_keypoint_samples(&sampler, 23, 6, 1);
+        assert_eq!(set.len(), 6);
+        for s in &set {
+            assert!(
+                FOCUS_VIEWS.contains(&view_bin(s.view_yaw)),
+                "{}",
+                s.view_yaw
+            );
+            assert!(
+                (FOCUS_RANGE[0]..=FOCUS_RANGE[1]).contains(&s.range),
+                "{}",
+                s.range
+            );
+            assert!(s.in_crop.iter().any(|&c| c));
+        }
+        // deterministic for a seed, and other crops than the uniform ones of the same seed
+        let again = focused_keypoint_samples(&sampler, 23, 6, 1);
+        assert!(
+            set.iter()
+                .zip(&again)
+                .all(|(a, b)| a.keypoints == b.keypoints)
+        );
+        let uniform = keypoint_samples(&sampler, 23, 6, true, 1);
+        assert!(
+            set.iter()
+                .zip(&uniform)
+                .any(|(a, b)| a.keypoints != b.keypoints)
+        );
+    }
+
+    #[test]
+    fn the_weight_average_follows_the_weights_and_swaps_back() {
+        let varmap = VarMap::new();
+        let vb = VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu);
+        let w = vb
+            .get_with_hints(3, "w", candle_nn::Init::Const(1.0))
+            .unwrap();
+        let vars = varmap.all_vars();
+        let values = |t: &Tensor| t.to_vec1::<f32>().unwrap();
+        let mut ema = WeightAverage::new(&varmap, 0.75).unwrap();
+        vars[0]
+            .set(&Tensor::new(&[5f32, 1.0, -3.0], &Device::Cpu).unwrap())
+            .unwrap();
+        ema.update().unwrap();
+        // 0.75 * 1 + 0.25 * new
+        let expected = [2.0f32, 1.0, 0.0];
+        assert_eq!(values(&ema.average[0]), expected);
+        let current = ema.swap_in().unwrap();
+        assert_eq!(values(&w), expected);
+        assert_eq!(values(&current[0]), [5.0, 1.0, -3.0]);
+        ema.restore(&current).unwrap();
+        assert_eq!(values(&w), [5.0, 1.0, -3.0]);
+        // the average is not changed by the swaps
+        assert_eq!(values(&ema.average[0]), expected);
     }
 
     #[test]

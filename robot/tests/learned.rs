@@ -19,18 +19,19 @@ use robot::perception::render::{
 use robot::perception::{MonoConfig, MonoEstimator, PinholeCamera};
 
 // Regression floors a little below the shipped networks' level on these small fixed sets
-// (measured with the test-time flip: 1.14 px mean (0.80 px visible) and 93.1 % within 3 px over
+// (measured with the test-time flip: 0.98 px mean (0.75 px visible) and 93.8 % within 3 px over
 // 144 keypoints, recall 0.875 over 24 trolleys, no false positive in 24 empty images; on the
-// README's 500-sample held-out sets 1.51 px, 94.5 %, and the detector's figures there). The
-// recall and the share within 3 px are below the targets (98 %, 95 %), which the
-// networks trained in the time box do not reach. The previous keypoint network (round three:
-// 1.37 px, 0.82 px visible, 92.4 % here) fails the mean floor, the one before it (2.35 px,
-// 87.5 % here without the flip) the mean and the share floors, a chance-level one (about 25 px, 1-2 % within 3 px,
+// README's 500-sample held-out sets the figures there). The recall is below the target
+// (98 %), which the detector trained in the time box does not reach; the keypoints' share within
+// 3 px meets its 95 % only on the larger sets. The previous keypoint network (round four:
+// 1.14 px, 0.80 px visible, 93.1 % here) fails the mean floor, round three's (1.37 px, 0.82 px
+// visible, 92.4 %) the mean floor, the one before it (2.35 px, 87.5 % here without the flip)
+// the mean and the share floors, a chance-level one (about 25 px, 1-2 % within 3 px,
 // recall 0) far off. The previous detector also found 21 of these 24 trolleys (its misses were
 // at 1-2 m), so the recall floor stays.
-const KP_MEAN_PX: f64 = 1.3;
-const KP_VISIBLE_MEAN_PX: f64 = 0.95;
-const KP_WITHIN_3PX: f64 = 0.91;
+const KP_MEAN_PX: f64 = 1.1;
+const KP_VISIBLE_MEAN_PX: f64 = 0.8;
+const KP_WITHIN_3PX: f64 = 0.92;
 const DET_RECALL: f64 = 0.8;
 const DET_FALSE_POSITIVES: f64 = 0.05;
 // The whole detection stage (coarse detector, refiner on its best candidate) on the same sets:

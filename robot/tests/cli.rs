@@ -131,8 +131,9 @@ fn bad_options_are_rejected() {
             .unwrap();
         assert!(!out.status.success());
         assert!(String::from_utf8_lossy(&out.stderr).contains("--learning-rate"));
-        // the keypoint emphasis and the validation interval: bad values and the detector
-        // (which has no hidden keypoints to weight) are refused before anything is rendered
+        // the keypoint emphasis, the weight average and the validation interval: bad values and
+        // the other networks (the keypoints' options only) are refused before anything is
+        // rendered
         for (net, flag, value) in [
             ("keypoints", "--hidden-weight", "0"),
             ("keypoints", "--hidden-weight", "NaN"),
@@ -140,6 +141,13 @@ fn bad_options_are_rejected() {
             ("keypoints", "--hard-share", "-0.1"),
             ("keypoints", "--validate-every", "0"),
             ("detector", "--hard-share", "0.5"),
+            ("keypoints", "--focus-share", "1.5"),
+            ("keypoints", "--focus-share", "NaN"),
+            ("keypoints", "--ema", "1"),
+            ("keypoints", "--ema", "-0.1"),
+            ("detector", "--focus-share", "0.5"),
+            ("refiner", "--ema", "0.998"),
+            ("detector", "--hard-every", "400"),
         ] {
             let out = trolley()
                 .args([

@@ -1059,9 +1059,15 @@ fn run_train(network: &str, args: &TrainArgs, out: &std::path::Path) -> Result<(
         emphasis.hard_every = h;
     }
     if let Some(f) = focus_share {
+        if !(0.0..=1.0).contains(&f) {
+            return Err(format!("train: --focus-share must be in [0, 1], got {f}"));
+        }
         emphasis.focus_share = f;
     }
     if let Some(d) = ema {
+        if !(0.0..1.0).contains(&d) {
+            return Err(format!("train: --ema must be in [0, 1), got {d}"));
+        }
         emphasis.ema_decay = d;
     }
     emphasis.validate().map_err(|e| format!("train: {e}"))?;

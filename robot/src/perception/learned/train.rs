@@ -1142,7 +1142,9 @@ pub fn train_detector(
     Ok((threshold, metrics))
 }
 
-/// What the keypoint network's training emphasises (both off in rounds one to three).
+/// What the keypoint network's training emphasises and whether it averages the weights (all
+/// off in rounds one to three; round four set the hidden weight and the hard share, round five
+/// all of them).
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct KeypointEmphasis {
     /// Loss weight of a keypoint hidden by a solid object (the trolley's own parts, a person,
@@ -1155,7 +1157,8 @@ pub struct KeypointEmphasis {
     /// Refresh the hard crops every this many steps (at a validation); 0 at every validation.
     pub hard_every: usize,
     /// Share of the rendered training crops taken at the views and distances where the errors
-    /// were largest ([`focused_keypoint_samples`]); 0 renders them all as the validation set.
+    /// were largest ([`focused_keypoint_samples`]); 0 renders them all from the validation set's
+    /// distribution.
     pub focus_share: f64,
     /// Decay per step of an exponential moving average of the weights (0: none). With it the
     /// validation, the checkpoint and the saved weights are those of the average; the

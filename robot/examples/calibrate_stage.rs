@@ -1,68 +1,159 @@
 //! The detection stage's settings on the calibration set (never the held-out set): the coarse
-//! detector alone, then the stage (coarse candidates, the refiner) for a few candidate counts,
-//! candidate floors and coarse weights, each with its calibrated threshold and the recall and
-//! false-positive rate at a few fixed thresholds:
-//! `cargo run -p robot --release --example calibrate_stage -- [WEIGHTS_DIR]`.
+//! detector alone, then the stage (coarse candidates, the refiner) jointly over the candidate
+//! count, the coarse floor (candidates below it are not refined) and the coarse weight of the
+//! combined score, each with its calibrated threshold (the middle of those maximising recall
+//! minus false-positive rate) and the recall and false-positive rate at a few fixed thresholds,
+//! with and without the refiner's test-time flip:
+//! `cargo run -p robot --release --example calibrate_stage -- [WEIGHTS_DIR] [IMAGES]`
+//! (default the shipped weights, 300 images; `IMAGES` more images of the same seeds extend the
+//! set).
+//!
+//! The detector and the refiner run once on the best three candidates of every image; each
+//! setting then only recombines their outputs (as `train::stage_detections` would compute
+//! them).
 
+use robot::perception::learned::nets::{
+    self, Detection, decode_candidates, decode_detections, decode_refinements, refine_priors,
+    refine_viewport,
+};
 use robot::perception::learned::train::{
-    CALIBRATION_SEED, best_threshold, coarse_detections, detector_samples, metrics_at,
-    score_detections, stage_detections,
+    CALIBRATION_SEED, best_threshold, detector_samples, metrics_at, score_detections,
 };
 use robot::perception::learned::{
-    ChainConfig, DETECTION_THRESHOLD, DETECTOR_FILE, REFINER_FILE, candle_core::Device,
-    load_detector, load_refiner, shipped_weights_dir,
+    DETECTION_THRESHOLD, DETECTOR_FILE, REFINER_FILE, candle_core::Device, load_detector,
+    load_refiner, shipped_weights_dir, stage_score,
 };
-use robot::perception::render::SceneSampler;
+use robot::perception::render::{Image, SceneSampler};
+
+/// Candidates refined per image (the largest count of the grid).
+const MAX_CANDIDATES: usize = 3;
 
 fn main() -> Result<(), String> {
-    let dir = std::env::args()
-        .nth(1)
+    let mut args = std::env::args().skip(1);
+    let dir = args
+        .next()
         .map_or_else(shipped_weights_dir, std::path::PathBuf::from);
+    let n: usize = args
+        .next()
+        .map_or(Ok(300), |s| s.parse())
+        .map_err(|e| format!("IMAGES: {e}"))?;
     let dev = Device::Cpu;
-    let det = load_detector(&dir.join(DETECTOR_FILE), &dev).map_err(|e| e.to_string())?;
-    let refiner = load_refiner(&dir.join(REFINER_FILE), &dev).map_err(|e| e.to_string())?;
-    let calib = detector_samples(&SceneSampler::calibration(), CALIBRATION_SEED, 300, 2);
-    let coarse = score_detections(
-        &calib,
-        &coarse_detections(&det, &calib).map_err(|e| e.to_string())?,
-        [1.0, 8.0],
-    );
-    let m = metrics_at(&coarse, DETECTION_THRESHOLD);
+    let e = |e: robot::perception::learned::LearnedError| e.to_string();
+    let det = load_detector(&dir.join(DETECTOR_FILE), &dev).map_err(e)?;
+    let refiner = load_refiner(&dir.join(REFINER_FILE), &dev).map_err(e)?;
+    let calib = detector_samples(&SceneSampler::calibration(), CALIBRATION_SEED, n, 2);
+    // per image: the coarse best cell, and (coarse candidate, its refinement) of the best three
+    let mut coarse = Vec::with_capacity(n);
+    let mut refined: Vec<Vec<(Detection, [Detection; 2])>> = Vec::with_capacity(n);
+    for s in &calib {
+        let raw = det
+            .forward(&nets::batch(&[&s.image], &dev).map_err(e)?)
+            .map_err(|e| e.to_string())?;
+        coarse.push(decode_detections(&raw).map_err(e)?[0]);
+        let cands = decode_candidates(&raw, MAX_CANDIDATES, 0.0)
+            .map_err(e)?
+            .into_iter()
+            .next()
+            .unwrap_or_default();
+        if cands.is_empty() {
+            refined.push(Vec::new());
+            continue;
+        }
+        let boxes: Vec<_> = cands.iter().map(|c| c.bbox).collect();
+        let crops: Vec<Image> = boxes
+            .iter()
+            .map(|b| {
+                let vp = refine_viewport(b);
+                s.scene.render(&vp, vp.samples(2))
+            })
+            .collect();
+        let refs: Vec<&Image> = crops.iter().collect();
+        let (x, prior) = (
+            nets::batch(&refs, &dev).map_err(e)?,
+            refine_priors(&boxes, &dev).map_err(e)?,
+        );
+        let mut r = Vec::new();
+        for flip in [false, true] {
+            let out = refiner
+                .forward_flip(&x, &prior, flip)
+                .map_err(|e| e.to_string())?;
+            r.push(decode_refinements(&out, &boxes).map_err(e)?);
+        }
+        refined.push(
+            cands
+                .into_iter()
+                .enumerate()
+                .map(|(i, c)| (c, [r[0][i], r[1][i]]))
+                .collect(),
+        );
+    }
+    let scored = score_detections(&calib, &coarse, [1.0, 8.0]);
+    let m = metrics_at(&scored, DETECTION_THRESHOLD);
     println!(
         "coarse detector at {DETECTION_THRESHOLD}: recall@IoU0.5 {:.3}, mean IoU {:.3}, false positives {:.3} ({} trolleys at 1-8 m, {} empty images)",
         m.recall, m.mean_iou, m.false_positive_rate, m.positives, m.empties
     );
-    for (candidates, min_candidate, coarse_weight) in [
-        (2, 0.05, 0.0),
-        (2, 0.05, 0.3),
-        (2, 0.05, 0.5),
-        (2, 0.05, 0.7),
-        (1, 0.05, 0.5),
-        (1, 0.05, 0.7),
-        (3, 0.05, 0.7),
-        (2, 0.02, 0.7),
-    ] {
-        let cfg = ChainConfig {
-            candidates,
-            min_candidate,
-            coarse_weight,
-            ..ChainConfig::default()
-        };
-        let d = stage_detections(&det, &refiner, &calib, &cfg).map_err(|e| e.to_string())?;
-        let scored = score_detections(&calib, &d, [1.0, 8.0]);
-        let (t, m) = best_threshold(&scored);
-        let boxes = scored
+    let mut rows = Vec::new();
+    for (flip, candidates) in [false, true]
+        .into_iter()
+        .flat_map(|f| (1..=MAX_CANDIDATES).map(move |c| (f, c)))
+    {
+        for floor in [0.02, 0.05, 0.1, 0.2] {
+            for weight in [0.0, 0.3, 0.4, 0.5, 0.6, 0.7] {
+                // as train::stage_detections: the best combined score of the refined
+                // candidates above the floor, the coarse box with confidence 0 without one
+                let dets: Vec<Detection> = coarse
+                    .iter()
+                    .zip(&refined)
+                    .map(|(c, rs)| {
+                        rs.iter()
+                            .take(candidates)
+                            .filter(|(cand, _)| cand.confidence >= floor)
+                            .map(|(cand, r)| {
+                                let r = r[usize::from(flip)];
+                                Detection {
+                                    confidence: stage_score(cand.confidence, r.confidence, weight),
+                                    ..r
+                                }
+                            })
+                            .max_by(|a, b| a.confidence.total_cmp(&b.confidence))
+                            .unwrap_or(Detection {
+                                confidence: 0.0,
+                                ..*c
+                            })
+                    })
+                    .collect();
+                let scored = score_detections(&calib, &dets, [1.0, 8.0]);
+                let (t, m) = best_threshold(&scored);
+                rows.push((flip, candidates, floor, weight, t, m, scored));
+            }
+        }
+    }
+    for (flip, candidates, floor, weight, t, m, scored) in &rows {
+        let fixed: Vec<String> = [0.4, 0.5, 0.6]
             .iter()
-            .filter(|(_, q)| q.is_some_and(|q| q >= 0.5))
-            .count();
+            .map(|&t| {
+                let m = metrics_at(scored, t);
+                format!("{t}: {:.3} / {:.3}", m.recall, m.false_positive_rate)
+            })
+            .collect();
         println!(
-            "candidates {candidates}, floor {min_candidate}, coarse weight {coarse_weight}: threshold {t:.2}, recall {:.3}, mean IoU {:.3}, false positives {:.3}; boxes with IoU >= 0.5 at any score {boxes}",
-            m.recall, m.mean_iou, m.false_positive_rate
+            "flip {flip}, candidates {candidates}, floor {floor}, coarse weight {weight}: threshold {t:.2}, recall {:.3}, mean IoU {:.3}, false positives {:.3} (recall / false positives at {})",
+            m.recall,
+            m.mean_iou,
+            m.false_positive_rate,
+            fixed.join(", ")
         );
-        for t in [0.3, 0.4, 0.5, 0.6] {
-            let m = metrics_at(&scored, t);
+    }
+    let best = rows
+        .iter()
+        .map(|r| r.5.recall - r.5.false_positive_rate)
+        .fold(f64::NEG_INFINITY, f64::max);
+    println!("best recall minus false positives {best:.3}, reached by:");
+    for (flip, candidates, floor, weight, t, m, _) in &rows {
+        if m.recall - m.false_positive_rate >= best - 1e-12 {
             println!(
-                "   at {t}: recall {:.3}, false positives {:.3}",
+                "  flip {flip}, candidates {candidates}, floor {floor}, coarse weight {weight}, threshold {t:.2}: recall {:.3}, false positives {:.3}",
                 m.recall, m.false_positive_rate
             );
         }

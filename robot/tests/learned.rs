@@ -412,6 +412,54 @@ fn the_test_time_flip_is_mirror_symmetric() {
     assert!(asym > 1e-3, "{asym}");
 }
 
+#[test]
+fn the_refiners_test_time_flip_is_mirror_symmetric() {
+    // the refiner with the flip: a crop and its mirror image get the same verification and
+    // size corrections and opposite horizontal shifts (the candidate is the crop's centre)
+    use robot::perception::learned::nets::{batch, refine_priors, refine_viewport};
+    let chain = LearnedChain::shipped().unwrap();
+    let refiner = chain.refiner.as_ref().unwrap();
+    let scene = SceneSampler {
+        range: [4.0, 7.0],
+        empty_rate: 0.0,
+        ..SceneSampler::default()
+    }
+    .sample(HELD_OUT_SEED + 7);
+    let cand = scene.annotate().bbox.unwrap();
+    let vp = refine_viewport(&cand);
+    let image = scene.render(&vp, vp.samples(2));
+    let x = batch(&[&image, &image.flipped()], &Device::Cpu).unwrap();
+    let prior = refine_priors(&[cand, cand], &Device::Cpu).unwrap();
+    let flip: Vec<Vec<f32>> = refiner
+        .forward_flip(&x, &prior, true)
+        .unwrap()
+        .to_vec2()
+        .unwrap();
+    for k in 0..5 {
+        let sign = if k == 1 { -1.0 } else { 1.0 };
+        assert!(
+            (flip[0][k] - sign * flip[1][k]).abs() < 1e-5,
+            "{k}: {:?}",
+            flip
+        );
+    }
+    // without it the network alone is not exactly symmetric, and forward_flip(false) is it
+    let plain: Vec<Vec<f32>> = refiner
+        .forward_flip(&x, &prior, false)
+        .unwrap()
+        .to_vec2()
+        .unwrap();
+    let direct: Vec<Vec<f32>> = refiner.forward(&x, &prior).unwrap().to_vec2().unwrap();
+    assert_eq!(plain, direct);
+    let asym = (0..5)
+        .map(|k| {
+            let sign = if k == 1 { -1.0 } else { 1.0 };
+            (plain[0][k] - sign * plain[1][k]).abs()
+        })
+        .fold(0.0, f32::max);
+    assert!(asym > 1e-4, "{asym}");
+}
+
 /// The frame of exactly projected keypoints and the true box of a trolley at `(x, y, theta)`.
 fn exact_frame(x: f64, y: f64, theta: f64) -> (PlanarPose, KeypointFrame) {
     let look = SceneSampler::default().sample(11).look;

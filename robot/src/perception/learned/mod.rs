@@ -156,6 +156,10 @@ pub fn stage_score(coarse: f64, refined: f64, w: f64) -> f64 {
     coarse.max(0.0).powf(w) * refined.max(0.0).powf(1.0 - w)
 }
 
+/// Whether the shipped chain runs the refiner with the test-time flip
+/// ([`ChainConfig::refine_flip`]).
+pub const REFINE_FLIP: bool = false;
+
 /// Coarse candidates (best grid cells after non-maximum suppression) the refiner sees per frame:
 /// on the calibration set 2 and 3 gave the same figures as 1 (`calibrate_stage`), at twice
 /// and three times the refiner's cost.
@@ -191,6 +195,8 @@ pub struct ChainConfig {
     /// Weight of the coarse confidence in the refined detection's score (see
     /// [`stage_score`]): 0 keeps the refiner's verification score alone.
     pub coarse_weight: f64,
+    /// Run the refiner with the test-time flip ([`nets::RefineNet::forward_flip`]).
+    pub refine_flip: bool,
     /// Keypoints with a lower confidence are dropped before PnP.
     pub min_keypoint: f64,
     /// Crop side relative to the box's larger side.
@@ -226,6 +232,7 @@ impl Default for ChainConfig {
             min_candidate: CANDIDATE_FLOOR,
             min_refined: REFINED_THRESHOLD,
             coarse_weight: COARSE_WEIGHT,
+            refine_flip: REFINE_FLIP,
             min_keypoint: KEYPOINT_THRESHOLD,
             crop_margin: CROP_MARGIN,
             crop_samples: 2,
@@ -412,7 +419,10 @@ impl LearnedChain {
         }
         let x = nets::batch(images, &self.device)?;
         let prior = refine_priors(cands, &self.device)?;
-        decode_refinements(&refiner.forward(&x, &prior)?, cands)
+        decode_refinements(
+            &refiner.forward_flip(&x, &prior, self.config.refine_flip)?,
+            cands,
+        )
     }
 
     /// The detection stage on a 160 x 96 downsampled image: the coarse detector, then (when

@@ -298,6 +298,32 @@ impl RefineNet {
         let x = self.fc.forward(&x)?.relu()?;
         self.out.forward(&x)
     }
+
+    /// [`RefineNet::forward`] with the test-time flip when `flip`: the network also sees the
+    /// crops mirrored (the candidates are centred, so their priors are the same), and the
+    /// mirrored outputs, their horizontal centre shift negated back, are averaged with the
+    /// first (the verification logits too). The result is exactly mirror-symmetric.
+    ///
+    /// # Errors
+    /// As [`RefineNet::forward`].
+    pub fn forward_flip(
+        &self,
+        x: &Tensor,
+        prior: &Tensor,
+        flip: bool,
+    ) -> candle_core::Result<Tensor> {
+        if !flip {
+            return self.forward(x, prior);
+        }
+        let b = x.dim(0)?;
+        let both = self.forward(
+            &Tensor::cat(&[x, &x.flip(&[3])?], 0)?,
+            &Tensor::cat(&[prior, prior], 0)?,
+        )?;
+        let sign = Tensor::new(&[1f32, -1.0, 1.0, 1.0, 1.0], x.device())?.unsqueeze(0)?;
+        let mirrored = both.narrow(0, b, b)?.broadcast_mul(&sign)?;
+        (both.narrow(0, 0, b)? + mirrored)? * 0.5
+    }
 }
 
 /// The refiner's second input for a candidate box: the log of its width and height in sides

@@ -500,7 +500,10 @@ pub fn stage_detections(
             let boxes: Vec<BoundingBox> = jobs.iter().map(|j| j.1).collect();
             let x = nets::batch(&refs, &device)?;
             let prior = refine_priors(&boxes, &device)?;
-            let refined = decode_refinements(&refiner.forward(&x, &prior)?, &boxes)?;
+            let refined = decode_refinements(
+                &refiner.forward_flip(&x, &prior, config.refine_flip)?,
+                &boxes,
+            )?;
             let mut seen = vec![false; chunk.len()];
             for ((i, _, coarse), mut d) in jobs.iter().zip(refined) {
                 d.confidence = super::stage_score(*coarse, d.confidence, config.coarse_weight);
@@ -1300,24 +1303,68 @@ fn refine_batch(
     ])
 }
 
+/// Weight of the refiner's generalised-IoU loss ([`refine_giou`]) relative to the
+/// verification's cross-entropy (0 in round four, which had the L1 term alone).
+pub const REFINE_GIOU_WEIGHT: f64 = 2.0;
+
+/// The generalised IoU (Rezatofighi et al. 2019) of the boxes that the refiner's deltas `d`
+/// `[B, 4]` and the targets `t` `[B, 4]` ([`nets::refine_target`]) make of the candidates with
+/// the [`nets::refine_prior`] `prior` `[B, 2]`, in crop sides around the candidate's centre:
+/// `[B]`, 1 for equal boxes, towards -1 for distant ones.
+///
+/// # Errors
+/// A candle error (wrong shapes).
+pub fn refine_giou(d: &Tensor, t: &Tensor, prior: &Tensor) -> candle_core::Result<Tensor> {
+    let corners = |x: &Tensor| -> candle_core::Result<[Tensor; 4]> {
+        let c = x.narrow(1, 0, 2)?;
+        let half = ((x.narrow(1, 2, 2)? + prior)?.exp()? * 0.5)?;
+        let lo = (&c - &half)?;
+        let hi = (&c + &half)?;
+        Ok([
+            lo.narrow(1, 0, 1)?.squeeze(1)?,
+            lo.narrow(1, 1, 1)?.squeeze(1)?,
+            hi.narrow(1, 0, 1)?.squeeze(1)?,
+            hi.narrow(1, 1, 1)?.squeeze(1)?,
+        ])
+    };
+    let [pu0, pv0, pu1, pv1] = corners(d)?;
+    let [tu0, tv0, tu1, tv1] = corners(t)?;
+    let iw = (pu1.minimum(&tu1)? - pu0.maximum(&tu0)?)?.relu()?;
+    let ih = (pv1.minimum(&tv1)? - pv0.maximum(&tv0)?)?.relu()?;
+    let inter = (iw * ih)?;
+    let area_p = ((&pu1 - &pu0)? * (&pv1 - &pv0)?)?;
+    let area_t = ((&tu1 - &tu0)? * (&tv1 - &tv0)?)?;
+    let union = ((area_p + area_t)? - &inter)?;
+    let cw = (pu1.maximum(&tu1)? - pu0.minimum(&tu0)?)?;
+    let ch = (pv1.maximum(&tv1)? - pv0.minimum(&tv0)?)?;
+    let enclosing = ((cw * ch)? + 1e-9)?;
+    let iou = (inter / (&union + 1e-9)?)?;
+    iou - ((&enclosing - &union)? / &enclosing)?
+}
+
 /// The refiner's loss: binary cross-entropy of the verification logit, plus twice the L1
-/// error of the box (summed over its four terms, mean over the samples with a box).
+/// error of the box (summed over its four terms) and [`REFINE_GIOU_WEIGHT`] times one minus
+/// its generalised IoU ([`refine_giou`]), both means over the samples with a box.
 fn refine_loss(net: &RefineNet, t: &[Tensor; 5]) -> candle_core::Result<Tensor> {
     let [x, prior, score, target, mask] = t;
     let out = net.forward(x, prior)?;
     let logit = out.narrow(1, 0, 1)?.squeeze(1)?;
     let bce =
         ((logit.relu()? - (&logit * score)?)? + (logit.abs()?.neg()?.exp()? + 1.0)?.log()?)?;
-    let l1 = (out.narrow(1, 1, 4)? - target)?
-        .abs()?
-        .broadcast_mul(mask)?;
+    let deltas = out.narrow(1, 1, 4)?;
+    let l1 = (&deltas - target)?.abs()?.broadcast_mul(mask)?;
     let npos = mask.sum_all()?.maximum(1.0)?;
-    bce.mean_all()? + (l1.sum_all()? * 2.0)?.div(&npos)?
+    let giou = refine_giou(&deltas.clamp(-4.0, 4.0)?, target, prior)?;
+    let giou_loss = ((1.0 - giou)?.unsqueeze(1)? * mask)?.sum_all()?;
+    let box_loss = ((l1.sum_all()? * 2.0)? + (giou_loss * REFINE_GIOU_WEIGHT)?)?;
+    bce.mean_all()? + box_loss.div(&npos)?
 }
 
 /// Trains the box refiner (from `init`'s weights when given) on the candidates of `detector`;
-/// saves the weights to `out` and returns the verification threshold calibrated on the
-/// calibration set and the held-out figures of the whole detection stage (1-8 m) at it.
+/// saves to `out` the checkpoint (of the validations, and the initial weights when
+/// fine-tuning) with the best recall minus false-positive rate of the whole detection stage on
+/// the calibration set, and returns its calibrated threshold and the held-out figures of the
+/// detection stage (1-8 m) at it (printed at every validation, never used to choose).
 ///
 /// # Errors
 /// A tensor error or an unwritable output.
@@ -1389,6 +1436,22 @@ pub fn train_refiner(
     let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ 0x4ef);
     let mut metrics = DetectorMetrics::default();
     let mut threshold = 0.5;
+    // the checkpoint kept: best recall minus false-positive rate on the calibration set (the
+    // initial weights compete when fine-tuning)
+    let mut best = f64::NEG_INFINITY;
+    if init.is_some() {
+        let dets = stage_detections(detector, &net, &calib, &stage)?;
+        let (t, c) = best_threshold(&score_detections(&calib, &dets, [1.0, 8.0]));
+        best = c.recall - c.false_positive_rate;
+        threshold = t;
+        let dets = stage_detections(detector, &net, &val, &stage)?;
+        metrics = evaluate_detections(&val, &dets, [1.0, 8.0], t);
+        monitor.message(&format!(
+            "initial: threshold {t:.2} (calibration recall {:.3}, false positives {:.3})",
+            c.recall, c.false_positive_rate
+        ));
+        save(&varmap, out)?;
+    }
     let t_start = std::time::Instant::now();
     for step in 0..cfg.steps {
         opt.set_learning_rate(learning_rate(cfg, step));
@@ -1406,22 +1469,26 @@ pub fn train_refiner(
         if (step + 1) % cfg.validate_every == 0 || step + 1 == cfg.steps {
             let dets = stage_detections(detector, &net, &calib, &stage)?;
             let (t, c) = best_threshold(&score_detections(&calib, &dets, [1.0, 8.0]));
-            threshold = t;
             let dets = stage_detections(detector, &net, &val, &stage)?;
-            metrics = evaluate_detections(&val, &dets, [1.0, 8.0], t);
+            let m = evaluate_detections(&val, &dets, [1.0, 8.0], t);
+            let kept = c.recall - c.false_positive_rate > best;
             monitor.message(&format!(
-                "step {}: threshold {t:.2} (calibration recall {:.3}, false positives {:.3}); held-out detection stage recall@IoU0.5 (1-8 m) {:.3}, mean IoU {:.3}, false positives {:.3}",
+                "step {}: threshold {t:.2} (calibration recall {:.3}, false positives {:.3}); held-out detection stage recall@IoU0.5 (1-8 m) {:.3}, mean IoU {:.3}, false positives {:.3}{}",
                 step + 1,
                 c.recall,
                 c.false_positive_rate,
-                metrics.recall,
-                metrics.mean_iou,
-                metrics.false_positive_rate
+                m.recall,
+                m.mean_iou,
+                m.false_positive_rate,
+                if kept { " (kept)" } else { "" }
             ));
-            save(&varmap, out)?;
+            if kept {
+                best = c.recall - c.false_positive_rate;
+                (threshold, metrics) = (t, m);
+                save(&varmap, out)?;
+            }
         }
     }
-    save(&varmap, out)?;
     Ok((threshold, metrics))
 }
 
@@ -1659,6 +1726,55 @@ mod tests {
             }
             assert!(hidden < KEYPOINT_COUNT);
         }
+    }
+
+    #[test]
+    fn refine_giou_is_the_iou_of_the_decoded_boxes_less_the_enclosing_term() {
+        let dev = Device::Cpu;
+        let cand = BoundingBox {
+            u_min: 400.0,
+            v_min: 200.0,
+            u_max: 520.0,
+            v_max: 380.0,
+        };
+        let truth = BoundingBox {
+            u_min: 430.0,
+            v_min: 190.0,
+            u_max: 560.0,
+            v_max: 400.0,
+        };
+        let far = BoundingBox {
+            u_min: 700.0,
+            v_min: 500.0,
+            u_max: 760.0,
+            v_max: 560.0,
+        };
+        let prior = refine_priors(&[cand, cand, cand], &dev).unwrap();
+        let t = refine_target(&cand, &truth);
+        let zero = [0.0; 4];
+        let f = |v: &[[f64; 4]]| {
+            let flat: Vec<f32> = v.iter().flatten().map(|x| *x as f32).collect();
+            Tensor::from_vec(flat, (v.len(), 4), &dev).unwrap()
+        };
+        // predictions: the truth itself, the candidate unchanged, a distant box
+        let d = f(&[t, zero, refine_target(&cand, &far)]);
+        let g: Vec<f32> = refine_giou(&d, &f(&[t, t, t]), &prior)
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        assert!((g[0] - 1.0).abs() < 1e-5, "{g:?}");
+        // no overlap: IoU 0, the enclosing term makes it negative
+        assert!(g[2] < 0.0, "{g:?}");
+        // the candidate against the truth: IoU minus (enclosing - union) / enclosing
+        let q = iou(&cand, &truth);
+        let inter = q / (1.0 + q) * (cand.width() * cand.height() + truth.width() * truth.height());
+        let union = cand.width() * cand.height() + truth.width() * truth.height() - inter;
+        let enclosing = (truth.u_max - cand.u_min) * (truth.v_max - truth.v_min);
+        let expected = q - (enclosing - union) / enclosing;
+        assert!(
+            (f64::from(g[1]) - expected).abs() < 1e-4,
+            "{g:?} against {expected}"
+        );
     }
 
     fn tiny_keypoint_set() -> Vec<KeypointSample> {

@@ -1,0 +1,151 @@
+//! The detection stage's misses, one line per trolley at 1-8 m that the stage gets wrong, and
+//! what the coarse candidates and the refiner said about it:
+//! `cargo run -p robot --release --example detection_misses -- [WEIGHTS_DIR] [calibration|held-out] [N]`
+//! (default the shipped weights, the calibration set, 300 images).
+//!
+//! Per trolley: range, whether its box is cut by the image's edge, the best coarse cell's
+//! confidence and IoU, the best IoU of the top three candidates, the refiner's verification and
+//! IoU on the best candidate, the IoU after a second refinement pass, the stage score; then
+//! the share of trolleys each fix would reach (a second pass, the best of three candidates).
+
+use robot::perception::learned::nets::{
+    self, Detection, decode_candidates, decode_refinements, refine_priors, refine_viewport,
+};
+use robot::perception::learned::train::{CALIBRATION_SEED, HELD_OUT_SEED, detector_samples};
+use robot::perception::learned::{
+    COARSE_WEIGHT, DETECTOR_FILE, REFINED_THRESHOLD, REFINER_FILE, candle_core::Device, iou,
+    load_detector, load_refiner, shipped_weights_dir, stage_score,
+};
+use robot::perception::render::{Image, SceneSampler};
+
+fn main() -> Result<(), String> {
+    let mut args = std::env::args().skip(1);
+    let dir = args
+        .next()
+        .map_or_else(shipped_weights_dir, std::path::PathBuf::from);
+    let set = args.next().unwrap_or_else(|| "calibration".into());
+    let n: usize = args
+        .next()
+        .map_or(Ok(300), |s| s.parse())
+        .map_err(|e| format!("N: {e}"))?;
+    let (sampler, seed) = match set.as_str() {
+        "calibration" => (SceneSampler::calibration(), CALIBRATION_SEED),
+        "held-out" => (SceneSampler::default(), HELD_OUT_SEED),
+        other => return Err(format!("unknown set {other} (calibration or held-out)")),
+    };
+    let dev = Device::Cpu;
+    let e = |e: robot::perception::learned::LearnedError| e.to_string();
+    let det = load_detector(&dir.join(DETECTOR_FILE), &dev).map_err(e)?;
+    let refiner = load_refiner(&dir.join(REFINER_FILE), &dev).map_err(e)?;
+    let samples = detector_samples(&sampler, seed, n, 2);
+    let refine = |s: &robot::perception::render::Scene,
+                  boxes: &[Detection]|
+     -> Result<Vec<Detection>, String> {
+        let b: Vec<_> = boxes.iter().map(|d| d.bbox).collect();
+        let crops: Vec<Image> = b
+            .iter()
+            .map(|bb| {
+                let vp = refine_viewport(bb);
+                s.render(&vp, vp.samples(2))
+            })
+            .collect();
+        let refs: Vec<&Image> = crops.iter().collect();
+        let x = nets::batch(&refs, &dev).map_err(e)?;
+        let out = refiner
+            .forward(&x, &refine_priors(&b, &dev).map_err(e)?)
+            .map_err(|e| e.to_string())?;
+        decode_refinements(&out, &b).map_err(e)
+    };
+    let (mut pos, mut hits, mut hits2, mut hits_top3, mut fp, mut empties) = (0, 0, 0, 0, 0, 0);
+    let mut bins = [[0usize; 4]; 7];
+    println!("range trunc | coarse conf IoU | top3 IoU | verif IoU | pass2 IoU | score");
+    for s in &samples {
+        let raw = det
+            .forward(&nets::batch(&[&s.image], &dev).map_err(e)?)
+            .map_err(|e| e.to_string())?;
+        let cands = decode_candidates(&raw, 3, 0.0)
+            .map_err(e)?
+            .into_iter()
+            .next()
+            .unwrap_or_default();
+        let Some(best) = cands.first().copied() else {
+            continue;
+        };
+        let r = refine(&s.scene, &[best])?[0];
+        let score = stage_score(best.confidence, r.confidence, COARSE_WEIGHT);
+        let Some(truth) = s.bbox else {
+            empties += 1;
+            if score >= REFINED_THRESHOLD {
+                fp += 1;
+                println!(
+                    "FALSE POSITIVE coarse {:.2} verif {:.2} score {score:.2}",
+                    best.confidence, r.confidence
+                );
+            }
+            continue;
+        };
+        if !(1.0..=8.0).contains(&s.range) {
+            continue;
+        }
+        pos += 1;
+        let bin = ((s.range - 1.0) as usize).min(6);
+        bins[bin][0] += 1;
+        let r2 = refine(&s.scene, &[r])?[0];
+        let top3 = cands
+            .iter()
+            .map(|c| iou(&truth, &c.bbox))
+            .fold(0.0, f64::max);
+        let (qc, qr, qr2) = (
+            iou(&truth, &best.bbox),
+            iou(&truth, &r.bbox),
+            iou(&truth, &r2.bbox),
+        );
+        let ok = score >= REFINED_THRESHOLD && qr >= 0.5;
+        hits += usize::from(ok);
+        hits2 += usize::from(score >= REFINED_THRESHOLD && qr2 >= 0.5);
+        hits_top3 += usize::from(top3 >= 0.5);
+        if !ok {
+            let edge = 0.5;
+            let trunc = truth.u_min <= edge
+                || truth.v_min <= edge
+                || truth.u_max >= 1280.0 - edge
+                || truth.v_max >= 720.0 - edge;
+            if score < REFINED_THRESHOLD {
+                bins[bin][2] += 1;
+            } else {
+                bins[bin][3] += 1;
+            }
+            println!(
+                "{:.2} {} | {:.2} {:.2} | {:.2} | {:.2} {:.2} | {:.2} | {score:.2}  w {:.0} h {:.0}",
+                s.range,
+                if trunc { "T" } else { "-" },
+                best.confidence,
+                qc,
+                top3,
+                r.confidence,
+                qr,
+                qr2,
+                truth.width(),
+                truth.height()
+            );
+        } else {
+            bins[bin][1] += 1;
+        }
+    }
+    println!(
+        "{set}, {n} images: {hits} of {pos} trolleys at 1-8 m (recall {:.3}); with a second pass {hits2}; a candidate of the top 3 with IoU >= 0.5: {hits_top3}; false positives {fp} of {empties} empty images",
+        hits as f64 / pos.max(1) as f64
+    );
+    for (i, b) in bins.iter().enumerate() {
+        println!(
+            "  {}-{} m: {} of {} ({} below the threshold, {} poor boxes)",
+            i + 1,
+            i + 2,
+            b[1],
+            b[0],
+            b[2],
+            b[3]
+        );
+    }
+    Ok(())
+}

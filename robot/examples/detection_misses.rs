@@ -6,7 +6,9 @@
 //! Per trolley: range, whether its box is cut by the image's edge, the best coarse cell's
 //! confidence and IoU, the best IoU of the top three candidates, the refiner's verification and
 //! IoU on the best candidate, the IoU after a second refinement pass, the stage score; then
-//! the share of trolleys each fix would reach (a second pass, the best of three candidates).
+//! the share of trolleys each fix would reach (a second pass, the best of three candidates)
+//! and the misses by cause. With `DUMP_DIR` set, the false positives' views and crops are
+//! written there as PNG.
 
 use robot::perception::learned::nets::{
     self, Detection, decode_candidates, decode_refinements, refine_priors, refine_viewport,
@@ -58,6 +60,11 @@ fn main() -> Result<(), String> {
     };
     let (mut pos, mut hits, mut hits2, mut hits_top3, mut fp, mut empties) = (0, 0, 0, 0, 0, 0);
     let mut bins = [[0usize; 4]; 7];
+    // misses by cause: the best coarse cell is not on the trolley (IoU < 0.3) but one of the
+    // top three is (IoU >= 0.5) / none is; the refined box fits (IoU >= 0.5) but the score is
+    // below the threshold; the refined box does not fit and the score is low; the score is
+    // above the threshold but the refined box does not fit
+    let mut causes = [0usize; 5];
     println!("range trunc | coarse conf IoU | top3 IoU | verif IoU | pass2 IoU | score");
     for s in &samples {
         let raw = det
@@ -77,6 +84,24 @@ fn main() -> Result<(), String> {
             empties += 1;
             if score >= REFINED_THRESHOLD {
                 fp += 1;
+                if let Ok(dump) = std::env::var("DUMP_DIR") {
+                    // the false positive's view (full image at 1/2) and its refiner crop
+                    let half = robot::perception::render::Viewport {
+                        u0: 0.0,
+                        v0: 0.0,
+                        scale: 2.0,
+                        width: 640,
+                        height: 360,
+                    };
+                    let vp = refine_viewport(&best.bbox);
+                    for (name, image) in [
+                        ("view", s.scene.render(&half, 1)),
+                        ("crop", s.scene.render(&vp, vp.samples(2))),
+                    ] {
+                        std::fs::write(format!("{dump}/fp{fp}_{name}.png"), image.to_png()?)
+                            .map_err(|e| e.to_string())?;
+                    }
+                }
                 println!(
                     "FALSE POSITIVE coarse {:.2} verif {:.2} score {score:.2}",
                     best.confidence, r.confidence
@@ -105,6 +130,17 @@ fn main() -> Result<(), String> {
         hits2 += usize::from(score >= REFINED_THRESHOLD && qr2 >= 0.5);
         hits_top3 += usize::from(top3 >= 0.5);
         if !ok {
+            let low = score < REFINED_THRESHOLD;
+            let cause = if qc < 0.3 {
+                usize::from(top3 < 0.5)
+            } else if qr >= 0.5 {
+                2
+            } else if low {
+                3
+            } else {
+                4
+            };
+            causes[cause] += 1;
             let edge = 0.5;
             let trunc = truth.u_min <= edge
                 || truth.v_min <= edge
@@ -135,6 +171,10 @@ fn main() -> Result<(), String> {
     println!(
         "{set}, {n} images: {hits} of {pos} trolleys at 1-8 m (recall {:.3}); with a second pass {hits2}; a candidate of the top 3 with IoU >= 0.5: {hits_top3}; false positives {fp} of {empties} empty images",
         hits as f64 / pos.max(1) as f64
+    );
+    println!(
+        "misses by cause: best cell off the trolley {} (a top-3 candidate on it) + {} (none); refined box fits, score too low {}; box poor and score low {}; score above the threshold, box poor {}",
+        causes[0], causes[1], causes[2], causes[3], causes[4]
     );
     for (i, b) in bins.iter().enumerate() {
         println!(

@@ -232,6 +232,14 @@ enum Command {
         /// network gets wrong (a keypoint more than 3 px off), refreshed at every validation.
         #[arg(long)]
         hard_share: Option<f64>,
+        /// Detector only: keep the checkpoint with the best recall minus false-positive rate
+        /// on the calibration set instead of the last one.
+        #[arg(long)]
+        keep_best: bool,
+        /// Detector and refiner only: this many extra training scenes with the trolley at
+        /// 5-8.5 m (default 0).
+        #[arg(long)]
+        far: Option<usize>,
         /// Write `detector.safetensors` / `refiner.safetensors` / `keypoints.safetensors` here.
         #[arg(long, default_value = "robot/weights")]
         out: PathBuf,
@@ -467,6 +475,8 @@ fn run(command: Command) -> Result<(), String> {
             validate_every,
             hidden_weight,
             hard_share,
+            far,
+            keep_best,
             out,
         } => run_train(
             &network,
@@ -481,6 +491,8 @@ fn run(command: Command) -> Result<(), String> {
                 validate_every,
                 hidden_weight,
                 hard_share,
+                far,
+                keep_best,
             },
             &out,
         ),
@@ -960,6 +972,8 @@ struct TrainArgs {
     validate_every: Option<usize>,
     hidden_weight: Option<f64>,
     hard_share: Option<f64>,
+    far: Option<usize>,
+    keep_best: bool,
 }
 
 #[cfg(feature = "learned")]
@@ -975,6 +989,8 @@ fn run_train(network: &str, args: &TrainArgs, out: &std::path::Path) -> Result<(
         validate_every,
         hidden_weight,
         hard_share,
+        far,
+        keep_best,
     } = *args;
     use robot::perception::learned::{DETECTOR_FILE, KEYPOINTS_FILE, REFINER_FILE, train};
     let mut cfg = match network {
@@ -1027,6 +1043,18 @@ fn run_train(network: &str, args: &TrainArgs, out: &std::path::Path) -> Result<(
         emphasis.hard_share = h;
     }
     emphasis.validate().map_err(|e| format!("train: {e}"))?;
+    if let Some(f) = far {
+        if network == "keypoints" {
+            return Err("train: --far is for the detector and the refiner only".into());
+        }
+        cfg.far = f;
+    }
+    if keep_best {
+        if network != "detector" {
+            return Err("train: --keep-best is for the detector only (the refiner and the keypoints always keep their best checkpoint)".into());
+        }
+        cfg.keep_best = true;
+    }
     if cfg.steps == 0 || cfg.samples == 0 || cfg.batch == 0 {
         return Err("train: --steps, --samples and --batch must be positive".into());
     }

@@ -36,6 +36,22 @@ pub const KEYPOINT_VALIDATION_SEED: u64 = 5 << 41;
 /// Offset of the base seed of the detector's extra close-range training images.
 pub const CLOSE_RANGE_SEED: u64 = 1 << 40;
 
+/// Offset of the base seed of the extra far-range training scenes ([`TrainConfig::far`]).
+pub const FAR_RANGE_SEED: u64 = 7 << 40;
+
+/// Range of the extra far-range training scenes (m): where the detection stage misses most
+/// after the close range.
+pub const FAR_RANGE: [f64; 2] = [5.0, 8.5];
+
+/// The far-range training scenes' sampler.
+fn far_sampler() -> SceneSampler {
+    SceneSampler {
+        range: FAR_RANGE,
+        empty_rate: 0.0,
+        ..SceneSampler::default()
+    }
+}
+
 /// Offset of the base seed of the refiner's training scenes (disjoint from the detector's).
 pub const REFINER_SEED: u64 = 5 << 40;
 
@@ -243,6 +259,12 @@ pub struct TrainConfig {
     pub seed: u64,
     /// Validate every this many steps.
     pub validate_every: usize,
+    /// Detector: keep the checkpoint best on the calibration set instead of the last one
+    /// (the refiner always does since round five).
+    pub keep_best: bool,
+    /// Detector and refiner: extra training scenes with the trolley at [`FAR_RANGE`] (0 before
+    /// round five).
+    pub far: usize,
 }
 
 impl TrainConfig {
@@ -257,6 +279,8 @@ impl TrainConfig {
             learning_rate: 2e-3,
             seed: 1,
             validate_every: 200,
+            far: 0,
+            keep_best: false,
         }
     }
 
@@ -271,6 +295,8 @@ impl TrainConfig {
             learning_rate: 2e-3,
             seed: 1,
             validate_every: 250,
+            far: 0,
+            keep_best: false,
         }
     }
 
@@ -285,6 +311,8 @@ impl TrainConfig {
             learning_rate: 2e-3,
             seed: 1,
             validate_every: 200,
+            far: 0,
+            keep_best: false,
         }
     }
 }
@@ -1001,9 +1029,10 @@ pub fn metrics_at(scored: &Scored, threshold: f64) -> DetectorMetrics {
     m
 }
 
-/// Trains the detector (from `init`'s weights when given); saves the weights to `out` and
-/// returns the detection threshold calibrated on the calibration set and the held-out figures
-/// (1-8 m) at it.
+/// Trains the detector (from `init`'s weights when given); saves the weights to `out` (the last
+/// ones, or with [`TrainConfig::keep_best`] the checkpoint best on the calibration set) and
+/// returns their detection threshold calibrated on the calibration set and the held-out
+/// figures (1-8 m) at it.
 ///
 /// # Errors
 /// A tensor error or an unwritable output.
@@ -1016,9 +1045,10 @@ pub fn train_detector(
     let device = Device::Cpu;
     let sampler = SceneSampler::default();
     monitor.message(&format!(
-        "rendering {} + {} close-range training, {} held-out and {} calibration images",
+        "rendering {} + {} close-range + {} far-range training, {} held-out and {} calibration images",
         cfg.samples,
         cfg.samples / 3,
+        cfg.far,
         cfg.validation,
         cfg.validation
     ));
@@ -1035,6 +1065,12 @@ pub fn train_detector(
         &close,
         cfg.seed.wrapping_add(CLOSE_RANGE_SEED),
         cfg.samples / 3,
+        2,
+    ));
+    train.extend(detector_samples(
+        &far_sampler(),
+        cfg.seed.wrapping_add(FAR_RANGE_SEED),
+        cfg.far,
         2,
     ));
     let val = detector_samples(&sampler, HELD_OUT_SEED, cfg.validation, 2);
@@ -1063,6 +1099,21 @@ pub fn train_detector(
     } else {
         Vec::new()
     };
+    // with keep_best the checkpoint kept is the one (of the validations, and the initial
+    // weights when fine-tuning) with the best recall minus false-positive rate on the
+    // calibration set; without it the last one (rounds one to three)
+    let mut best = f64::NEG_INFINITY;
+    if cfg.keep_best && init.is_some() {
+        let (t, c) = calibrate_threshold(&net, &calib, [1.0, 8.0])?;
+        best = c.recall - c.false_positive_rate;
+        threshold = t;
+        metrics = evaluate_detector(&net, &val, [1.0, 8.0], t)?;
+        monitor.message(&format!(
+            "initial: threshold {t:.2} (calibration recall {:.3}, false positives {:.3})",
+            c.recall, c.false_positive_rate
+        ));
+        save(&varmap, out)?;
+    }
     monitor.message(&format!("{} hard examples of {}", hard.len(), train.len()));
     let t_start = std::time::Instant::now();
     for step in 0..cfg.steps {
@@ -1080,23 +1131,27 @@ pub fn train_detector(
         }
         if (step + 1) % cfg.validate_every == 0 || step + 1 == cfg.steps {
             let (t, c) = calibrate_threshold(&net, &calib, [1.0, 8.0])?;
-            threshold = t;
-            metrics = evaluate_detector(&net, &val, [1.0, 8.0], t)?;
+            let m = evaluate_detector(&net, &val, [1.0, 8.0], t)?;
+            let kept = !cfg.keep_best || c.recall - c.false_positive_rate > best;
             monitor.message(&format!(
-                "step {}: threshold {t:.2} (calibration recall {:.3}, false positives {:.3}); held-out recall@IoU0.5 (1-8 m) {:.3}, mean IoU {:.3}, false positives {:.3}",
+                "step {}: threshold {t:.2} (calibration recall {:.3}, false positives {:.3}); held-out recall@IoU0.5 (1-8 m) {:.3}, mean IoU {:.3}, false positives {:.3}{}",
                 step + 1,
                 c.recall,
                 c.false_positive_rate,
-                metrics.recall,
-                metrics.mean_iou,
-                metrics.false_positive_rate
+                m.recall,
+                m.mean_iou,
+                m.false_positive_rate,
+                if kept && cfg.keep_best { " (kept)" } else { "" }
             ));
-            save(&varmap, out)?;
-            hard = hard_examples(&net, &train, threshold)?;
+            if kept {
+                best = c.recall - c.false_positive_rate;
+                (threshold, metrics) = (t, m);
+                save(&varmap, out)?;
+            }
+            hard = hard_examples(&net, &train, t)?;
             monitor.message(&format!("{} hard examples of {}", hard.len(), train.len()));
         }
     }
-    save(&varmap, out)?;
     Ok((threshold, metrics))
 }
 
@@ -1378,9 +1433,10 @@ pub fn train_refiner(
     let device = Device::Cpu;
     let stage = super::ChainConfig::default();
     monitor.message(&format!(
-        "rendering {} + {} close-range training scenes (crops around 3 candidates and {REFINE_JITTERED} jittered true boxes each), {} held-out and {} calibration images",
+        "rendering {} + {} close-range + {} far-range training scenes (crops around 3 candidates and {REFINE_JITTERED} jittered true boxes each), {} held-out and {} calibration images",
         cfg.samples,
         cfg.samples / 3,
+        cfg.far,
         cfg.validation,
         cfg.validation
     ));
@@ -1403,6 +1459,13 @@ pub fn train_refiner(
         &close,
         base.wrapping_add(CLOSE_RANGE_SEED),
         cfg.samples / 3,
+        3,
+    )?);
+    train.extend(refine_samples(
+        detector,
+        &far_sampler(),
+        base.wrapping_add(FAR_RANGE_SEED),
+        cfg.far,
         3,
     )?);
     let val = detector_samples(&SceneSampler::default(), HELD_OUT_SEED, cfg.validation, 2);

@@ -3,7 +3,9 @@
 //! count, the coarse floor (candidates below it are not refined) and the coarse weight of the
 //! combined score, each with its calibrated threshold (the middle of those maximising recall
 //! minus false-positive rate) and the recall and false-positive rate at a few fixed thresholds,
-//! with and without the refiner's test-time flip:
+//! for the refiner alone, with its test-time flip, and as a cascade (a second pass on the
+//! first pass's box, its box and verification score; or its box and the geometric mean of both
+//! passes' verifications):
 //! `cargo run -p robot --release --example calibrate_stage -- [WEIGHTS_DIR] [IMAGES]`
 //! (default the shipped weights, 300 images; `IMAGES` more images of the same seeds extend the
 //! set).
@@ -25,6 +27,14 @@ use robot::perception::learned::{
 };
 use robot::perception::render::{Image, SceneSampler};
 
+/// The refiner's modes compared.
+const MODES: [&str; 4] = [
+    "one pass",
+    "test-time flip",
+    "cascade",
+    "cascade, both verifications",
+];
+
 /// Candidates refined per image (the largest count of the grid).
 const MAX_CANDIDATES: usize = 3;
 
@@ -44,7 +54,7 @@ fn main() -> Result<(), String> {
     let calib = detector_samples(&SceneSampler::calibration(), CALIBRATION_SEED, n, 2);
     // per image: the coarse best cell, and (coarse candidate, its refinement) of the best three
     let mut coarse = Vec::with_capacity(n);
-    let mut refined: Vec<Vec<(Detection, [Detection; 2])>> = Vec::with_capacity(n);
+    let mut refined: Vec<Vec<(Detection, [Detection; MODES.len()])>> = Vec::with_capacity(n);
     for s in &calib {
         let raw = det
             .forward(&nets::batch(&[&s.image], &dev).map_err(e)?)
@@ -79,11 +89,34 @@ fn main() -> Result<(), String> {
                 .map_err(|e| e.to_string())?;
             r.push(decode_refinements(&out, &boxes).map_err(e)?);
         }
+        // the cascade: the first pass's boxes refined again
+        let boxes2: Vec<_> = r[0].iter().map(|d| d.bbox).collect();
+        let crops2: Vec<Image> = boxes2
+            .iter()
+            .map(|b| {
+                let vp = refine_viewport(b);
+                s.scene.render(&vp, vp.samples(2))
+            })
+            .collect();
+        let refs2: Vec<&Image> = crops2.iter().collect();
+        let out = refiner
+            .forward(
+                &nets::batch(&refs2, &dev).map_err(e)?,
+                &refine_priors(&boxes2, &dev).map_err(e)?,
+            )
+            .map_err(|e| e.to_string())?;
+        let second = decode_refinements(&out, &boxes2).map_err(e)?;
         refined.push(
             cands
                 .into_iter()
                 .enumerate()
-                .map(|(i, c)| (c, [r[0][i], r[1][i]]))
+                .map(|(i, c)| {
+                    let both = Detection {
+                        confidence: (r[0][i].confidence * second[i].confidence).sqrt(),
+                        ..second[i]
+                    };
+                    (c, [r[0][i], r[1][i], second[i], both])
+                })
                 .collect(),
         );
     }
@@ -94,9 +127,8 @@ fn main() -> Result<(), String> {
         m.recall, m.mean_iou, m.false_positive_rate, m.positives, m.empties
     );
     let mut rows = Vec::new();
-    for (flip, candidates) in [false, true]
-        .into_iter()
-        .flat_map(|f| (1..=MAX_CANDIDATES).map(move |c| (f, c)))
+    for (mode, candidates) in
+        (0..MODES.len()).flat_map(|f| (1..=MAX_CANDIDATES).map(move |c| (f, c)))
     {
         for floor in [0.02, 0.05, 0.1, 0.2] {
             for weight in [0.0, 0.3, 0.4, 0.5, 0.6, 0.7] {
@@ -110,7 +142,7 @@ fn main() -> Result<(), String> {
                             .take(candidates)
                             .filter(|(cand, _)| cand.confidence >= floor)
                             .map(|(cand, r)| {
-                                let r = r[usize::from(flip)];
+                                let r = r[mode];
                                 Detection {
                                     confidence: stage_score(cand.confidence, r.confidence, weight),
                                     ..r
@@ -125,11 +157,11 @@ fn main() -> Result<(), String> {
                     .collect();
                 let scored = score_detections(&calib, &dets, [1.0, 8.0]);
                 let (t, m) = best_threshold(&scored);
-                rows.push((flip, candidates, floor, weight, t, m, scored));
+                rows.push((MODES[mode], candidates, floor, weight, t, m, scored));
             }
         }
     }
-    for (flip, candidates, floor, weight, t, m, scored) in &rows {
+    for (mode, candidates, floor, weight, t, m, scored) in &rows {
         let fixed: Vec<String> = [0.4, 0.5, 0.6]
             .iter()
             .map(|&t| {
@@ -138,7 +170,7 @@ fn main() -> Result<(), String> {
             })
             .collect();
         println!(
-            "flip {flip}, candidates {candidates}, floor {floor}, coarse weight {weight}: threshold {t:.2}, recall {:.3}, mean IoU {:.3}, false positives {:.3} (recall / false positives at {})",
+            "{mode}, candidates {candidates}, floor {floor}, coarse weight {weight}: threshold {t:.2}, recall {:.3}, mean IoU {:.3}, false positives {:.3} (recall / false positives at {})",
             m.recall,
             m.mean_iou,
             m.false_positive_rate,
@@ -150,10 +182,10 @@ fn main() -> Result<(), String> {
         .map(|r| r.5.recall - r.5.false_positive_rate)
         .fold(f64::NEG_INFINITY, f64::max);
     println!("best recall minus false positives {best:.3}, reached by:");
-    for (flip, candidates, floor, weight, t, m, _) in &rows {
+    for (mode, candidates, floor, weight, t, m, _) in &rows {
         if m.recall - m.false_positive_rate >= best - 1e-12 {
             println!(
-                "  flip {flip}, candidates {candidates}, floor {floor}, coarse weight {weight}, threshold {t:.2}: recall {:.3}, false positives {:.3}",
+                "  {mode}, candidates {candidates}, floor {floor}, coarse weight {weight}, threshold {t:.2}: recall {:.3}, false positives {:.3}",
                 m.recall, m.false_positive_rate
             );
         }

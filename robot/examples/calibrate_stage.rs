@@ -10,6 +10,10 @@
 //! (default the shipped weights, 300 images; `IMAGES` more images of the same seeds extend the
 //! set).
 //!
+//! Then the keypoint network as a third verifier ([`verified_score`] with the mean keypoint
+//! confidence on the crop around the refined box), and the setting with the most recall at no
+//! more false positives than the stage without it.
+//!
 //! The detector and the refiner run once on the best three candidates of every image; each
 //! setting then only recombines their outputs (as `train::stage_detections` would compute
 //! them).
@@ -22,8 +26,9 @@ use robot::perception::learned::train::{
     CALIBRATION_SEED, best_threshold, detector_samples, metrics_at, score_detections,
 };
 use robot::perception::learned::{
-    DETECTION_THRESHOLD, DETECTOR_FILE, REFINER_FILE, candle_core::Device, load_detector,
-    load_refiner, shipped_weights_dir, stage_score,
+    CROP_MARGIN, DETECTION_THRESHOLD, DETECTOR_FILE, FLIP_TEST, KEYPOINTS_FILE, REFINER_FILE,
+    candle_core::Device, crop_viewport, load_detector, load_keypoint_net, load_refiner,
+    shipped_weights_dir, stage_score, verified_score,
 };
 use robot::perception::render::{Image, SceneSampler};
 
@@ -33,6 +38,17 @@ const MODES: [&str; 4] = [
     "test-time flip",
     "cascade",
     "cascade, both verifications",
+];
+
+/// Weights of the keypoints' mean confidence in the keypoint-verified score.
+const KP_WEIGHTS: [f64; 5] = [0.25, 0.4, 0.5, 0.6, 0.75];
+/// Their labels.
+const KP_MODES: [&str; 5] = [
+    "keypoint-verified 0.25",
+    "keypoint-verified 0.4",
+    "keypoint-verified 0.5",
+    "keypoint-verified 0.6",
+    "keypoint-verified 0.75",
 ];
 
 /// Candidates refined per image (the largest count of the grid).
@@ -51,6 +67,10 @@ fn main() -> Result<(), String> {
     let e = |e: robot::perception::learned::LearnedError| e.to_string();
     let det = load_detector(&dir.join(DETECTOR_FILE), &dev).map_err(e)?;
     let refiner = load_refiner(&dir.join(REFINER_FILE), &dev).map_err(e)?;
+    let keypoints = load_keypoint_net(&dir.join(KEYPOINTS_FILE), &dev).map_err(e)?;
+    // per image: the keypoint network's mean confidence on the crop around the first
+    // candidate's refined box (as the chain would take it), 0 without a candidate
+    let mut kp_conf = Vec::with_capacity(n);
     let calib = detector_samples(&SceneSampler::calibration(), CALIBRATION_SEED, n, 2);
     // per image: the coarse best cell, and (coarse candidate, its refinement) of the best three
     let mut coarse = Vec::with_capacity(n);
@@ -67,6 +87,7 @@ fn main() -> Result<(), String> {
             .unwrap_or_default();
         if cands.is_empty() {
             refined.push(Vec::new());
+            kp_conf.push(0.0);
             continue;
         }
         let boxes: Vec<_> = cands.iter().map(|c| c.bbox).collect();
@@ -89,6 +110,15 @@ fn main() -> Result<(), String> {
                 .map_err(|e| e.to_string())?;
             r.push(decode_refinements(&out, &boxes).map_err(e)?);
         }
+        let crop = crop_viewport(&r[0][0].bbox, CROP_MARGIN);
+        let kimg = s.scene.render(&crop, crop.samples(2));
+        let kps = nets::predict_keypoints(
+            &keypoints,
+            &nets::batch(&[&kimg], &dev).map_err(e)?,
+            FLIP_TEST,
+        )
+        .map_err(e)?;
+        kp_conf.push(kps[0].iter().map(|k| k.confidence).sum::<f64>() / kps[0].len() as f64);
         // the cascade: the first pass's boxes refined again
         let boxes2: Vec<_> = r[0].iter().map(|d| d.bbox).collect();
         let crops2: Vec<Image> = boxes2
@@ -161,6 +191,38 @@ fn main() -> Result<(), String> {
             }
         }
     }
+    // the keypoint network as a third verifier: one candidate, one pass, the combined score
+    // times the keypoints' mean confidence to the power k (the score's geometric weighting)
+    for floor in [0.02, 0.05, 0.1] {
+        for weight in [0.3, 0.5, 0.7] {
+            for (label, k) in KP_MODES.iter().zip(KP_WEIGHTS) {
+                let dets: Vec<Detection> = coarse
+                    .iter()
+                    .zip(&refined)
+                    .zip(&kp_conf)
+                    .map(|((c, rs), kc)| {
+                        rs.first()
+                            .filter(|(cand, _)| cand.confidence >= floor)
+                            .map(|(cand, r)| Detection {
+                                confidence: verified_score(
+                                    stage_score(cand.confidence, r[0].confidence, weight),
+                                    &[*kc],
+                                    k,
+                                ),
+                                ..r[0]
+                            })
+                            .unwrap_or(Detection {
+                                confidence: 0.0,
+                                ..*c
+                            })
+                    })
+                    .collect();
+                let scored = score_detections(&calib, &dets, [1.0, 8.0]);
+                let (t, m) = best_threshold(&scored);
+                rows.push((label, 1, floor, weight, t, m, scored));
+            }
+        }
+    }
     for (mode, candidates, floor, weight, t, m, scored) in &rows {
         let fixed: Vec<String> = [0.4, 0.5, 0.6]
             .iter()
@@ -175,6 +237,37 @@ fn main() -> Result<(), String> {
             m.mean_iou,
             m.false_positive_rate,
             fixed.join(", ")
+        );
+    }
+    // the most recall at no more false positives than the stage had before the keypoint
+    // verification (one pass, one candidate, floor 0.05, weight 0.5, its calibrated threshold)
+    let cap = rows
+        .iter()
+        .find(|r| r.0 == MODES[0] && r.1 == 1 && r.2 == 0.05 && r.3 == 0.5)
+        .map_or(0.04, |r| r.5.false_positive_rate);
+    let capped = |scored: &robot::perception::learned::train::Scored| {
+        (5..=95)
+            .map(|i| f64::from(i) / 100.0)
+            .map(|t| (t, metrics_at(scored, t)))
+            .find(|(_, m)| m.false_positive_rate <= cap + 1e-12)
+    };
+    let mut best_capped: Option<(f64, String)> = None;
+    for (mode, candidates, floor, weight, _, _, scored) in &rows {
+        if let Some((t, m)) = capped(scored)
+            && best_capped.as_ref().is_none_or(|b| m.recall > b.0 + 1e-12)
+        {
+            best_capped = Some((
+                m.recall,
+                format!(
+                    "{mode}, candidates {candidates}, floor {floor}, coarse weight {weight}, threshold {t:.2}: recall {:.3}, mean IoU {:.3}, false positives {:.3}",
+                    m.recall, m.mean_iou, m.false_positive_rate
+                ),
+            ));
+        }
+    }
+    if let Some((_, text)) = best_capped {
+        println!(
+            "most recall at false positives <= {cap:.3} (the stage's without the keypoints): {text}"
         );
     }
     let best = rows

@@ -33,11 +33,12 @@ const KP_VISIBLE_MEAN_PX: f64 = 0.95;
 const KP_WITHIN_3PX: f64 = 0.91;
 const DET_RECALL: f64 = 0.8;
 const DET_FALSE_POSITIVES: f64 = 0.05;
-// The whole detection stage (coarse detector, refiner on its best candidate) on the same sets:
-// 22 of the 24 trolleys (the coarse detector alone 21), mean IoU 0.766, no false positive in
-// 24 empty images; on the README's 500-image set the same recall as the coarse detector
-// (0.917) with better boxes, so the floor is the coarse one's level here.
-const STAGE_RECALL: f64 = 0.9;
+// The whole detection stage (coarse detector, refiner on its best candidate, the keypoints'
+// verification since round five) on the same sets: 23 of the 24 trolleys (before the
+// verification 22, the coarse detector alone 21), mean IoU 0.788, no false positive in 24
+// empty images; on the README's 500-image set recall 0.937 (before 0.917), so the floor is
+// 0.95 here (one miss of 24 allowed, the stage without the verification fails it).
+const STAGE_RECALL: f64 = 0.95;
 const STAGE_FALSE_POSITIVES: f64 = 0.05;
 
 fn tmp(name: &str) -> std::path::PathBuf {
@@ -239,6 +240,63 @@ fn the_stage_score_weighs_the_coarse_confidence_and_the_verification() {
     assert_eq!(stage_score(0.2, 0.9, -1.0), 0.9);
     assert_eq!(stage_score(0.2, 0.9, 3.0), 0.2);
     assert_eq!(stage_score(-0.1, 0.9, 0.5), 0.0);
+}
+
+#[test]
+fn the_verified_score_weighs_the_stage_and_the_mean_keypoint_confidence() {
+    use robot::perception::learned::verified_score;
+    assert_eq!(verified_score(0.3, &[0.5, 0.7], 0.0), 0.3);
+    assert!((verified_score(0.3, &[0.5, 0.7], 1.0) - 0.6).abs() < 1e-12);
+    assert!((verified_score(0.25, &[0.64], 0.5) - 0.4).abs() < 1e-12);
+    // no keypoints count as confidence 0, weights are clamped to [0, 1]
+    assert_eq!(verified_score(0.3, &[], 0.5), 0.0);
+    assert_eq!(verified_score(0.3, &[0.9], -2.0), 0.3);
+    assert!((verified_score(0.3, &[0.9], 4.0) - 0.9).abs() < 1e-12);
+}
+
+#[test]
+fn the_keypoints_verify_the_chains_detection() {
+    // LearnedChain::run_on: the detection's confidence is the stage's score verified by the
+    // mean keypoint confidence; with keypoint weight 0 it is the stage's score itself
+    use robot::perception::learned::verified_score;
+    let mut chain = LearnedChain::shipped().unwrap();
+    assert!(
+        chain.verifying(),
+        "the shipped chain verifies with the keypoints"
+    );
+    let scene = SceneSampler {
+        range: [3.0, 6.0],
+        empty_rate: 0.0,
+        ..SceneSampler::default()
+    }
+    .sample(HELD_OUT_SEED + 3);
+    let small = scene.render(&DETECTOR_VIEWPORT, 2);
+    let mut render = |vp: &robot::perception::render::Viewport| scene.render(vp, vp.samples(2));
+    let stage = chain.detect_stage(&small, &mut render).unwrap();
+    let out = chain.run_on(&small, &mut render).unwrap().unwrap();
+    let confidences = out.keypoints.map(|k| k.confidence);
+    let expected = verified_score(stage.confidence, &confidences, chain.config.keypoint_weight);
+    assert!(
+        (out.detection.confidence - expected).abs() < 1e-9,
+        "{out:?} {stage:?}"
+    );
+    assert_eq!(out.detection.bbox, stage.bbox);
+    chain.config.keypoint_weight = 0.0;
+    assert!(!chain.verifying());
+    let plain = chain.run_on(&small, &mut render).unwrap().unwrap();
+    assert!((plain.detection.confidence - stage.confidence).abs() < 1e-9);
+    // a stage score that no keypoint confidence could lift to the threshold: no keypoint crop
+    chain.config.keypoint_weight = 0.5;
+    chain.config.min_refined = stage.confidence.sqrt() + 1e-6;
+    let mut crops = 0;
+    let none = chain
+        .run_on(&small, &mut |vp| {
+            crops += 1;
+            scene.render(vp, vp.samples(2))
+        })
+        .unwrap();
+    assert!(none.is_none());
+    assert_eq!(crops, chain.config.candidates, "only the refiner's crops");
 }
 
 #[test]

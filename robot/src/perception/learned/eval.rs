@@ -114,28 +114,14 @@ pub fn compare_sources(
         let t0 = std::time::Instant::now();
         let mut render_s = 0.0;
         let samples = chain.config.crop_samples;
-        let det = chain.detect_stage(&small, &mut |vp| {
-            let t = std::time::Instant::now();
-            let image = scene.render(vp, vp.samples(samples));
-            render_s += t.elapsed().as_secs_f64();
-            image
-        })?;
-        let mut frame = None;
-        if det.confidence >= chain.threshold() {
-            let crop = super::crop_viewport(&det.bbox, chain.config.crop_margin);
-            let t_render = std::time::Instant::now();
-            let image = scene.render(&crop, crop.samples(chain.config.crop_samples));
-            render_s += t_render.elapsed().as_secs_f64();
-            let kps = chain.keypoints_in(&image, &crop)?;
-            frame = Some(
-                super::ChainOutput {
-                    detection: det,
-                    crop,
-                    keypoints: kps,
-                }
-                .frame(chain.config.min_keypoint),
-            );
-        }
+        let frame = chain
+            .run_on(&small, &mut |vp| {
+                let t = std::time::Instant::now();
+                let image = scene.render(vp, vp.samples(samples));
+                render_s += t.elapsed().as_secs_f64();
+                image
+            })?
+            .map(|out| out.frame(chain.config.min_keypoint));
         infer_s += t0.elapsed().as_secs_f64() - render_s;
         if let Some(f) = frame
             && let Some(e) = chain.estimate(&mono, &f)

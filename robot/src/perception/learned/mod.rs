@@ -135,17 +135,18 @@ pub fn load_keypoint_net(path: &Path, device: &Device) -> Result<KeypointNet, Le
 /// calibration set (the candidate maximising recall minus false-positive rate).
 pub const DETECTION_THRESHOLD: f64 = 0.39;
 
-/// The shipped detection stage's threshold on [`stage_score`]: below it the stage (coarse
-/// candidates, then the refiner) answers "no trolley". Calibrated on the calibration set (as
-/// [`DETECTION_THRESHOLD`] is, the candidate maximising recall minus false-positive rate) at
-/// [`COARSE_WEIGHT`] by `cargo run -p robot --release --example calibrate_stage -- robot/weights`.
-pub const REFINED_THRESHOLD: f64 = 0.51;
+/// The shipped chain's threshold on the keypoint-verified score ([`verified_score`] of the
+/// [`stage_score`]): below it the chain answers "no trolley". Chosen with [`COARSE_WEIGHT`]
+/// and [`KEYPOINT_WEIGHT`] on 1200 calibration images (never the held-out set) by `cargo run
+/// -p robot --release --example calibrate_stage -- robot/weights 1200`: the setting with the
+/// most recall (0.935) at no more false positives (0.036) than the stage without the
+/// keypoints had at its own calibrated threshold (0.51: recall 0.920, 0.038).
+pub const REFINED_THRESHOLD: f64 = 0.48;
 
-/// The shipped chain's [`ChainConfig::coarse_weight`]: of 0, 0.3, 0.5 and 0.7 the one with the
-/// best recall minus false-positive rate on the calibration set (`calibrate_stage`; 0.7 ties
-/// it in recall with more false positives); the refiner's verification alone (0) lets in
-/// more false positives than the coarse detector.
-pub const COARSE_WEIGHT: f64 = 0.5;
+/// The shipped chain's [`ChainConfig::coarse_weight`], chosen with [`REFINED_THRESHOLD`] (of
+/// 0-0.7; without the keypoint verification 0.5 was best; the refiner's verification alone,
+/// 0, lets in more false positives than the coarse detector).
+pub const COARSE_WEIGHT: f64 = 0.7;
 
 /// The score of a refined candidate: `coarse^w * refined^(1 - w)` (a weighted geometric mean of
 /// the coarse detector's confidence and the refiner's verification score), `w` clamped to
@@ -154,6 +155,23 @@ pub const COARSE_WEIGHT: f64 = 0.5;
 pub fn stage_score(coarse: f64, refined: f64, w: f64) -> f64 {
     let w = w.clamp(0.0, 1.0);
     coarse.max(0.0).powf(w) * refined.max(0.0).powf(1.0 - w)
+}
+
+/// The shipped chain's [`ChainConfig::keypoint_weight`]: the keypoint network's mean
+/// confidence on the crop around the refined box verifies the detection (see
+/// [`verified_score`]). Chosen of 0.25-0.75 with [`COARSE_WEIGHT`] and [`REFINED_THRESHOLD`]
+/// on the calibration set by `calibrate_stage` (the most recall at no more false positives
+/// than the stage without it). Calibrated for the shipped keypoint network: new keypoint
+/// weights change its confidences and call for a new calibration.
+pub const KEYPOINT_WEIGHT: f64 = 0.5;
+
+/// The detection's final score with the keypoint verification: `stage^(1 - k) * mean^k`, the
+/// detection stage's [`stage_score`] and the mean of the keypoint confidences, `k` clamped to
+/// `[0, 1]` (0 keeps the stage's score; no keypoints count as confidence 0).
+#[must_use]
+pub fn verified_score(stage: f64, confidences: &[f64], k: f64) -> f64 {
+    let mean = confidences.iter().sum::<f64>() / confidences.len().max(1) as f64;
+    stage_score(stage, mean, 1.0 - k.clamp(0.0, 1.0))
 }
 
 /// Whether the shipped chain runs the refiner with the test-time flip
@@ -190,13 +208,17 @@ pub struct ChainConfig {
     pub candidates: usize,
     /// Coarse confidence a candidate needs to be refined.
     pub min_candidate: f64,
-    /// Below this score of the refined detection the answer is "no trolley".
+    /// Below this score of the refined detection (with the keypoint verification when
+    /// [`LearnedChain::verifying`]) the answer is "no trolley".
     pub min_refined: f64,
     /// Weight of the coarse confidence in the refined detection's score (see
     /// [`stage_score`]): 0 keeps the refiner's verification score alone.
     pub coarse_weight: f64,
     /// Run the refiner with the test-time flip ([`nets::RefineNet::forward_flip`]).
     pub refine_flip: bool,
+    /// Weight of the keypoints' mean confidence in the final score ([`verified_score`]) when
+    /// refining; 0 keeps the detection stage's score.
+    pub keypoint_weight: f64,
     /// Keypoints with a lower confidence are dropped before PnP.
     pub min_keypoint: f64,
     /// Crop side relative to the box's larger side.
@@ -233,6 +255,7 @@ impl Default for ChainConfig {
             min_refined: REFINED_THRESHOLD,
             coarse_weight: COARSE_WEIGHT,
             refine_flip: REFINE_FLIP,
+            keypoint_weight: KEYPOINT_WEIGHT,
             min_keypoint: KEYPOINT_THRESHOLD,
             crop_margin: CROP_MARGIN,
             crop_samples: 2,
@@ -378,7 +401,15 @@ impl LearnedChain {
         self.config.refine && self.refiner.is_some()
     }
 
-    /// The detection stage's threshold: [`ChainConfig::min_refined`] when refining,
+    /// Whether the keypoint network verifies the refined detection
+    /// ([`ChainConfig::keypoint_weight`] above 0 and refining).
+    #[must_use]
+    pub fn verifying(&self) -> bool {
+        self.refining() && self.config.keypoint_weight > 0.0
+    }
+
+    /// The detection's threshold: [`ChainConfig::min_refined`] when refining (on the
+    /// keypoint-verified score when [`LearnedChain::verifying`]),
     /// [`ChainConfig::min_detection`] otherwise.
     #[must_use]
     pub fn threshold(&self) -> f64 {
@@ -514,17 +545,46 @@ impl LearnedChain {
     pub fn run(&self, scene: &Scene) -> Result<Option<ChainOutput>, LearnedError> {
         let small = scene.render(&DETECTOR_VIEWPORT, self.config.detector_samples);
         let samples = self.config.crop_samples;
-        let detection =
-            self.detect_stage(&small, &mut |vp| scene.render(vp, vp.samples(samples)))?;
-        if detection.confidence < self.threshold()
+        self.run_on(&small, &mut |vp| scene.render(vp, vp.samples(samples)))
+    }
+
+    /// The chain on a 160 x 96 downsampled image, with `render` giving the full-resolution
+    /// crops (the refiner's and the keypoints'): the detection stage, the crop around its box,
+    /// the keypoints; when [`LearnedChain::verifying`] the detection's confidence becomes
+    /// the [`verified_score`] with the keypoints' confidences (the keypoints are not run when
+    /// even full confidences could not lift it to the threshold). `None` for "no trolley"
+    /// (below the threshold, or a degenerate box).
+    ///
+    /// # Errors
+    /// An image of the wrong size, a tensor error.
+    pub fn run_on(
+        &self,
+        small: &Image,
+        render: &mut dyn FnMut(&Viewport) -> Image,
+    ) -> Result<Option<ChainOutput>, LearnedError> {
+        let mut detection = self.detect_stage(small, render)?;
+        let k = self.config.keypoint_weight.clamp(0.0, 1.0);
+        let reachable = if self.verifying() {
+            verified_score(detection.confidence, &[1.0], k)
+        } else {
+            detection.confidence
+        };
+        if reachable < self.threshold()
             || detection.bbox.width() < 2.0
             || detection.bbox.height() < 2.0
         {
             return Ok(None);
         }
         let crop = crop_viewport(&detection.bbox, self.config.crop_margin);
-        let image = scene.render(&crop, crop.samples(self.config.crop_samples));
+        let image = render(&crop);
         let keypoints = self.keypoints_in(&image, &crop)?;
+        if self.verifying() {
+            detection.confidence =
+                verified_score(detection.confidence, &keypoints.map(|p| p.confidence), k);
+            if detection.confidence < self.threshold() {
+                return Ok(None);
+            }
+        }
         Ok(Some(ChainOutput {
             detection,
             crop,

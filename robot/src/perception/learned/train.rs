@@ -547,8 +547,9 @@ pub fn stage_detections(
 }
 
 /// The detections of `chain`'s detection stage on `samples`: [`stage_detections`] with its
-/// settings when it refines, [`coarse_detections`] otherwise; compare with
-/// [`super::LearnedChain::threshold`].
+/// settings when it refines (their confidences verified by the keypoints, see
+/// [`super::verified_score`], when it [`super::LearnedChain::verifying`]),
+/// [`coarse_detections`] otherwise; compare with [`super::LearnedChain::threshold`].
 ///
 /// # Errors
 /// A tensor error.
@@ -556,10 +557,40 @@ pub fn chain_detections(
     chain: &super::LearnedChain,
     samples: &[DetectorSample],
 ) -> Result<Vec<Detection>, LearnedError> {
-    match &chain.refiner {
-        Some(r) if chain.refining() => stage_detections(&chain.detector, r, samples, &chain.config),
-        _ => coarse_detections(&chain.detector, samples),
+    let mut dets = match &chain.refiner {
+        Some(r) if chain.refining() => {
+            stage_detections(&chain.detector, r, samples, &chain.config)?
+        }
+        _ => return coarse_detections(&chain.detector, samples),
+    };
+    if chain.verifying() {
+        // the keypoint verification (as LearnedChain::run_on, without its shortcut): every
+        // detection with a candidate gets its keypoints' confidences in its score
+        let cfg = &chain.config;
+        let crops = par_map(samples.len(), |i| {
+            let d = &dets[i as usize];
+            (d.confidence > 0.0 && d.bbox.width() >= 2.0 && d.bbox.height() >= 2.0).then(|| {
+                let crop = crop_viewport(&d.bbox, cfg.crop_margin);
+                (
+                    crop,
+                    samples[i as usize]
+                        .scene
+                        .render(&crop, crop.samples(cfg.crop_samples)),
+                )
+            })
+        });
+        for (d, c) in dets.iter_mut().zip(crops) {
+            if let Some((crop, image)) = c {
+                let kps = chain.keypoints_in(&image, &crop)?;
+                d.confidence = super::verified_score(
+                    d.confidence,
+                    &kps.map(|k| k.confidence),
+                    cfg.keypoint_weight,
+                );
+            }
+        }
     }
+    Ok(dets)
 }
 
 /// The detection figures of `dets` (the detections of `samples`, in order) at `threshold` for

@@ -1,68 +1,284 @@
 //! The detection stage's settings on the calibration set (never the held-out set): the coarse
-//! detector alone, then the stage (coarse candidates, the refiner) for a few candidate counts,
-//! candidate floors and coarse weights, each with its calibrated threshold and the recall and
-//! false-positive rate at a few fixed thresholds:
-//! `cargo run -p robot --release --example calibrate_stage -- [WEIGHTS_DIR]`.
+//! detector alone, then the stage (coarse candidates, the refiner) jointly over the candidate
+//! count, the coarse floor (candidates below it are not refined) and the coarse weight of the
+//! combined score, each with its calibrated threshold (the middle of those maximising recall
+//! minus false-positive rate) and the recall and false-positive rate at a few fixed thresholds,
+//! for the refiner alone, with its test-time flip, and as a cascade (a second pass on the
+//! first pass's box, its box and verification score; or its box and the geometric mean of both
+//! passes' verifications):
+//! `cargo run -p robot --release --example calibrate_stage -- [WEIGHTS_DIR] [IMAGES]`
+//! (default the shipped weights, 300 images; `IMAGES` more images of the same seeds extend the
+//! set).
+//!
+//! Then the keypoint network as a third verifier ([`verified_score`] with the mean keypoint
+//! confidence on the crop around the refined box), and the setting with the most recall at no
+//! more false positives than the stage without it.
+//!
+//! The detector and the refiner run once on the best three candidates of every image; each
+//! setting then only recombines their outputs (as `train::stage_detections` would compute
+//! them).
 
+use robot::perception::learned::nets::{
+    self, Detection, decode_candidates, decode_detections, decode_refinements, refine_priors,
+    refine_viewport,
+};
 use robot::perception::learned::train::{
-    CALIBRATION_SEED, best_threshold, coarse_detections, detector_samples, metrics_at,
-    score_detections, stage_detections,
+    CALIBRATION_SEED, best_threshold, detector_samples, metrics_at, score_detections,
 };
 use robot::perception::learned::{
-    ChainConfig, DETECTION_THRESHOLD, DETECTOR_FILE, REFINER_FILE, candle_core::Device,
-    load_detector, load_refiner, shipped_weights_dir,
+    CROP_MARGIN, DETECTION_THRESHOLD, DETECTOR_FILE, FLIP_TEST, KEYPOINTS_FILE, REFINER_FILE,
+    candle_core::Device, crop_viewport, load_detector, load_keypoint_net, load_refiner,
+    shipped_weights_dir, stage_score, verified_score,
 };
-use robot::perception::render::SceneSampler;
+use robot::perception::render::{Image, SceneSampler};
+
+/// The refiner's modes compared.
+const MODES: [&str; 4] = [
+    "one pass",
+    "test-time flip",
+    "cascade",
+    "cascade, both verifications",
+];
+
+/// Weights of the keypoints' mean confidence in the keypoint-verified score.
+const KP_WEIGHTS: [f64; 5] = [0.25, 0.4, 0.5, 0.6, 0.75];
+/// Their labels.
+const KP_MODES: [&str; 5] = [
+    "keypoint-verified 0.25",
+    "keypoint-verified 0.4",
+    "keypoint-verified 0.5",
+    "keypoint-verified 0.6",
+    "keypoint-verified 0.75",
+];
+
+/// Candidates refined per image (the largest count of the grid).
+const MAX_CANDIDATES: usize = 3;
 
 fn main() -> Result<(), String> {
-    let dir = std::env::args()
-        .nth(1)
+    let mut args = std::env::args().skip(1);
+    let dir = args
+        .next()
         .map_or_else(shipped_weights_dir, std::path::PathBuf::from);
+    let n: usize = args
+        .next()
+        .map_or(Ok(300), |s| s.parse())
+        .map_err(|e| format!("IMAGES: {e}"))?;
     let dev = Device::Cpu;
-    let det = load_detector(&dir.join(DETECTOR_FILE), &dev).map_err(|e| e.to_string())?;
-    let refiner = load_refiner(&dir.join(REFINER_FILE), &dev).map_err(|e| e.to_string())?;
-    let calib = detector_samples(&SceneSampler::calibration(), CALIBRATION_SEED, 300, 2);
-    let coarse = score_detections(
-        &calib,
-        &coarse_detections(&det, &calib).map_err(|e| e.to_string())?,
-        [1.0, 8.0],
-    );
-    let m = metrics_at(&coarse, DETECTION_THRESHOLD);
+    let e = |e: robot::perception::learned::LearnedError| e.to_string();
+    let det = load_detector(&dir.join(DETECTOR_FILE), &dev).map_err(e)?;
+    let refiner = load_refiner(&dir.join(REFINER_FILE), &dev).map_err(e)?;
+    let keypoints = load_keypoint_net(&dir.join(KEYPOINTS_FILE), &dev).map_err(e)?;
+    // per image: the keypoint network's mean confidence on the crop around the first
+    // candidate's refined box (as the chain would take it), 0 without a candidate
+    let mut kp_conf = Vec::with_capacity(n);
+    let calib = detector_samples(&SceneSampler::calibration(), CALIBRATION_SEED, n, 2);
+    // per image: the coarse best cell, and (coarse candidate, its refinement) of the best three
+    let mut coarse = Vec::with_capacity(n);
+    let mut refined: Vec<Vec<(Detection, [Detection; MODES.len()])>> = Vec::with_capacity(n);
+    for s in &calib {
+        let raw = det
+            .forward(&nets::batch(&[&s.image], &dev).map_err(e)?)
+            .map_err(|e| e.to_string())?;
+        coarse.push(decode_detections(&raw).map_err(e)?[0]);
+        let cands = decode_candidates(&raw, MAX_CANDIDATES, 0.0)
+            .map_err(e)?
+            .into_iter()
+            .next()
+            .unwrap_or_default();
+        if cands.is_empty() {
+            refined.push(Vec::new());
+            kp_conf.push(0.0);
+            continue;
+        }
+        let boxes: Vec<_> = cands.iter().map(|c| c.bbox).collect();
+        let crops: Vec<Image> = boxes
+            .iter()
+            .map(|b| {
+                let vp = refine_viewport(b);
+                s.scene.render(&vp, vp.samples(2))
+            })
+            .collect();
+        let refs: Vec<&Image> = crops.iter().collect();
+        let (x, prior) = (
+            nets::batch(&refs, &dev).map_err(e)?,
+            refine_priors(&boxes, &dev).map_err(e)?,
+        );
+        let mut r = Vec::new();
+        for flip in [false, true] {
+            let out = refiner
+                .forward_flip(&x, &prior, flip)
+                .map_err(|e| e.to_string())?;
+            r.push(decode_refinements(&out, &boxes).map_err(e)?);
+        }
+        let crop = crop_viewport(&r[0][0].bbox, CROP_MARGIN);
+        let kimg = s.scene.render(&crop, crop.samples(2));
+        let kps = nets::predict_keypoints(
+            &keypoints,
+            &nets::batch(&[&kimg], &dev).map_err(e)?,
+            FLIP_TEST,
+        )
+        .map_err(e)?;
+        kp_conf.push(kps[0].iter().map(|k| k.confidence).sum::<f64>() / kps[0].len() as f64);
+        // the cascade: the first pass's boxes refined again
+        let boxes2: Vec<_> = r[0].iter().map(|d| d.bbox).collect();
+        let crops2: Vec<Image> = boxes2
+            .iter()
+            .map(|b| {
+                let vp = refine_viewport(b);
+                s.scene.render(&vp, vp.samples(2))
+            })
+            .collect();
+        let refs2: Vec<&Image> = crops2.iter().collect();
+        let out = refiner
+            .forward(
+                &nets::batch(&refs2, &dev).map_err(e)?,
+                &refine_priors(&boxes2, &dev).map_err(e)?,
+            )
+            .map_err(|e| e.to_string())?;
+        let second = decode_refinements(&out, &boxes2).map_err(e)?;
+        refined.push(
+            cands
+                .into_iter()
+                .enumerate()
+                .map(|(i, c)| {
+                    let both = Detection {
+                        confidence: (r[0][i].confidence * second[i].confidence).sqrt(),
+                        ..second[i]
+                    };
+                    (c, [r[0][i], r[1][i], second[i], both])
+                })
+                .collect(),
+        );
+    }
+    let scored = score_detections(&calib, &coarse, [1.0, 8.0]);
+    let m = metrics_at(&scored, DETECTION_THRESHOLD);
     println!(
         "coarse detector at {DETECTION_THRESHOLD}: recall@IoU0.5 {:.3}, mean IoU {:.3}, false positives {:.3} ({} trolleys at 1-8 m, {} empty images)",
         m.recall, m.mean_iou, m.false_positive_rate, m.positives, m.empties
     );
-    for (candidates, min_candidate, coarse_weight) in [
-        (2, 0.05, 0.0),
-        (2, 0.05, 0.3),
-        (2, 0.05, 0.5),
-        (2, 0.05, 0.7),
-        (1, 0.05, 0.5),
-        (1, 0.05, 0.7),
-        (3, 0.05, 0.7),
-        (2, 0.02, 0.7),
-    ] {
-        let cfg = ChainConfig {
-            candidates,
-            min_candidate,
-            coarse_weight,
-            ..ChainConfig::default()
-        };
-        let d = stage_detections(&det, &refiner, &calib, &cfg).map_err(|e| e.to_string())?;
-        let scored = score_detections(&calib, &d, [1.0, 8.0]);
-        let (t, m) = best_threshold(&scored);
-        let boxes = scored
+    let mut rows = Vec::new();
+    for (mode, candidates) in
+        (0..MODES.len()).flat_map(|f| (1..=MAX_CANDIDATES).map(move |c| (f, c)))
+    {
+        for floor in [0.02, 0.05, 0.1, 0.2] {
+            for weight in [0.0, 0.3, 0.4, 0.5, 0.6, 0.7] {
+                // as train::stage_detections: the best combined score of the refined
+                // candidates above the floor, the coarse box with confidence 0 without one
+                let dets: Vec<Detection> = coarse
+                    .iter()
+                    .zip(&refined)
+                    .map(|(c, rs)| {
+                        rs.iter()
+                            .take(candidates)
+                            .filter(|(cand, _)| cand.confidence >= floor)
+                            .map(|(cand, r)| {
+                                let r = r[mode];
+                                Detection {
+                                    confidence: stage_score(cand.confidence, r.confidence, weight),
+                                    ..r
+                                }
+                            })
+                            .max_by(|a, b| a.confidence.total_cmp(&b.confidence))
+                            .unwrap_or(Detection {
+                                confidence: 0.0,
+                                ..*c
+                            })
+                    })
+                    .collect();
+                let scored = score_detections(&calib, &dets, [1.0, 8.0]);
+                let (t, m) = best_threshold(&scored);
+                rows.push((MODES[mode], candidates, floor, weight, t, m, scored));
+            }
+        }
+    }
+    // the keypoint network as a third verifier: one candidate, one pass, the combined score
+    // times the keypoints' mean confidence to the power k (the score's geometric weighting)
+    for floor in [0.02, 0.05, 0.1] {
+        for weight in [0.3, 0.5, 0.7] {
+            for (label, k) in KP_MODES.iter().zip(KP_WEIGHTS) {
+                let dets: Vec<Detection> = coarse
+                    .iter()
+                    .zip(&refined)
+                    .zip(&kp_conf)
+                    .map(|((c, rs), kc)| {
+                        rs.first()
+                            .filter(|(cand, _)| cand.confidence >= floor)
+                            .map(|(cand, r)| Detection {
+                                confidence: verified_score(
+                                    stage_score(cand.confidence, r[0].confidence, weight),
+                                    &[*kc],
+                                    k,
+                                ),
+                                ..r[0]
+                            })
+                            .unwrap_or(Detection {
+                                confidence: 0.0,
+                                ..*c
+                            })
+                    })
+                    .collect();
+                let scored = score_detections(&calib, &dets, [1.0, 8.0]);
+                let (t, m) = best_threshold(&scored);
+                rows.push((label, 1, floor, weight, t, m, scored));
+            }
+        }
+    }
+    for (mode, candidates, floor, weight, t, m, scored) in &rows {
+        let fixed: Vec<String> = [0.4, 0.5, 0.6]
             .iter()
-            .filter(|(_, q)| q.is_some_and(|q| q >= 0.5))
-            .count();
+            .map(|&t| {
+                let m = metrics_at(scored, t);
+                format!("{t}: {:.3} / {:.3}", m.recall, m.false_positive_rate)
+            })
+            .collect();
         println!(
-            "candidates {candidates}, floor {min_candidate}, coarse weight {coarse_weight}: threshold {t:.2}, recall {:.3}, mean IoU {:.3}, false positives {:.3}; boxes with IoU >= 0.5 at any score {boxes}",
-            m.recall, m.mean_iou, m.false_positive_rate
+            "{mode}, candidates {candidates}, floor {floor}, coarse weight {weight}: threshold {t:.2}, recall {:.3}, mean IoU {:.3}, false positives {:.3} (recall / false positives at {})",
+            m.recall,
+            m.mean_iou,
+            m.false_positive_rate,
+            fixed.join(", ")
         );
-        for t in [0.3, 0.4, 0.5, 0.6] {
-            let m = metrics_at(&scored, t);
+    }
+    // the most recall at no more false positives than the stage had before the keypoint
+    // verification (one pass, one candidate, floor 0.05, weight 0.5, its calibrated threshold)
+    let cap = rows
+        .iter()
+        .find(|r| r.0 == MODES[0] && r.1 == 1 && r.2 == 0.05 && r.3 == 0.5)
+        .map_or(0.04, |r| r.5.false_positive_rate);
+    let capped = |scored: &robot::perception::learned::train::Scored| {
+        (5..=95)
+            .map(|i| f64::from(i) / 100.0)
+            .map(|t| (t, metrics_at(scored, t)))
+            .find(|(_, m)| m.false_positive_rate <= cap + 1e-12)
+    };
+    let mut best_capped: Option<(f64, String)> = None;
+    for (mode, candidates, floor, weight, _, _, scored) in &rows {
+        if let Some((t, m)) = capped(scored)
+            && best_capped.as_ref().is_none_or(|b| m.recall > b.0 + 1e-12)
+        {
+            best_capped = Some((
+                m.recall,
+                format!(
+                    "{mode}, candidates {candidates}, floor {floor}, coarse weight {weight}, threshold {t:.2}: recall {:.3}, mean IoU {:.3}, false positives {:.3}",
+                    m.recall, m.mean_iou, m.false_positive_rate
+                ),
+            ));
+        }
+    }
+    if let Some((_, text)) = best_capped {
+        println!(
+            "most recall at false positives <= {cap:.3} (the stage's without the keypoints): {text}"
+        );
+    }
+    let best = rows
+        .iter()
+        .map(|r| r.5.recall - r.5.false_positive_rate)
+        .fold(f64::NEG_INFINITY, f64::max);
+    println!("best recall minus false positives {best:.3}, reached by:");
+    for (mode, candidates, floor, weight, t, m, _) in &rows {
+        if m.recall - m.false_positive_rate >= best - 1e-12 {
             println!(
-                "   at {t}: recall {:.3}, false positives {:.3}",
+                "  {mode}, candidates {candidates}, floor {floor}, coarse weight {weight}, threshold {t:.2}: recall {:.3}, false positives {:.3}",
                 m.recall, m.false_positive_rate
             );
         }

@@ -141,6 +141,7 @@ fn bad_options_are_rejected() {
             ("keypoints", "--hard-share", "-0.1"),
             ("keypoints", "--validate-every", "0"),
             ("detector", "--hard-share", "0.5"),
+            ("refiner", "--hidden-weight", "2"),
             ("keypoints", "--focus-share", "1.5"),
             ("keypoints", "--focus-share", "NaN"),
             ("keypoints", "--ema", "1"),

@@ -34,11 +34,12 @@ const KP_VISIBLE_MEAN_PX: f64 = 0.8;
 const KP_WITHIN_3PX: f64 = 0.92;
 const DET_RECALL: f64 = 0.8;
 const DET_FALSE_POSITIVES: f64 = 0.05;
-// The whole detection stage (coarse detector, refiner on its best candidate) on the same sets:
-// 22 of the 24 trolleys (the coarse detector alone 21), mean IoU 0.766, no false positive in
-// 24 empty images; on the README's 500-image set the same recall as the coarse detector
-// (0.917) with better boxes, so the floor is the coarse one's level here.
-const STAGE_RECALL: f64 = 0.9;
+// The whole detection stage (coarse detector, refiner on its best candidate, the keypoints'
+// verification since round five) on the same sets: 23 of the 24 trolleys (before the
+// verification 22, the coarse detector alone 21), mean IoU 0.788, no false positive in 24
+// empty images; on the README's 500-image set recall 0.937 (before 0.917), so the floor is
+// 0.95 here (one miss of 24 allowed, the stage without the verification fails it).
+const STAGE_RECALL: f64 = 0.95;
 const STAGE_FALSE_POSITIVES: f64 = 0.05;
 
 fn tmp(name: &str) -> std::path::PathBuf {
@@ -243,6 +244,63 @@ fn the_stage_score_weighs_the_coarse_confidence_and_the_verification() {
 }
 
 #[test]
+fn the_verified_score_weighs_the_stage_and_the_mean_keypoint_confidence() {
+    use robot::perception::learned::verified_score;
+    assert_eq!(verified_score(0.3, &[0.5, 0.7], 0.0), 0.3);
+    assert!((verified_score(0.3, &[0.5, 0.7], 1.0) - 0.6).abs() < 1e-12);
+    assert!((verified_score(0.25, &[0.64], 0.5) - 0.4).abs() < 1e-12);
+    // no keypoints count as confidence 0, weights are clamped to [0, 1]
+    assert_eq!(verified_score(0.3, &[], 0.5), 0.0);
+    assert_eq!(verified_score(0.3, &[0.9], -2.0), 0.3);
+    assert!((verified_score(0.3, &[0.9], 4.0) - 0.9).abs() < 1e-12);
+}
+
+#[test]
+fn the_keypoints_verify_the_chains_detection() {
+    // LearnedChain::run_on: the detection's confidence is the stage's score verified by the
+    // mean keypoint confidence; with keypoint weight 0 it is the stage's score itself
+    use robot::perception::learned::verified_score;
+    let mut chain = LearnedChain::shipped().unwrap();
+    assert!(
+        chain.verifying(),
+        "the shipped chain verifies with the keypoints"
+    );
+    let scene = SceneSampler {
+        range: [3.0, 6.0],
+        empty_rate: 0.0,
+        ..SceneSampler::default()
+    }
+    .sample(HELD_OUT_SEED + 3);
+    let small = scene.render(&DETECTOR_VIEWPORT, 2);
+    let mut render = |vp: &robot::perception::render::Viewport| scene.render(vp, vp.samples(2));
+    let stage = chain.detect_stage(&small, &mut render).unwrap();
+    let out = chain.run_on(&small, &mut render).unwrap().unwrap();
+    let confidences = out.keypoints.map(|k| k.confidence);
+    let expected = verified_score(stage.confidence, &confidences, chain.config.keypoint_weight);
+    assert!(
+        (out.detection.confidence - expected).abs() < 1e-9,
+        "{out:?} {stage:?}"
+    );
+    assert_eq!(out.detection.bbox, stage.bbox);
+    chain.config.keypoint_weight = 0.0;
+    assert!(!chain.verifying());
+    let plain = chain.run_on(&small, &mut render).unwrap().unwrap();
+    assert!((plain.detection.confidence - stage.confidence).abs() < 1e-9);
+    // a stage score that no keypoint confidence could lift to the threshold: no keypoint crop
+    chain.config.keypoint_weight = 0.5;
+    chain.config.min_refined = stage.confidence.sqrt() + 1e-6;
+    let mut crops = 0;
+    let none = chain
+        .run_on(&small, &mut |vp| {
+            crops += 1;
+            scene.render(vp, vp.samples(2))
+        })
+        .unwrap();
+    assert!(none.is_none());
+    assert_eq!(crops, chain.config.candidates, "only the refiner's crops");
+}
+
+#[test]
 fn refiner_crops_of_the_wrong_size_are_an_error() {
     let chain = LearnedChain::shipped().unwrap();
     let vp = CANDIDATE_BOX;
@@ -411,6 +469,54 @@ fn the_test_time_flip_is_mirror_symmetric() {
         .map(|(k, &p)| (plain[0][k].xy[0] - (size - plain[1][p].xy[0])).abs())
         .fold(0.0, f64::max);
     assert!(asym > 1e-3, "{asym}");
+}
+
+#[test]
+fn the_refiners_test_time_flip_is_mirror_symmetric() {
+    // the refiner with the flip: a crop and its mirror image get the same verification and
+    // size corrections and opposite horizontal shifts (the candidate is the crop's centre)
+    use robot::perception::learned::nets::{batch, refine_priors, refine_viewport};
+    let chain = LearnedChain::shipped().unwrap();
+    let refiner = chain.refiner.as_ref().unwrap();
+    let scene = SceneSampler {
+        range: [4.0, 7.0],
+        empty_rate: 0.0,
+        ..SceneSampler::default()
+    }
+    .sample(HELD_OUT_SEED + 7);
+    let cand = scene.annotate().bbox.unwrap();
+    let vp = refine_viewport(&cand);
+    let image = scene.render(&vp, vp.samples(2));
+    let x = batch(&[&image, &image.flipped()], &Device::Cpu).unwrap();
+    let prior = refine_priors(&[cand, cand], &Device::Cpu).unwrap();
+    let flip: Vec<Vec<f32>> = refiner
+        .forward_flip(&x, &prior, true)
+        .unwrap()
+        .to_vec2()
+        .unwrap();
+    for k in 0..5 {
+        let sign = if k == 1 { -1.0 } else { 1.0 };
+        assert!(
+            (flip[0][k] - sign * flip[1][k]).abs() < 1e-5,
+            "{k}: {:?}",
+            flip
+        );
+    }
+    // without it the network alone is not exactly symmetric, and forward_flip(false) is it
+    let plain: Vec<Vec<f32>> = refiner
+        .forward_flip(&x, &prior, false)
+        .unwrap()
+        .to_vec2()
+        .unwrap();
+    let direct: Vec<Vec<f32>> = refiner.forward(&x, &prior).unwrap().to_vec2().unwrap();
+    assert_eq!(plain, direct);
+    let asym = (0..5)
+        .map(|k| {
+            let sign = if k == 1 { -1.0 } else { 1.0 };
+            (plain[0][k] - sign * plain[1][k]).abs()
+        })
+        .fold(0.0, f32::max);
+    assert!(asym > 1e-4, "{asym}");
 }
 
 /// The frame of exactly projected keypoints and the true box of a trolley at `(x, y, theta)`.

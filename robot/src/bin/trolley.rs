@@ -244,6 +244,14 @@ enum Command {
         /// with this decay per step (e.g. 0.998) instead of the current weights.
         #[arg(long)]
         ema: Option<f64>,
+        /// Detector only: keep the checkpoint with the best recall minus false-positive rate
+        /// on the calibration set instead of the last one.
+        #[arg(long)]
+        keep_best: bool,
+        /// Detector and refiner only: this many extra training scenes with the trolley at
+        /// 5-8.5 m (default 0).
+        #[arg(long)]
+        far: Option<usize>,
         /// Write `detector.safetensors` / `refiner.safetensors` / `keypoints.safetensors` here.
         #[arg(long, default_value = "robot/weights")]
         out: PathBuf,
@@ -482,6 +490,8 @@ fn run(command: Command) -> Result<(), String> {
             focus_share,
             hard_every,
             ema,
+            far,
+            keep_best,
             out,
         } => run_train(
             &network,
@@ -499,6 +509,8 @@ fn run(command: Command) -> Result<(), String> {
                 focus_share,
                 hard_every,
                 ema,
+                far,
+                keep_best,
             },
             &out,
         ),
@@ -981,6 +993,8 @@ struct TrainArgs {
     focus_share: Option<f64>,
     hard_every: Option<usize>,
     ema: Option<f64>,
+    far: Option<usize>,
+    keep_best: bool,
 }
 
 #[cfg(feature = "learned")]
@@ -999,6 +1013,8 @@ fn run_train(network: &str, args: &TrainArgs, out: &std::path::Path) -> Result<(
         focus_share,
         hard_every,
         ema,
+        far,
+        keep_best,
     } = *args;
     use robot::perception::learned::{DETECTOR_FILE, KEYPOINTS_FILE, REFINER_FILE, train};
     let mut cfg = match network {
@@ -1033,8 +1049,17 @@ fn run_train(network: &str, args: &TrainArgs, out: &std::path::Path) -> Result<(
         cfg.learning_rate = lr;
     }
     let mut emphasis = train::KeypointEmphasis::default();
-    if network == "detector" && (hidden_weight.is_some() || hard_share.is_some()) {
-        return Err("train: --hidden-weight and --hard-share are for the keypoints only".into());
+    let keypoint_options = [
+        ("--hidden-weight", hidden_weight.is_some()),
+        ("--hard-share", hard_share.is_some()),
+        ("--focus-share", focus_share.is_some()),
+        ("--hard-every", hard_every.is_some()),
+        ("--ema", ema.is_some()),
+    ];
+    if network != "keypoints"
+        && let Some((flag, _)) = keypoint_options.iter().find(|(_, given)| *given)
+    {
+        return Err(format!("train: {flag} is for the keypoints only"));
     }
     if let Some(w) = hidden_weight {
         if !(w.is_finite() && w > 0.0) {
@@ -1049,11 +1074,6 @@ fn run_train(network: &str, args: &TrainArgs, out: &std::path::Path) -> Result<(
             return Err(format!("train: --hard-share must be in [0, 1], got {h}"));
         }
         emphasis.hard_share = h;
-    }
-    if network != "keypoints" && (focus_share.is_some() || hard_every.is_some() || ema.is_some()) {
-        return Err(
-            "train: --focus-share, --hard-every and --ema are for the keypoints only".into(),
-        );
     }
     if let Some(h) = hard_every {
         emphasis.hard_every = h;
@@ -1071,6 +1091,18 @@ fn run_train(network: &str, args: &TrainArgs, out: &std::path::Path) -> Result<(
         emphasis.ema_decay = d;
     }
     emphasis.validate().map_err(|e| format!("train: {e}"))?;
+    if let Some(f) = far {
+        if network == "keypoints" {
+            return Err("train: --far is for the detector and the refiner only".into());
+        }
+        cfg.far = f;
+    }
+    if keep_best {
+        if network != "detector" {
+            return Err("train: --keep-best is for the detector only (the refiner and the keypoints always keep their best checkpoint)".into());
+        }
+        cfg.keep_best = true;
+    }
     if cfg.steps == 0 || cfg.samples == 0 || cfg.batch == 0 {
         return Err("train: --steps, --samples and --batch must be positive".into());
     }

@@ -36,6 +36,22 @@ pub const KEYPOINT_VALIDATION_SEED: u64 = 5 << 41;
 /// Offset of the base seed of the detector's extra close-range training images.
 pub const CLOSE_RANGE_SEED: u64 = 1 << 40;
 
+/// Offset of the base seed of the extra far-range training scenes ([`TrainConfig::far`]).
+pub const FAR_RANGE_SEED: u64 = 7 << 40;
+
+/// Range of the extra far-range training scenes (m): where the detection stage misses most
+/// after the close range.
+pub const FAR_RANGE: [f64; 2] = [5.0, 8.5];
+
+/// The far-range training scenes' sampler.
+fn far_sampler() -> SceneSampler {
+    SceneSampler {
+        range: FAR_RANGE,
+        empty_rate: 0.0,
+        ..SceneSampler::default()
+    }
+}
+
 /// Offset of the base seed of the refiner's training scenes (disjoint from the detector's).
 pub const REFINER_SEED: u64 = 5 << 40;
 
@@ -288,6 +304,12 @@ pub struct TrainConfig {
     pub seed: u64,
     /// Validate every this many steps.
     pub validate_every: usize,
+    /// Detector: keep the checkpoint best on the calibration set instead of the last one
+    /// (the refiner always does since round five).
+    pub keep_best: bool,
+    /// Detector and refiner: extra training scenes with the trolley at [`FAR_RANGE`] (0 before
+    /// round five).
+    pub far: usize,
 }
 
 impl TrainConfig {
@@ -302,6 +324,8 @@ impl TrainConfig {
             learning_rate: 2e-3,
             seed: 1,
             validate_every: 200,
+            far: 0,
+            keep_best: false,
         }
     }
 
@@ -316,6 +340,8 @@ impl TrainConfig {
             learning_rate: 2e-3,
             seed: 1,
             validate_every: 250,
+            far: 0,
+            keep_best: false,
         }
     }
 
@@ -330,6 +356,8 @@ impl TrainConfig {
             learning_rate: 2e-3,
             seed: 1,
             validate_every: 200,
+            far: 0,
+            keep_best: false,
         }
     }
 }
@@ -545,7 +573,10 @@ pub fn stage_detections(
             let boxes: Vec<BoundingBox> = jobs.iter().map(|j| j.1).collect();
             let x = nets::batch(&refs, &device)?;
             let prior = refine_priors(&boxes, &device)?;
-            let refined = decode_refinements(&refiner.forward(&x, &prior)?, &boxes)?;
+            let refined = decode_refinements(
+                &refiner.forward_flip(&x, &prior, config.refine_flip)?,
+                &boxes,
+            )?;
             let mut seen = vec![false; chunk.len()];
             for ((i, _, coarse), mut d) in jobs.iter().zip(refined) {
                 d.confidence = super::stage_score(*coarse, d.confidence, config.coarse_weight);
@@ -561,8 +592,9 @@ pub fn stage_detections(
 }
 
 /// The detections of `chain`'s detection stage on `samples`: [`stage_detections`] with its
-/// settings when it refines, [`coarse_detections`] otherwise; compare with
-/// [`super::LearnedChain::threshold`].
+/// settings when it refines (their confidences verified by the keypoints, see
+/// [`super::verified_score`], when it [`super::LearnedChain::verifying`]),
+/// [`coarse_detections`] otherwise; compare with [`super::LearnedChain::threshold`].
 ///
 /// # Errors
 /// A tensor error.
@@ -570,10 +602,40 @@ pub fn chain_detections(
     chain: &super::LearnedChain,
     samples: &[DetectorSample],
 ) -> Result<Vec<Detection>, LearnedError> {
-    match &chain.refiner {
-        Some(r) if chain.refining() => stage_detections(&chain.detector, r, samples, &chain.config),
-        _ => coarse_detections(&chain.detector, samples),
+    let mut dets = match &chain.refiner {
+        Some(r) if chain.refining() => {
+            stage_detections(&chain.detector, r, samples, &chain.config)?
+        }
+        _ => return coarse_detections(&chain.detector, samples),
+    };
+    if chain.verifying() {
+        // the keypoint verification (as LearnedChain::run_on, without its shortcut): every
+        // detection with a candidate gets its keypoints' confidences in its score
+        let cfg = &chain.config;
+        let crops = par_map(samples.len(), |i| {
+            let d = &dets[i as usize];
+            (d.confidence > 0.0 && d.bbox.width() >= 2.0 && d.bbox.height() >= 2.0).then(|| {
+                let crop = crop_viewport(&d.bbox, cfg.crop_margin);
+                (
+                    crop,
+                    samples[i as usize]
+                        .scene
+                        .render(&crop, crop.samples(cfg.crop_samples)),
+                )
+            })
+        });
+        for (d, c) in dets.iter_mut().zip(crops) {
+            if let Some((crop, image)) = c {
+                let kps = chain.keypoints_in(&image, &crop)?;
+                d.confidence = super::verified_score(
+                    d.confidence,
+                    &kps.map(|k| k.confidence),
+                    cfg.keypoint_weight,
+                );
+            }
+        }
     }
+    Ok(dets)
 }
 
 /// The detection figures of `dets` (the detections of `samples`, in order) at `threshold` for
@@ -1043,9 +1105,10 @@ pub fn metrics_at(scored: &Scored, threshold: f64) -> DetectorMetrics {
     m
 }
 
-/// Trains the detector (from `init`'s weights when given); saves the weights to `out` and
-/// returns the detection threshold calibrated on the calibration set and the held-out figures
-/// (1-8 m) at it.
+/// Trains the detector (from `init`'s weights when given); saves the weights to `out` (the last
+/// ones, or with [`TrainConfig::keep_best`] the checkpoint best on the calibration set) and
+/// returns their detection threshold calibrated on the calibration set and the held-out
+/// figures (1-8 m) at it.
 ///
 /// # Errors
 /// A tensor error or an unwritable output.
@@ -1058,9 +1121,10 @@ pub fn train_detector(
     let device = Device::Cpu;
     let sampler = SceneSampler::default();
     monitor.message(&format!(
-        "rendering {} + {} close-range training, {} held-out and {} calibration images",
+        "rendering {} + {} close-range + {} far-range training, {} held-out and {} calibration images",
         cfg.samples,
         cfg.samples / 3,
+        cfg.far,
         cfg.validation,
         cfg.validation
     ));
@@ -1077,6 +1141,12 @@ pub fn train_detector(
         &close,
         cfg.seed.wrapping_add(CLOSE_RANGE_SEED),
         cfg.samples / 3,
+        2,
+    ));
+    train.extend(detector_samples(
+        &far_sampler(),
+        cfg.seed.wrapping_add(FAR_RANGE_SEED),
+        cfg.far,
         2,
     ));
     let val = detector_samples(&sampler, HELD_OUT_SEED, cfg.validation, 2);
@@ -1105,6 +1175,21 @@ pub fn train_detector(
     } else {
         Vec::new()
     };
+    // with keep_best the checkpoint kept is the one (of the validations, and the initial
+    // weights when fine-tuning) with the best recall minus false-positive rate on the
+    // calibration set; without it the last one (rounds one to three)
+    let mut best = f64::NEG_INFINITY;
+    if cfg.keep_best && init.is_some() {
+        let (t, c) = calibrate_threshold(&net, &calib, [1.0, 8.0])?;
+        best = c.recall - c.false_positive_rate;
+        threshold = t;
+        metrics = evaluate_detector(&net, &val, [1.0, 8.0], t)?;
+        monitor.message(&format!(
+            "initial: threshold {t:.2} (calibration recall {:.3}, false positives {:.3})",
+            c.recall, c.false_positive_rate
+        ));
+        save(&varmap, out)?;
+    }
     monitor.message(&format!("{} hard examples of {}", hard.len(), train.len()));
     let t_start = std::time::Instant::now();
     for step in 0..cfg.steps {
@@ -1122,23 +1207,27 @@ pub fn train_detector(
         }
         if (step + 1) % cfg.validate_every == 0 || step + 1 == cfg.steps {
             let (t, c) = calibrate_threshold(&net, &calib, [1.0, 8.0])?;
-            threshold = t;
-            metrics = evaluate_detector(&net, &val, [1.0, 8.0], t)?;
+            let m = evaluate_detector(&net, &val, [1.0, 8.0], t)?;
+            let kept = !cfg.keep_best || c.recall - c.false_positive_rate > best;
             monitor.message(&format!(
-                "step {}: threshold {t:.2} (calibration recall {:.3}, false positives {:.3}); held-out recall@IoU0.5 (1-8 m) {:.3}, mean IoU {:.3}, false positives {:.3}",
+                "step {}: threshold {t:.2} (calibration recall {:.3}, false positives {:.3}); held-out recall@IoU0.5 (1-8 m) {:.3}, mean IoU {:.3}, false positives {:.3}{}",
                 step + 1,
                 c.recall,
                 c.false_positive_rate,
-                metrics.recall,
-                metrics.mean_iou,
-                metrics.false_positive_rate
+                m.recall,
+                m.mean_iou,
+                m.false_positive_rate,
+                if kept && cfg.keep_best { " (kept)" } else { "" }
             ));
-            save(&varmap, out)?;
-            hard = hard_examples(&net, &train, threshold)?;
+            if kept {
+                best = c.recall - c.false_positive_rate;
+                (threshold, metrics) = (t, m);
+                save(&varmap, out)?;
+            }
+            hard = hard_examples(&net, &train, t)?;
             monitor.message(&format!("{} hard examples of {}", hard.len(), train.len()));
         }
     }
-    save(&varmap, out)?;
     Ok((threshold, metrics))
 }
 
@@ -1372,24 +1461,68 @@ fn refine_batch(
     ])
 }
 
+/// Weight of the refiner's generalised-IoU loss ([`refine_giou`]) relative to the
+/// verification's cross-entropy (0 in round four, which had the L1 term alone).
+pub const REFINE_GIOU_WEIGHT: f64 = 2.0;
+
+/// The generalised IoU (Rezatofighi et al. 2019) of the boxes that the refiner's deltas `d`
+/// `[B, 4]` and the targets `t` `[B, 4]` ([`nets::refine_target`]) make of the candidates with
+/// the [`nets::refine_prior`] `prior` `[B, 2]`, in crop sides around the candidate's centre:
+/// `[B]`, 1 for equal boxes, towards -1 for distant ones.
+///
+/// # Errors
+/// A candle error (wrong shapes).
+pub fn refine_giou(d: &Tensor, t: &Tensor, prior: &Tensor) -> candle_core::Result<Tensor> {
+    let corners = |x: &Tensor| -> candle_core::Result<[Tensor; 4]> {
+        let c = x.narrow(1, 0, 2)?;
+        let half = ((x.narrow(1, 2, 2)? + prior)?.exp()? * 0.5)?;
+        let lo = (&c - &half)?;
+        let hi = (&c + &half)?;
+        Ok([
+            lo.narrow(1, 0, 1)?.squeeze(1)?,
+            lo.narrow(1, 1, 1)?.squeeze(1)?,
+            hi.narrow(1, 0, 1)?.squeeze(1)?,
+            hi.narrow(1, 1, 1)?.squeeze(1)?,
+        ])
+    };
+    let [pu0, pv0, pu1, pv1] = corners(d)?;
+    let [tu0, tv0, tu1, tv1] = corners(t)?;
+    let iw = (pu1.minimum(&tu1)? - pu0.maximum(&tu0)?)?.relu()?;
+    let ih = (pv1.minimum(&tv1)? - pv0.maximum(&tv0)?)?.relu()?;
+    let inter = (iw * ih)?;
+    let area_p = ((&pu1 - &pu0)? * (&pv1 - &pv0)?)?;
+    let area_t = ((&tu1 - &tu0)? * (&tv1 - &tv0)?)?;
+    let union = ((area_p + area_t)? - &inter)?;
+    let cw = (pu1.maximum(&tu1)? - pu0.minimum(&tu0)?)?;
+    let ch = (pv1.maximum(&tv1)? - pv0.minimum(&tv0)?)?;
+    let enclosing = ((cw * ch)? + 1e-9)?;
+    let iou = (inter / (&union + 1e-9)?)?;
+    iou - ((&enclosing - &union)? / &enclosing)?
+}
+
 /// The refiner's loss: binary cross-entropy of the verification logit, plus twice the L1
-/// error of the box (summed over its four terms, mean over the samples with a box).
+/// error of the box (summed over its four terms) and [`REFINE_GIOU_WEIGHT`] times one minus
+/// its generalised IoU ([`refine_giou`]), both means over the samples with a box.
 fn refine_loss(net: &RefineNet, t: &[Tensor; 5]) -> candle_core::Result<Tensor> {
     let [x, prior, score, target, mask] = t;
     let out = net.forward(x, prior)?;
     let logit = out.narrow(1, 0, 1)?.squeeze(1)?;
     let bce =
         ((logit.relu()? - (&logit * score)?)? + (logit.abs()?.neg()?.exp()? + 1.0)?.log()?)?;
-    let l1 = (out.narrow(1, 1, 4)? - target)?
-        .abs()?
-        .broadcast_mul(mask)?;
+    let deltas = out.narrow(1, 1, 4)?;
+    let l1 = (&deltas - target)?.abs()?.broadcast_mul(mask)?;
     let npos = mask.sum_all()?.maximum(1.0)?;
-    bce.mean_all()? + (l1.sum_all()? * 2.0)?.div(&npos)?
+    let giou = refine_giou(&deltas.clamp(-4.0, 4.0)?, target, prior)?;
+    let giou_loss = ((1.0 - giou)?.unsqueeze(1)? * mask)?.sum_all()?;
+    let box_loss = ((l1.sum_all()? * 2.0)? + (giou_loss * REFINE_GIOU_WEIGHT)?)?;
+    bce.mean_all()? + box_loss.div(&npos)?
 }
 
 /// Trains the box refiner (from `init`'s weights when given) on the candidates of `detector`;
-/// saves the weights to `out` and returns the verification threshold calibrated on the
-/// calibration set and the held-out figures of the whole detection stage (1-8 m) at it.
+/// saves to `out` the checkpoint (of the validations, and the initial weights when
+/// fine-tuning) with the best recall minus false-positive rate of the whole detection stage on
+/// the calibration set, and returns its calibrated threshold and the held-out figures of the
+/// detection stage (1-8 m) at it (printed at every validation, never used to choose).
 ///
 /// # Errors
 /// A tensor error or an unwritable output.
@@ -1403,9 +1536,10 @@ pub fn train_refiner(
     let device = Device::Cpu;
     let stage = super::ChainConfig::default();
     monitor.message(&format!(
-        "rendering {} + {} close-range training scenes (crops around 3 candidates and {REFINE_JITTERED} jittered true boxes each), {} held-out and {} calibration images",
+        "rendering {} + {} close-range + {} far-range training scenes (crops around 3 candidates and {REFINE_JITTERED} jittered true boxes each), {} held-out and {} calibration images",
         cfg.samples,
         cfg.samples / 3,
+        cfg.far,
         cfg.validation,
         cfg.validation
     ));
@@ -1428,6 +1562,13 @@ pub fn train_refiner(
         &close,
         base.wrapping_add(CLOSE_RANGE_SEED),
         cfg.samples / 3,
+        3,
+    )?);
+    train.extend(refine_samples(
+        detector,
+        &far_sampler(),
+        base.wrapping_add(FAR_RANGE_SEED),
+        cfg.far,
         3,
     )?);
     let val = detector_samples(&SceneSampler::default(), HELD_OUT_SEED, cfg.validation, 2);
@@ -1461,6 +1602,22 @@ pub fn train_refiner(
     let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ 0x4ef);
     let mut metrics = DetectorMetrics::default();
     let mut threshold = 0.5;
+    // the checkpoint kept: best recall minus false-positive rate on the calibration set (the
+    // initial weights compete when fine-tuning)
+    let mut best = f64::NEG_INFINITY;
+    if init.is_some() {
+        let dets = stage_detections(detector, &net, &calib, &stage)?;
+        let (t, c) = best_threshold(&score_detections(&calib, &dets, [1.0, 8.0]));
+        best = c.recall - c.false_positive_rate;
+        threshold = t;
+        let dets = stage_detections(detector, &net, &val, &stage)?;
+        metrics = evaluate_detections(&val, &dets, [1.0, 8.0], t);
+        monitor.message(&format!(
+            "initial: threshold {t:.2} (calibration recall {:.3}, false positives {:.3})",
+            c.recall, c.false_positive_rate
+        ));
+        save(&varmap, out)?;
+    }
     let t_start = std::time::Instant::now();
     for step in 0..cfg.steps {
         opt.set_learning_rate(learning_rate(cfg, step));
@@ -1478,22 +1635,26 @@ pub fn train_refiner(
         if (step + 1) % cfg.validate_every == 0 || step + 1 == cfg.steps {
             let dets = stage_detections(detector, &net, &calib, &stage)?;
             let (t, c) = best_threshold(&score_detections(&calib, &dets, [1.0, 8.0]));
-            threshold = t;
             let dets = stage_detections(detector, &net, &val, &stage)?;
-            metrics = evaluate_detections(&val, &dets, [1.0, 8.0], t);
+            let m = evaluate_detections(&val, &dets, [1.0, 8.0], t);
+            let kept = c.recall - c.false_positive_rate > best;
             monitor.message(&format!(
-                "step {}: threshold {t:.2} (calibration recall {:.3}, false positives {:.3}); held-out detection stage recall@IoU0.5 (1-8 m) {:.3}, mean IoU {:.3}, false positives {:.3}",
+                "step {}: threshold {t:.2} (calibration recall {:.3}, false positives {:.3}); held-out detection stage recall@IoU0.5 (1-8 m) {:.3}, mean IoU {:.3}, false positives {:.3}{}",
                 step + 1,
                 c.recall,
                 c.false_positive_rate,
-                metrics.recall,
-                metrics.mean_iou,
-                metrics.false_positive_rate
+                m.recall,
+                m.mean_iou,
+                m.false_positive_rate,
+                if kept { " (kept)" } else { "" }
             ));
-            save(&varmap, out)?;
+            if kept {
+                best = c.recall - c.false_positive_rate;
+                (threshold, metrics) = (t, m);
+                save(&varmap, out)?;
+            }
         }
     }
-    save(&varmap, out)?;
     Ok((threshold, metrics))
 }
 
@@ -1801,6 +1962,55 @@ mod tests {
             }
             assert!(hidden < KEYPOINT_COUNT);
         }
+    }
+
+    #[test]
+    fn refine_giou_is_the_iou_of_the_decoded_boxes_less_the_enclosing_term() {
+        let dev = Device::Cpu;
+        let cand = BoundingBox {
+            u_min: 400.0,
+            v_min: 200.0,
+            u_max: 520.0,
+            v_max: 380.0,
+        };
+        let truth = BoundingBox {
+            u_min: 430.0,
+            v_min: 190.0,
+            u_max: 560.0,
+            v_max: 400.0,
+        };
+        let far = BoundingBox {
+            u_min: 700.0,
+            v_min: 500.0,
+            u_max: 760.0,
+            v_max: 560.0,
+        };
+        let prior = refine_priors(&[cand, cand, cand], &dev).unwrap();
+        let t = refine_target(&cand, &truth);
+        let zero = [0.0; 4];
+        let f = |v: &[[f64; 4]]| {
+            let flat: Vec<f32> = v.iter().flatten().map(|x| *x as f32).collect();
+            Tensor::from_vec(flat, (v.len(), 4), &dev).unwrap()
+        };
+        // predictions: the truth itself, the candidate unchanged, a distant box
+        let d = f(&[t, zero, refine_target(&cand, &far)]);
+        let g: Vec<f32> = refine_giou(&d, &f(&[t, t, t]), &prior)
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        assert!((g[0] - 1.0).abs() < 1e-5, "{g:?}");
+        // no overlap: IoU 0, the enclosing term makes it negative
+        assert!(g[2] < 0.0, "{g:?}");
+        // the candidate against the truth: IoU minus (enclosing - union) / enclosing
+        let q = iou(&cand, &truth);
+        let inter = q / (1.0 + q) * (cand.width() * cand.height() + truth.width() * truth.height());
+        let union = cand.width() * cand.height() + truth.width() * truth.height() - inter;
+        let enclosing = (truth.u_max - cand.u_min) * (truth.v_max - truth.v_min);
+        let expected = q - (enclosing - union) / enclosing;
+        assert!(
+            (f64::from(g[1]) - expected).abs() < 1e-4,
+            "{g:?} against {expected}"
+        );
     }
 
     fn tiny_keypoint_set() -> Vec<KeypointSample> {

@@ -18,6 +18,7 @@
 //! setting then only recombines their outputs (as `train::stage_detections` would compute
 //! them).
 
+use robot::perception::camera::BoundingBox;
 use robot::perception::learned::nets::{
     self, Detection, decode_candidates, decode_detections, decode_refinements, refine_priors,
     refine_viewport,
@@ -90,14 +91,18 @@ fn main() -> Result<(), String> {
             kp_conf.push(0.0);
             continue;
         }
+        // The refiner's full-resolution crops around boxes, as the chain renders them.
+        let refiner_crops = |boxes: &[BoundingBox]| -> Vec<Image> {
+            boxes
+                .iter()
+                .map(|b| {
+                    let vp = refine_viewport(b);
+                    s.scene.render(&vp, vp.samples(2))
+                })
+                .collect()
+        };
         let boxes: Vec<_> = cands.iter().map(|c| c.bbox).collect();
-        let crops: Vec<Image> = boxes
-            .iter()
-            .map(|b| {
-                let vp = refine_viewport(b);
-                s.scene.render(&vp, vp.samples(2))
-            })
-            .collect();
+        let crops = refiner_crops(&boxes);
         let refs: Vec<&Image> = crops.iter().collect();
         let (x, prior) = (
             nets::batch(&refs, &dev).map_err(e)?,
@@ -121,13 +126,7 @@ fn main() -> Result<(), String> {
         kp_conf.push(kps[0].iter().map(|k| k.confidence).sum::<f64>() / kps[0].len() as f64);
         // the cascade: the first pass's boxes refined again
         let boxes2: Vec<_> = r[0].iter().map(|d| d.bbox).collect();
-        let crops2: Vec<Image> = boxes2
-            .iter()
-            .map(|b| {
-                let vp = refine_viewport(b);
-                s.scene.render(&vp, vp.samples(2))
-            })
-            .collect();
+        let crops2 = refiner_crops(&boxes2);
         let refs2: Vec<&Image> = crops2.iter().collect();
         let out = refiner
             .forward(

@@ -204,9 +204,35 @@ fn real_time_iterations_convexify_only_when_the_exact_qp_fails() {
     println!("QPs solved again: {when_needed} when needed, {always} always convexified");
     assert!(when_needed > 0, "no period met a non-convex exact QP");
     assert!(
-        usize::try_from(when_needed).unwrap() < 10 * STEPS / 2,
+        usize::try_from(when_needed).unwrap() < 10 * STEPS / 4,
         "{when_needed} of {} periods solved twice",
         10 * STEPS
     );
     assert_eq!(always, 0);
+}
+
+/// A feedback needs a preparation made with the current settings: without one, or after
+/// `set_settings` (which may change the convexification the preparation did or skipped), it
+/// returns `Unsolved` and leaves the iterate alone.
+#[test]
+fn real_time_feedback_needs_a_preparation_with_the_current_settings() {
+    let set = load(&reference_path()).expect("reference instances");
+    let inst = set
+        .instances
+        .iter()
+        .find(|i| i.stage == Stage::Approach)
+        .expect("an approach instance");
+    let p = approach_parameters(inst.goal, &inst.obstacles);
+    let settings = SqpSettings::default();
+    let mut sqp = Box::new(Sqp::<Approach, 40, 3, 2, 8, 0>::new(settings).unwrap());
+    sqp.reset(&inst.x0);
+    assert_eq!(sqp.rti_feedback(&inst.x0), SqpStatus::Unsolved);
+    assert_eq!(sqp.rti_preparation(&p, false), SqpStatus::Unsolved);
+    sqp.set_settings(settings.with_convexification(Convexification::Always))
+        .unwrap();
+    let before = *sqp.iterate();
+    assert_eq!(sqp.rti_feedback(&inst.x0), SqpStatus::Unsolved);
+    assert_eq!(sqp.iterate(), &before);
+    assert_eq!(sqp.rti_preparation(&p, false), SqpStatus::Unsolved);
+    assert_eq!(sqp.rti_feedback(&inst.x0), SqpStatus::RealTimeStep);
 }

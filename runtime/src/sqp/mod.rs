@@ -972,7 +972,9 @@ impl<
         &self.settings
     }
 
-    /// Replaces the settings (the iterate is kept).
+    /// Replaces the settings (the iterate is kept). A prepared real-time iteration was prepared
+    /// for the old settings (its convexification, its QP tolerances) and must be prepared
+    /// again: until then [`Sqp::rti_feedback`] returns [`SqpStatus::Unsolved`].
     ///
     /// # Errors
     /// The first invalid field; the old settings stay.
@@ -982,6 +984,7 @@ impl<
             .set_settings(settings.qp)
             .map_err(SqpError::QpSettings)?;
         self.settings = settings;
+        self.prepared = false;
         Ok(())
     }
 

@@ -27,9 +27,9 @@ use robot::perception::learned::train::{
     CALIBRATION_SEED, best_threshold, detector_samples, metrics_at, score_detections,
 };
 use robot::perception::learned::{
-    CROP_MARGIN, DETECTION_THRESHOLD, DETECTOR_FILE, FLIP_TEST, KEYPOINTS_FILE, REFINER_FILE,
-    candle_core::Device, crop_viewport, load_detector, load_keypoint_net, load_refiner,
-    shipped_weights_dir, stage_score, verified_score,
+    CANDIDATE_FLOOR, CROP_MARGIN, DETECTION_THRESHOLD, DETECTOR_FILE, FLIP_TEST, KEYPOINTS_FILE,
+    REFINER_FILE, UNVERIFIED_COARSE_WEIGHT, candle_core::Device, crop_viewport, load_detector,
+    load_keypoint_net, load_refiner, shipped_weights_dir, stage_score, verified_score,
 };
 use robot::perception::render::{Image, SceneSampler};
 
@@ -239,11 +239,14 @@ fn main() -> Result<(), String> {
         );
     }
     // the most recall at no more false positives than the stage had before the keypoint
-    // verification (one pass, one candidate, floor 0.05, weight 0.5, its calibrated threshold)
+    // verification (one pass, one candidate, the shipped floor, round four's weight, its
+    // calibrated threshold; without that row, no cap)
     let cap = rows
         .iter()
-        .find(|r| r.0 == MODES[0] && r.1 == 1 && r.2 == 0.05 && r.3 == 0.5)
-        .map_or(0.04, |r| r.5.false_positive_rate);
+        .find(|r| {
+            r.0 == MODES[0] && r.1 == 1 && r.2 == CANDIDATE_FLOOR && r.3 == UNVERIFIED_COARSE_WEIGHT
+        })
+        .map_or(1.0, |r| r.5.false_positive_rate);
     let capped = |scored: &robot::perception::learned::train::Scored| {
         (5..=95)
             .map(|i| f64::from(i) / 100.0)

@@ -8,15 +8,16 @@
 //! IoU on the best candidate, the IoU after a second refinement pass, the stage score; then
 //! the share of trolleys each fix would reach (a second pass, the best of three candidates)
 //! and the misses by cause. With `DUMP_DIR` set, the false positives' views and crops are
-//! written there as PNG.
+//! written there as PNG. The stage is scored without the keypoint verification, with
+//! `UNVERIFIED_COARSE_WEIGHT` and `UNVERIFIED_THRESHOLD` (round four's settings).
 
 use robot::perception::learned::nets::{
     self, Detection, decode_candidates, decode_refinements, refine_priors, refine_viewport,
 };
 use robot::perception::learned::train::{CALIBRATION_SEED, HELD_OUT_SEED, detector_samples};
 use robot::perception::learned::{
-    COARSE_WEIGHT, DETECTOR_FILE, REFINED_THRESHOLD, REFINER_FILE, candle_core::Device, iou,
-    load_detector, load_refiner, shipped_weights_dir, stage_score,
+    DETECTOR_FILE, REFINER_FILE, UNVERIFIED_COARSE_WEIGHT, UNVERIFIED_THRESHOLD,
+    candle_core::Device, iou, load_detector, load_refiner, shipped_weights_dir, stage_score,
 };
 use robot::perception::render::{Image, SceneSampler};
 
@@ -79,10 +80,10 @@ fn main() -> Result<(), String> {
             continue;
         };
         let r = refine(&s.scene, &[best])?[0];
-        let score = stage_score(best.confidence, r.confidence, COARSE_WEIGHT);
+        let score = stage_score(best.confidence, r.confidence, UNVERIFIED_COARSE_WEIGHT);
         let Some(truth) = s.bbox else {
             empties += 1;
-            if score >= REFINED_THRESHOLD {
+            if score >= UNVERIFIED_THRESHOLD {
                 fp += 1;
                 if let Ok(dump) = std::env::var("DUMP_DIR") {
                     // the false positive's view (full image at 1/2) and its refiner crop
@@ -125,12 +126,12 @@ fn main() -> Result<(), String> {
             iou(&truth, &r.bbox),
             iou(&truth, &r2.bbox),
         );
-        let ok = score >= REFINED_THRESHOLD && qr >= 0.5;
+        let ok = score >= UNVERIFIED_THRESHOLD && qr >= 0.5;
         hits += usize::from(ok);
-        hits2 += usize::from(score >= REFINED_THRESHOLD && qr2 >= 0.5);
+        hits2 += usize::from(score >= UNVERIFIED_THRESHOLD && qr2 >= 0.5);
         hits_top3 += usize::from(top3 >= 0.5);
         if !ok {
-            let low = score < REFINED_THRESHOLD;
+            let low = score < UNVERIFIED_THRESHOLD;
             let cause = if qc < 0.3 {
                 usize::from(top3 < 0.5)
             } else if qr >= 0.5 {
@@ -146,7 +147,7 @@ fn main() -> Result<(), String> {
                 || truth.v_min <= edge
                 || truth.u_max >= 1280.0 - edge
                 || truth.v_max >= 720.0 - edge;
-            if score < REFINED_THRESHOLD {
+            if score < UNVERIFIED_THRESHOLD {
                 bins[bin][2] += 1;
             } else {
                 bins[bin][3] += 1;

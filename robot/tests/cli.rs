@@ -149,6 +149,7 @@ fn bad_options_are_rejected() {
             ("detector", "--focus-share", "0.5"),
             ("refiner", "--ema", "0.998"),
             ("detector", "--hard-every", "400"),
+            ("keypoints", "--far", "100"),
         ] {
             let out = trolley()
                 .args([
@@ -163,6 +164,16 @@ fn bad_options_are_rejected() {
             assert!(!out.status.success(), "{net} {flag} {value}");
             let err = String::from_utf8_lossy(&out.stderr);
             assert!(err.contains(flag), "{net} {flag} {value}: {err}");
+        }
+        // a switch of the detector alone
+        for net in ["refiner", "keypoints"] {
+            let out = trolley()
+                .args(["train", net, "--keep-best", "--out", "no/such/dir"])
+                .output()
+                .unwrap();
+            assert!(!out.status.success(), "{net} --keep-best");
+            let err = String::from_utf8_lossy(&out.stderr);
+            assert!(err.contains("--keep-best"), "{net} --keep-best: {err}");
         }
     }
     let out = trolley().args(["no-such-command"]).output().unwrap();

@@ -187,7 +187,13 @@ fn the_refined_box_fits_better_than_the_coarse_one() {
         (1..=chain.config.candidates).contains(&crops),
         "{crops} crops"
     );
-    assert!(refined.confidence >= chain.threshold(), "{refined:?}");
+    // and the whole chain (with the keypoints' verification) takes that detection
+    let out = chain
+        .run_on(&small, &mut |vp| scene.render(vp, vp.samples(2)))
+        .unwrap()
+        .expect("the chain detects the trolley");
+    assert!(out.detection.confidence >= chain.threshold(), "{out:?}");
+    assert_eq!(out.detection.bbox, refined.bbox);
     let (qc, qr) = (
         robot::perception::learned::iou(&coarse.bbox, &truth),
         robot::perception::learned::iou(&refined.bbox, &truth),

@@ -236,8 +236,8 @@ enum Command {
         /// views at 4-8 m, where the errors were largest.
         #[arg(long)]
         focus_share: Option<f64>,
-        /// Keypoints only: refresh the hard crops every this many steps (at a validation;
-        /// default: at every validation).
+        /// Keypoints only: refresh the hard crops at the first validation at least this many
+        /// steps after the last refresh (default: at every validation).
         #[arg(long)]
         hard_every: Option<usize>,
         /// Keypoints only: validate and keep an exponential moving average of the weights

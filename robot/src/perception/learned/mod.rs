@@ -149,6 +149,17 @@ pub const REFINED_THRESHOLD: f64 = 0.48;
 /// 0, lets in more false positives than the coarse detector).
 pub const COARSE_WEIGHT: f64 = 0.7;
 
+/// The coarse weight of the detection stage without the keypoint verification, as calibrated
+/// in round four (`calibrate_stage`, with [`UNVERIFIED_THRESHOLD`]). The stage's own
+/// diagnostics (`detection_misses`), the baseline of the keypoint weight's calibration and
+/// the refiner's training score the stage with it; the shipped chain uses [`COARSE_WEIGHT`]
+/// and [`KEYPOINT_WEIGHT`].
+pub const UNVERIFIED_COARSE_WEIGHT: f64 = 0.5;
+
+/// The threshold on the stage's score without the keypoint verification (round four, with
+/// [`UNVERIFIED_COARSE_WEIGHT`]); the shipped chain's is [`REFINED_THRESHOLD`].
+pub const UNVERIFIED_THRESHOLD: f64 = 0.51;
+
 /// The score of a refined candidate: `coarse^w * refined^(1 - w)` (a weighted geometric mean of
 /// the coarse detector's confidence and the refiner's verification score), `w` clamped to
 /// `[0, 1]`.
@@ -539,7 +550,9 @@ impl LearnedChain {
     /// The whole chain on a simulated scene: render the downsampled image, detect (and refine,
     /// see [`LearnedChain::detect_stage`]), render the crop around the box from the
     /// full-resolution image, keypoints, back to full-image pixels. `None` when the detection
-    /// stage answers "no trolley" (or its box is degenerate).
+    /// stage answers "no trolley" (or its box is degenerate) or, with the keypoint
+    /// verification ([`ChainConfig::keypoint_weight`]), when the verified score stays below
+    /// the threshold.
     ///
     /// # Errors
     /// A tensor error.

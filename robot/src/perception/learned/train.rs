@@ -1243,7 +1243,8 @@ pub struct KeypointEmphasis {
     /// keypoint inside the crop more than 3 px off, see [`hard_crops`]), refreshed at every
     /// validation; 0 draws every crop uniformly.
     pub hard_share: f64,
-    /// Refresh the hard crops every this many steps (at a validation); 0 at every validation.
+    /// Refresh the hard crops at the first validation at least this many steps after the
+    /// last refresh; 0 at every validation.
     pub hard_every: usize,
     /// Share of the rendered training crops taken at the views and distances where the errors
     /// were largest ([`focused_keypoint_samples`]); 0 renders them all from the validation set's
@@ -1534,7 +1535,14 @@ pub fn train_refiner(
     monitor: &mut dyn TrainMonitor,
 ) -> Result<(f64, DetectorMetrics), LearnedError> {
     let device = Device::Cpu;
-    let stage = super::ChainConfig::default();
+    // The stage the refiner completes, without the keypoint verification (whose network is
+    // not trained here): round four's coarse weight and threshold.
+    let stage = super::ChainConfig {
+        coarse_weight: super::UNVERIFIED_COARSE_WEIGHT,
+        min_refined: super::UNVERIFIED_THRESHOLD,
+        keypoint_weight: 0.0,
+        ..super::ChainConfig::default()
+    };
     monitor.message(&format!(
         "rendering {} + {} close-range + {} far-range training scenes (crops around 3 candidates and {REFINE_JITTERED} jittered true boxes each), {} held-out and {} calibration images",
         cfg.samples,
@@ -1859,6 +1867,8 @@ pub fn train_keypoints(
     };
     let mut best: Option<(usize, KeypointMetrics)> = None;
     let mut hard = Vec::new();
+    // The step after which the hard crops were last found (0: at the start or never).
+    let mut hard_found_at = 0;
     if init.is_some() {
         let m = evaluate_keypoints(&net, &val, super::KEYPOINT_THRESHOLD, super::FLIP_TEST)?;
         report(monitor, 0, &m, " (initial weights)");
@@ -1910,9 +1920,10 @@ pub fn train_keypoints(
             if let (Some(ema), Some(current)) = (ema.as_ref(), current) {
                 ema.restore(&current)?;
             }
-            let refresh = emphasis.hard_every == 0 || (step + 1) % emphasis.hard_every == 0;
+            let refresh = step + 1 - hard_found_at >= emphasis.hard_every;
             if emphasis.hard_share > 0.0 && refresh && step + 1 < cfg.steps {
                 hard = hard_crops(&net, &train)?;
+                hard_found_at = step + 1;
                 monitor.message(&format!("{} hard crops of {}", hard.len(), train.len()));
             }
         }

@@ -4,7 +4,9 @@
 //!   cold start;
 //! - `cold-clarabel-<stage>/<instance>`: the same SQP with Clarabel solving the QPs;
 //! - `rti-<stage>/<instance>`: one real-time iteration (preparation + feedback) of the closed
-//!   loop on the exact model, after 10 warm-up periods from the cold start.
+//!   loop on the exact model, after 10 warm-up periods from the cold start;
+//! - `rti-loose-<stage>/<instance>`: the same with the real-time iterations' QPs loosened to
+//!   `1e-2` (`SqpSettings::rti_qp_tol_max`).
 //!
 //! `cargo bench -p benches --bench solver`, then
 //! `cargo run --release -p benches --bin bench-summary` prints median and p90 over the
@@ -111,6 +113,12 @@ fn solver(c: &mut Criterion) {
     cold(c, "cold-riccati-dock", &mut d, &dock);
     rti(c, "rti-approach", &mut a, &approach);
     rti(c, "rti-dock", &mut d, &dock);
+    // The real-time iterations' QPs loosened to 1e-2 (`SqpSettings::rti_qp_tol_max`).
+    let loose = settings.with_rti_qp_tol_max(1e-2);
+    a.set_settings(loose).expect("settings");
+    d.set_settings(loose).expect("settings");
+    rti(c, "rti-loose-approach", &mut a, &approach);
+    rti(c, "rti-loose-dock", &mut d, &dock);
     let mut ac = Box::new(
         Sqp::<Approach, 40, 3, 2, 8, 0, ClarabelQp<40, 3, 2, 8, 0>>::new(settings)
             .expect("settings"),

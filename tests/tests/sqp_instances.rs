@@ -417,4 +417,8 @@ fn non_finite_inputs_give_a_status() {
             "{factor} {max}"
         );
     }
+    for max in [-1e-2, f64::NAN, f64::INFINITY] {
+        let settings = SqpSettings::default().with_rti_qp_tol_max(max);
+        assert!(Sqp::<Dock, 40, 3, 3, 9, 0>::new(settings).is_err(), "{max}");
+    }
 }

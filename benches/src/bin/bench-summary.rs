@@ -22,11 +22,13 @@ struct Args {
     criterion: Option<PathBuf>,
 }
 
-const GROUPS: [&str; 6] = [
+const GROUPS: [&str; 8] = [
     "cold-riccati-approach",
     "cold-riccati-dock",
     "rti-approach",
     "rti-dock",
+    "rti-loose-approach",
+    "rti-loose-dock",
     "cold-clarabel-approach",
     "cold-clarabel-dock",
 ];

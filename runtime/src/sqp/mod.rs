@@ -273,6 +273,11 @@ pub struct SqpSettings {
     pub qp_tol_factor: f64,
     /// See [`SqpSettings::qp_tol_factor`].
     pub qp_tol_max: f64,
+    /// The cap that replaces [`SqpSettings::qp_tol_max`] in the QP of a real-time iteration,
+    /// whose step is taken in full and corrected at the next period's linearisation. Default
+    /// the same `1e-4`; `1e-2` halves the dock's interior-point iterations per period on the
+    /// reference closed loops (about one instead of two) with the same final distances.
+    pub rti_qp_tol_max: f64,
     /// Whether the first QP of a shifted or warm solve, and the QP of every real-time
     /// iteration, start from the last QP solution (its multipliers, shifted with the
     /// trajectory, and a zero step) instead of a cold start.
@@ -321,6 +326,7 @@ impl SqpSettings {
                 .with_max_iter(100),
             qp_tol_factor: 1e-2,
             qp_tol_max: 1e-4,
+            rti_qp_tol_max: 1e-4,
             reuse_qp_solution: true,
             qp_warm_start: WarmStart::PrimalDual,
             qp_warm_max_iter: 30,
@@ -370,6 +376,13 @@ impl SqpSettings {
     pub const fn with_inexact_qp(mut self, factor: f64, max: f64) -> Self {
         self.qp_tol_factor = factor;
         self.qp_tol_max = max;
+        self
+    }
+
+    /// Sets [`SqpSettings::rti_qp_tol_max`].
+    #[must_use]
+    pub const fn with_rti_qp_tol_max(mut self, max: f64) -> Self {
+        self.rti_qp_tol_max = max;
         self
     }
 
@@ -435,7 +448,7 @@ impl SqpSettings {
     /// The first field out of range.
     pub fn validate(&self) -> Result<(), SqpError> {
         let positive = |v: f64| v.is_finite() && v > 0.0;
-        let checks: [(bool, &'static str, &'static str); 15] = [
+        let checks: [(bool, &'static str, &'static str); 16] = [
             (
                 self.nonmonotone_memory >= 1 && self.nonmonotone_memory <= NONMONOTONE_CAPACITY,
                 "nonmonotone_memory",
@@ -492,6 +505,11 @@ impl SqpSettings {
                     && self.qp_tol_max >= 0.0,
                 "qp_tol_factor",
                 "finite and >= 0, with qp_tol_max finite and >= 0",
+            ),
+            (
+                self.rti_qp_tol_max.is_finite() && self.rti_qp_tol_max >= 0.0,
+                "rti_qp_tol_max",
+                "finite and >= 0",
             ),
         ];
         for (ok, field, requirement) in checks {
@@ -1134,7 +1152,7 @@ impl<
             let exact_first = self.exact_blocks_first();
             self.set_qp_settings(err, exact_first);
             let qp_status = if exact_first {
-                self.solve_qp_exact_first(err, qp_start)
+                self.solve_qp_exact_first(err, self.settings.qp_tol_max, qp_start)
             } else {
                 self.convexify_qp();
                 self.solve_qp(qp_start)
@@ -1217,7 +1235,8 @@ impl<
                 }
                 // Solved as inexactly as a full solve's QP at this KKT error (see
                 // `SqpSettings::qp_tol_factor`), not to the tolerances a previous solve left.
-                self.set_qp_settings(self.residuals.max(), exact_first);
+                let cap = self.settings.rti_qp_tol_max;
+                self.set_qp_settings_capped(self.residuals.max(), exact_first, cap);
                 self.prepared = true;
                 SqpStatus::Unsolved
             }
@@ -1264,7 +1283,7 @@ impl<
         };
         // The preparation convexified the blocks unless they are to be tried exact first.
         let qp_status = if self.exact_blocks_first() {
-            self.solve_qp_exact_first(self.residuals.max(), start)
+            self.solve_qp_exact_first(self.residuals.max(), self.settings.rti_qp_tol_max, start)
         } else {
             self.solve_qp(start)
         };
@@ -1355,17 +1374,18 @@ impl<
     }
 
     /// Solves the QP with the exact Hessian blocks from `start` (the QP settings already set
-    /// for the KKT error `err`); if that fails short of a certificate of primal infeasibility
-    /// (negative curvature on the null space of the dynamics, or a solve that went wrong on
-    /// the way), convexifies the blocks and solves again.
-    fn solve_qp_exact_first(&mut self, err: f64, start: WarmStart) -> QpStatus {
+    /// for the KKT error `err` and the cap `cap` of the loosened tolerances); if that fails
+    /// short of a certificate of primal infeasibility (negative curvature on the null space of
+    /// the dynamics, or a solve that went wrong on the way), convexifies the blocks and solves
+    /// again.
+    fn solve_qp_exact_first(&mut self, err: f64, cap: f64, start: WarmStart) -> QpStatus {
         let status = self.solve_qp_once(start);
         if status.is_solved() || status == QpStatus::PrimalInfeasible {
             return status;
         }
         self.info.qp_resolves += 1;
         self.convexify_qp();
-        self.set_qp_settings(err, false);
+        self.set_qp_settings_capped(err, false, cap);
         self.solve_qp(start)
     }
 
@@ -1700,8 +1720,13 @@ impl<
     /// the first retry: a pivot that needs more means negative curvature, which the
     /// convexification handles better than a regularised Newton step.
     fn set_qp_settings(&mut self, err: f64, exact_blocks: bool) {
+        self.set_qp_settings_capped(err, exact_blocks, self.settings.qp_tol_max);
+    }
+
+    /// [`Sqp::set_qp_settings`] with the cap `cap` in place of [`SqpSettings::qp_tol_max`].
+    fn set_qp_settings_capped(&mut self, err: f64, exact_blocks: bool, cap: f64) {
         let base = self.settings.qp;
-        let loose = (self.settings.qp_tol_factor * err).min(self.settings.qp_tol_max);
+        let loose = (self.settings.qp_tol_factor * err).min(cap);
         // The QP's stationarity tolerance is relative to the size of its gradient (among other
         // terms); the KKT error `err` is absolute. Divided by that size, the loosened tolerance
         // stays below `err`, so a QP is never solved by the zero step while the iterate is not.

@@ -1145,18 +1145,25 @@ pub const DETECTOR_VIEWPORT: Viewport = Viewport {
 /// Side of the keypoint network's square crop (px).
 pub const CROP_SIZE: usize = 64;
 
-/// The square crop around a box: centred on it, side `margin` times its larger side.
+/// The keypoint crop around a box: [`square_viewport`] of [`CROP_SIZE`] px.
 #[must_use]
 pub fn crop_viewport(bbox: &BoundingBox, margin: f64) -> Viewport {
+    square_viewport(bbox, margin, CROP_SIZE)
+}
+
+/// A square crop of `size` x `size` px around a box: centred on it, side `margin` times its
+/// larger side (at least 16 full-image px).
+#[must_use]
+pub fn square_viewport(bbox: &BoundingBox, margin: f64, size: usize) -> Viewport {
     let side = (bbox.width().max(bbox.height()) * margin).max(16.0);
     let cu = 0.5 * (bbox.u_min + bbox.u_max);
     let cv = 0.5 * (bbox.v_min + bbox.v_max);
     Viewport {
         u0: cu - 0.5 * side,
         v0: cv - 0.5 * side,
-        scale: side / CROP_SIZE as f64,
-        width: CROP_SIZE,
-        height: CROP_SIZE,
+        scale: side / size as f64,
+        width: size,
+        height: size,
     }
 }
 

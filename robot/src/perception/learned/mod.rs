@@ -91,18 +91,27 @@ fn load_tensors(path: &Path, device: &Device) -> Result<HashMap<String, Tensor>,
     })
 }
 
+/// The network `build` makes from the tensors of a safetensors file.
+fn load_net<T>(
+    path: &Path,
+    device: &Device,
+    build: impl FnOnce(&VarBuilder<'_>) -> candle_core::Result<T>,
+) -> Result<T, LearnedError> {
+    let ts = load_tensors(path, device)?;
+    let vb = VarBuilder::from_tensors(ts, DType::F32, device);
+    build(&vb).map_err(|e| LearnedError::Weights {
+        path: path.to_owned(),
+        message: e.to_string(),
+    })
+}
+
 /// Loads a detector from a safetensors file.
 ///
 /// # Errors
 /// [`LearnedError::Io`] for a missing file, [`LearnedError::Weights`] for a corrupt one or one
 /// whose tensors do not fit the network.
 pub fn load_detector(path: &Path, device: &Device) -> Result<DetectorNet, LearnedError> {
-    let ts = load_tensors(path, device)?;
-    let vb = VarBuilder::from_tensors(ts, DType::F32, device);
-    DetectorNet::new(&vb).map_err(|e| LearnedError::Weights {
-        path: path.to_owned(),
-        message: e.to_string(),
-    })
+    load_net(path, device, DetectorNet::new)
 }
 
 /// Loads a box refiner from a safetensors file.
@@ -110,12 +119,7 @@ pub fn load_detector(path: &Path, device: &Device) -> Result<DetectorNet, Learne
 /// # Errors
 /// As [`load_detector`].
 pub fn load_refiner(path: &Path, device: &Device) -> Result<RefineNet, LearnedError> {
-    let ts = load_tensors(path, device)?;
-    let vb = VarBuilder::from_tensors(ts, DType::F32, device);
-    RefineNet::new(&vb).map_err(|e| LearnedError::Weights {
-        path: path.to_owned(),
-        message: e.to_string(),
-    })
+    load_net(path, device, RefineNet::new)
 }
 
 /// Loads a keypoint network from a safetensors file.
@@ -123,12 +127,7 @@ pub fn load_refiner(path: &Path, device: &Device) -> Result<RefineNet, LearnedEr
 /// # Errors
 /// As [`load_detector`].
 pub fn load_keypoint_net(path: &Path, device: &Device) -> Result<KeypointNet, LearnedError> {
-    let ts = load_tensors(path, device)?;
-    let vb = VarBuilder::from_tensors(ts, DType::F32, device);
-    KeypointNet::new(&vb).map_err(|e| LearnedError::Weights {
-        path: path.to_owned(),
-        message: e.to_string(),
-    })
+    load_net(path, device, KeypointNet::new)
 }
 
 /// The shipped detector's confidence threshold, calibrated by `trolley train detector` on its

@@ -17,7 +17,7 @@ use candle_nn::{Conv2d, Conv2dConfig, Linear, VarBuilder, conv2d, linear};
 use super::LearnedError;
 use crate::perception::camera::BoundingBox;
 use crate::perception::model::KEYPOINT_COUNT;
-use crate::perception::render::{CROP_SIZE, DETECTOR_VIEWPORT, Image, Viewport};
+use crate::perception::render::{CROP_SIZE, DETECTOR_VIEWPORT, Image, Viewport, square_viewport};
 
 /// Detector grid stride (detector-image px).
 pub const GRID_STRIDE: usize = 8;
@@ -232,16 +232,7 @@ pub const REFINE_MARGIN: f64 = 1.5;
 /// [`REFINE_MARGIN`] times its larger side (at least 16 full-image px), [`REFINE_SIZE`] px.
 #[must_use]
 pub fn refine_viewport(bbox: &BoundingBox) -> Viewport {
-    let side = (bbox.width().max(bbox.height()) * REFINE_MARGIN).max(16.0);
-    let cu = 0.5 * (bbox.u_min + bbox.u_max);
-    let cv = 0.5 * (bbox.v_min + bbox.v_max);
-    Viewport {
-        u0: cu - 0.5 * side,
-        v0: cv - 0.5 * side,
-        scale: side / REFINE_SIZE as f64,
-        width: REFINE_SIZE,
-        height: REFINE_SIZE,
-    }
+    square_viewport(bbox, REFINE_MARGIN, REFINE_SIZE)
 }
 
 /// Width of the refiner at 12 x 12 (channels).

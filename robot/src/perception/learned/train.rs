@@ -380,6 +380,57 @@ fn learning_rate(cfg: &TrainConfig, step: usize) -> f64 {
     lo + 0.5 * (cfg.learning_rate - lo) * (1.0 + (std::f64::consts::PI * p).cos())
 }
 
+/// One optimiser step of every training loop: the scheduled learning rate, the backward step
+/// of `loss`, the progress, and the time of the first steps since `t_start`.
+fn optimizer_step(
+    cfg: &TrainConfig,
+    opt: &mut AdamW,
+    monitor: &mut dyn TrainMonitor,
+    step: usize,
+    t_start: std::time::Instant,
+    loss: &Tensor,
+) -> Result<(), LearnedError> {
+    opt.set_learning_rate(learning_rate(cfg, step));
+    opt.backward_step(loss)?;
+    monitor.step(step, f64::from(loss.to_scalar::<f32>()?));
+    if step == 0 || step == 9 {
+        monitor.message(&format!(
+            "step {}: {:.1} s since the data was rendered",
+            step + 1,
+            t_start.elapsed().as_secs_f64()
+        ));
+    }
+    Ok(())
+}
+
+/// Whether the training validates after `step`: every `validate_every` steps and after the
+/// last.
+fn validation_due(cfg: &TrainConfig, step: usize) -> bool {
+    (step + 1).is_multiple_of(cfg.validate_every) || step + 1 == cfg.steps
+}
+
+/// Prints a detector's or the detection stage's validation: the threshold calibrated on the
+/// calibration set (`calib`) and the held-out figures (`held_out`, of `what`) at it.
+fn report_calibrated(
+    monitor: &mut dyn TrainMonitor,
+    step: usize,
+    threshold: f64,
+    calib: &DetectorMetrics,
+    what: &str,
+    held_out: &DetectorMetrics,
+    kept: bool,
+) {
+    monitor.message(&format!(
+        "step {step}: threshold {threshold:.2} (calibration recall {:.3}, false positives {:.3}); held-out {what}recall@IoU0.5 (1-8 m) {:.3}, mean IoU {:.3}, false positives {:.3}{}",
+        calib.recall,
+        calib.false_positive_rate,
+        held_out.recall,
+        held_out.mean_iou,
+        held_out.false_positive_rate,
+        if kept { " (kept)" } else { "" }
+    ));
+}
+
 fn adamw(varmap: &VarMap, lr: f64) -> Result<AdamW, LearnedError> {
     Ok(AdamW::new(
         varmap.all_vars(),
@@ -1193,32 +1244,14 @@ pub fn train_detector(
     monitor.message(&format!("{} hard examples of {}", hard.len(), train.len()));
     let t_start = std::time::Instant::now();
     for step in 0..cfg.steps {
-        opt.set_learning_rate(learning_rate(cfg, step));
         let t = detector_batch(&train, &hard, &mut rng, cfg.batch, &device)?;
         let loss = detector_loss(&net, &t)?;
-        opt.backward_step(&loss)?;
-        monitor.step(step, f64::from(loss.to_scalar::<f32>()?));
-        if step == 0 || step == 9 {
-            monitor.message(&format!(
-                "step {}: {:.1} s since the data was rendered",
-                step + 1,
-                t_start.elapsed().as_secs_f64()
-            ));
-        }
-        if (step + 1) % cfg.validate_every == 0 || step + 1 == cfg.steps {
+        optimizer_step(cfg, &mut opt, monitor, step, t_start, &loss)?;
+        if validation_due(cfg, step) {
             let (t, c) = calibrate_threshold(&net, &calib, [1.0, 8.0])?;
             let m = evaluate_detector(&net, &val, [1.0, 8.0], t)?;
             let kept = !cfg.keep_best || c.recall - c.false_positive_rate > best;
-            monitor.message(&format!(
-                "step {}: threshold {t:.2} (calibration recall {:.3}, false positives {:.3}); held-out recall@IoU0.5 (1-8 m) {:.3}, mean IoU {:.3}, false positives {:.3}{}",
-                step + 1,
-                c.recall,
-                c.false_positive_rate,
-                m.recall,
-                m.mean_iou,
-                m.false_positive_rate,
-                if kept && cfg.keep_best { " (kept)" } else { "" }
-            ));
+            report_calibrated(monitor, step + 1, t, &c, "", &m, kept && cfg.keep_best);
             if kept {
                 best = c.recall - c.false_positive_rate;
                 (threshold, metrics) = (t, m);
@@ -1628,34 +1661,16 @@ pub fn train_refiner(
     }
     let t_start = std::time::Instant::now();
     for step in 0..cfg.steps {
-        opt.set_learning_rate(learning_rate(cfg, step));
         let t = refine_batch(&train, &mut rng, cfg.batch, &device)?;
         let loss = refine_loss(&net, &t)?;
-        opt.backward_step(&loss)?;
-        monitor.step(step, f64::from(loss.to_scalar::<f32>()?));
-        if step == 0 || step == 9 {
-            monitor.message(&format!(
-                "step {}: {:.1} s since the data was rendered",
-                step + 1,
-                t_start.elapsed().as_secs_f64()
-            ));
-        }
-        if (step + 1) % cfg.validate_every == 0 || step + 1 == cfg.steps {
+        optimizer_step(cfg, &mut opt, monitor, step, t_start, &loss)?;
+        if validation_due(cfg, step) {
             let dets = stage_detections(detector, &net, &calib, &stage)?;
             let (t, c) = best_threshold(&score_detections(&calib, &dets, [1.0, 8.0]));
             let dets = stage_detections(detector, &net, &val, &stage)?;
             let m = evaluate_detections(&val, &dets, [1.0, 8.0], t);
             let kept = c.recall - c.false_positive_rate > best;
-            monitor.message(&format!(
-                "step {}: threshold {t:.2} (calibration recall {:.3}, false positives {:.3}); held-out detection stage recall@IoU0.5 (1-8 m) {:.3}, mean IoU {:.3}, false positives {:.3}{}",
-                step + 1,
-                c.recall,
-                c.false_positive_rate,
-                m.recall,
-                m.mean_iou,
-                m.false_positive_rate,
-                if kept { " (kept)" } else { "" }
-            ));
+            report_calibrated(monitor, step + 1, t, &c, "detection stage ", &m, kept);
             if kept {
                 best = c.recall - c.false_positive_rate;
                 (threshold, metrics) = (t, m);
@@ -1881,23 +1896,14 @@ pub fn train_keypoints(
     }
     let t_start = std::time::Instant::now();
     for step in 0..cfg.steps {
-        opt.set_learning_rate(learning_rate(cfg, step));
         let [x, target, mask] =
             keypoint_batch(&train, &hard, emphasis, &mut rng, cfg.batch, &device)?;
         let loss = spatial_softmax_loss(&net.forward(&x)?, &target, &mask)?;
-        opt.backward_step(&loss)?;
+        optimizer_step(cfg, &mut opt, monitor, step, t_start, &loss)?;
         if let Some(ema) = ema.as_mut() {
             ema.update()?;
         }
-        monitor.step(step, f64::from(loss.to_scalar::<f32>()?));
-        if step == 0 || step == 9 {
-            monitor.message(&format!(
-                "step {}: {:.1} s since the data was rendered",
-                step + 1,
-                t_start.elapsed().as_secs_f64()
-            ));
-        }
-        if (step + 1) % cfg.validate_every == 0 || step + 1 == cfg.steps {
+        if validation_due(cfg, step) {
             // With the moving average, the average's weights are validated (and saved) in
             // place of the current ones, which come back afterwards.
             let current = ema.as_ref().map(WeightAverage::swap_in).transpose()?;

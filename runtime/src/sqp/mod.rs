@@ -271,12 +271,12 @@ pub struct SqpSettings {
     /// last ones, near the solution, are exact. `0` solves every QP to [`SqpSettings::qp`]'s
     /// tolerances.
     pub qp_tol_factor: f64,
-    /// See [`SqpSettings::qp_tol_factor`].
+    /// See [`SqpSettings::qp_tol_factor`]. Default `1e-3`.
     pub qp_tol_max: f64,
     /// The cap that replaces [`SqpSettings::qp_tol_max`] in the QP of a real-time iteration,
     /// whose step is taken in full and corrected at the next period's linearisation. Default
-    /// the same `1e-4`; `1e-2` halves the dock's interior-point iterations per period on the
-    /// reference closed loops (about one instead of two) with the same final distances.
+    /// `1e-4`; `1e-2` halves the dock's interior-point iterations per period on the reference
+    /// closed loops (about one instead of two) with the same final distances.
     pub rti_qp_tol_max: f64,
     /// Whether the first QP of a shifted or warm solve, and the QP of every real-time
     /// iteration, start from the last QP solution (its multipliers, shifted with the
@@ -325,7 +325,7 @@ impl SqpSettings {
                 .with_tol_comp(1e-11)
                 .with_max_iter(100),
             qp_tol_factor: 1e-2,
-            qp_tol_max: 1e-4,
+            qp_tol_max: 1e-3,
             rti_qp_tol_max: 1e-4,
             reuse_qp_solution: true,
             qp_warm_start: WarmStart::PrimalDual,

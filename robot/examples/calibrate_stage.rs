@@ -11,8 +11,10 @@
 //! set).
 //!
 //! Then the keypoint network as a third verifier ([`verified_score`] with the mean keypoint
-//! confidence on the crop around the refined box), and the setting with the most recall at no
-//! more false positives than the stage without it.
+//! confidence on the crop around the refined box of the candidate with the best stage score,
+//! 1-3 candidates), and the setting with the most recall at no more false positives than the
+//! stage without it; for comparison also the keypoints run on every candidate (over the
+//! inference budget), marked "keypoint-rescored" (not a candidate for the choice).
 //!
 //! The detector and the refiner run once on the best three candidates of every image; each
 //! setting then only recombines their outputs (as `train::stage_detections` would compute
@@ -21,7 +23,6 @@
 use robot::perception::camera::BoundingBox;
 use robot::perception::learned::nets::{
     self, Detection, decode_candidates, decode_detections, decode_refinements, refine_priors,
-    refine_viewport,
 };
 use robot::perception::learned::train::{
     CALIBRATION_SEED, best_threshold, detector_samples, metrics_at, score_detections,
@@ -52,6 +53,15 @@ const KP_MODES: [&str; 5] = [
     "keypoint-verified 0.75",
 ];
 
+/// Labels of the keypoint rescoring of every candidate (over the inference budget).
+const KP_RESCORED: [&str; 5] = [
+    "keypoint-rescored 0.25",
+    "keypoint-rescored 0.4",
+    "keypoint-rescored 0.5",
+    "keypoint-rescored 0.6",
+    "keypoint-rescored 0.75",
+];
+
 /// Candidates refined per image (the largest count of the grid).
 const MAX_CANDIDATES: usize = 3;
 
@@ -69,9 +79,9 @@ fn main() -> Result<(), String> {
     let det = load_detector(&dir.join(DETECTOR_FILE), &dev).map_err(e)?;
     let refiner = load_refiner(&dir.join(REFINER_FILE), &dev).map_err(e)?;
     let keypoints = load_keypoint_net(&dir.join(KEYPOINTS_FILE), &dev).map_err(e)?;
-    // per image: the keypoint network's mean confidence on the crop around the first
-    // candidate's refined box (as the chain would take it), 0 without a candidate
-    let mut kp_conf = Vec::with_capacity(n);
+    // per image and candidate: the keypoint network's mean confidence on the crop around the
+    // candidate's refined box (as the chain would take it), empty without a candidate
+    let mut kp_conf: Vec<Vec<f64>> = Vec::with_capacity(n);
     let calib = detector_samples(&SceneSampler::calibration(), CALIBRATION_SEED, n, 2);
     // per image: the coarse best cell, and (coarse candidate, its refinement) of the best three
     let mut coarse = Vec::with_capacity(n);
@@ -88,7 +98,7 @@ fn main() -> Result<(), String> {
             .unwrap_or_default();
         if cands.is_empty() {
             refined.push(Vec::new());
-            kp_conf.push(0.0);
+            kp_conf.push(Vec::new());
             continue;
         }
         // The refiner's full-resolution crops around boxes, as the chain renders them.
@@ -96,7 +106,7 @@ fn main() -> Result<(), String> {
             boxes
                 .iter()
                 .map(|b| {
-                    let vp = refine_viewport(b);
+                    let vp = refiner.viewport(b);
                     s.scene.render(&vp, vp.samples(2))
                 })
                 .collect()
@@ -115,15 +125,25 @@ fn main() -> Result<(), String> {
                 .map_err(|e| e.to_string())?;
             r.push(decode_refinements(&out, &boxes).map_err(e)?);
         }
-        let crop = crop_viewport(&r[0][0].bbox, CROP_MARGIN);
-        let kimg = s.scene.render(&crop, crop.samples(2));
+        let kimgs: Vec<Image> = r[0]
+            .iter()
+            .map(|d| {
+                let crop = crop_viewport(&d.bbox, CROP_MARGIN);
+                s.scene.render(&crop, crop.samples(2))
+            })
+            .collect();
+        let krefs: Vec<&Image> = kimgs.iter().collect();
         let kps = nets::predict_keypoints(
             &keypoints,
-            &nets::batch(&[&kimg], &dev).map_err(e)?,
+            &nets::batch(&krefs, &dev).map_err(e)?,
             FLIP_TEST,
         )
         .map_err(e)?;
-        kp_conf.push(kps[0].iter().map(|k| k.confidence).sum::<f64>() / kps[0].len() as f64);
+        kp_conf.push(
+            kps.iter()
+                .map(|k| k.iter().map(|k| k.confidence).sum::<f64>() / k.len() as f64)
+                .collect(),
+        );
         // the cascade: the first pass's boxes refined again
         let boxes2: Vec<_> = r[0].iter().map(|d| d.bbox).collect();
         let crops2 = refiner_crops(&boxes2);
@@ -190,19 +210,62 @@ fn main() -> Result<(), String> {
             }
         }
     }
-    // the keypoint network as a third verifier: one candidate, one pass, the combined score
-    // times the keypoints' mean confidence to the power k (the score's geometric weighting)
-    for floor in [0.02, 0.05, 0.1] {
-        for weight in [0.3, 0.5, 0.7] {
-            for (label, k) in KP_MODES.iter().zip(KP_WEIGHTS) {
+    // the keypoint network as a third verifier: of the best `candidates` candidates above the
+    // floor the one with the best stage score (one pass), its score times the keypoints' mean
+    // confidence to the power k (the score's geometric weighting); the keypoints run once
+    for candidates in 1..=MAX_CANDIDATES {
+        for floor in [0.02, 0.05, 0.1] {
+            for weight in [0.3, 0.5, 0.7] {
+                for (label, k) in KP_MODES.iter().zip(KP_WEIGHTS) {
+                    let dets: Vec<Detection> = coarse
+                        .iter()
+                        .zip(&refined)
+                        .zip(&kp_conf)
+                        .map(|((c, rs), kc)| {
+                            rs.iter()
+                                .zip(kc)
+                                .take(candidates)
+                                .filter(|((cand, _), _)| cand.confidence >= floor)
+                                .map(|((cand, r), kc)| {
+                                    (
+                                        stage_score(cand.confidence, r[0].confidence, weight),
+                                        r[0],
+                                        kc,
+                                    )
+                                })
+                                .max_by(|a, b| a.0.total_cmp(&b.0))
+                                .map(|(stage, r, kc)| Detection {
+                                    confidence: verified_score(stage, &[*kc], k),
+                                    ..r
+                                })
+                                .unwrap_or(Detection {
+                                    confidence: 0.0,
+                                    ..*c
+                                })
+                        })
+                        .collect();
+                    let scored = score_detections(&calib, &dets, [1.0, 8.0]);
+                    let (t, m) = best_threshold(&scored);
+                    rows.push((label, candidates, floor, weight, t, m, scored));
+                }
+            }
+        }
+    }
+    // for comparison (over the inference budget: the keypoints once per candidate): the best
+    // keypoint-verified score of the best `candidates` candidates
+    for candidates in 2..=MAX_CANDIDATES {
+        for weight in [0.5, 0.7] {
+            for (label, k) in KP_RESCORED.iter().zip(KP_WEIGHTS) {
                 let dets: Vec<Detection> = coarse
                     .iter()
                     .zip(&refined)
                     .zip(&kp_conf)
                     .map(|((c, rs), kc)| {
-                        rs.first()
-                            .filter(|(cand, _)| cand.confidence >= floor)
-                            .map(|(cand, r)| Detection {
+                        rs.iter()
+                            .zip(kc)
+                            .take(candidates)
+                            .filter(|((cand, _), _)| cand.confidence >= CANDIDATE_FLOOR)
+                            .map(|((cand, r), kc)| Detection {
                                 confidence: verified_score(
                                     stage_score(cand.confidence, r[0].confidence, weight),
                                     &[*kc],
@@ -210,6 +273,7 @@ fn main() -> Result<(), String> {
                                 ),
                                 ..r[0]
                             })
+                            .max_by(|a, b| a.confidence.total_cmp(&b.confidence))
                             .unwrap_or(Detection {
                                 confidence: 0.0,
                                 ..*c
@@ -218,7 +282,7 @@ fn main() -> Result<(), String> {
                     .collect();
                 let scored = score_detections(&calib, &dets, [1.0, 8.0]);
                 let (t, m) = best_threshold(&scored);
-                rows.push((label, 1, floor, weight, t, m, scored));
+                rows.push((label, candidates, CANDIDATE_FLOOR, weight, t, m, scored));
             }
         }
     }
@@ -255,6 +319,9 @@ fn main() -> Result<(), String> {
     };
     let mut best_capped: Option<(f64, String)> = None;
     for (mode, candidates, floor, weight, _, _, scored) in &rows {
+        if mode.starts_with("keypoint-rescored") {
+            continue;
+        }
         if let Some((t, m)) = capped(scored)
             && best_capped.as_ref().is_none_or(|b| m.recall > b.0 + 1e-12)
         {

@@ -4,20 +4,22 @@
 //! (default the shipped weights, the calibration set, 300 images).
 //!
 //! Per trolley: range, whether its box is cut by the image's edge, the best coarse cell's
-//! confidence and IoU, the best IoU of the top three candidates, the refiner's verification and
-//! IoU on the best candidate, the IoU after a second refinement pass, the stage score; then
-//! the share of trolleys each fix would reach (a second pass, the best of three candidates)
-//! and the misses by cause. With `DUMP_DIR` set, the false positives' views and crops are
-//! written there as PNG. The stage is scored without the keypoint verification, with
-//! `UNVERIFIED_COARSE_WEIGHT` and `UNVERIFIED_THRESHOLD` (round four's settings).
+//! confidence and IoU, the best IoU of the top three candidates and of their refined boxes,
+//! the refiner's verification and IoU on the best candidate, the IoU after a second refinement
+//! pass, the keypoints' mean confidence and the score; then the share of trolleys each fix
+//! would reach (a second pass, the best of three candidates) and the misses by cause. With
+//! `DUMP_DIR` set, the false positives' views and crops are written there as PNG. The score is
+//! the shipped chain's: the stage's (`COARSE_WEIGHT`) verified by the keypoints
+//! (`KEYPOINT_WEIGHT`) against `REFINED_THRESHOLD`.
 
 use robot::perception::learned::nets::{
-    self, Detection, decode_candidates, decode_refinements, refine_priors, refine_viewport,
+    self, Detection, decode_candidates, decode_refinements, refine_priors,
 };
 use robot::perception::learned::train::{CALIBRATION_SEED, HELD_OUT_SEED, detector_samples};
 use robot::perception::learned::{
-    DETECTOR_FILE, REFINER_FILE, UNVERIFIED_COARSE_WEIGHT, UNVERIFIED_THRESHOLD,
-    candle_core::Device, iou, load_detector, load_refiner, shipped_weights_dir, stage_score,
+    COARSE_WEIGHT, CROP_MARGIN, DETECTOR_FILE, FLIP_TEST, KEYPOINT_WEIGHT, KEYPOINTS_FILE,
+    REFINED_THRESHOLD, REFINER_FILE, candle_core::Device, crop_viewport, iou, load_detector,
+    load_keypoint_net, load_refiner, shipped_weights_dir, stage_score, verified_score,
 };
 use robot::perception::render::{Image, SceneSampler};
 
@@ -40,6 +42,20 @@ fn main() -> Result<(), String> {
     let e = |e: robot::perception::learned::LearnedError| e.to_string();
     let det = load_detector(&dir.join(DETECTOR_FILE), &dev).map_err(e)?;
     let refiner = load_refiner(&dir.join(REFINER_FILE), &dev).map_err(e)?;
+    let keypoints = load_keypoint_net(&dir.join(KEYPOINTS_FILE), &dev).map_err(e)?;
+    // the keypoint network's mean confidence on the crop around a refined box (the shipped
+    // chain's third verifier)
+    let kp_mean = |s: &robot::perception::render::Scene, b: &Detection| -> Result<f64, String> {
+        let crop = crop_viewport(&b.bbox, CROP_MARGIN);
+        let image = s.render(&crop, crop.samples(2));
+        let kps = nets::predict_keypoints(
+            &keypoints,
+            &nets::batch(&[&image], &dev).map_err(e)?,
+            FLIP_TEST,
+        )
+        .map_err(e)?;
+        Ok(kps[0].iter().map(|k| k.confidence).sum::<f64>() / kps[0].len() as f64)
+    };
     let samples = detector_samples(&sampler, seed, n, 2);
     let refine = |s: &robot::perception::render::Scene,
                   boxes: &[Detection]|
@@ -48,7 +64,7 @@ fn main() -> Result<(), String> {
         let crops: Vec<Image> = b
             .iter()
             .map(|bb| {
-                let vp = refine_viewport(bb);
+                let vp = refiner.viewport(bb);
                 s.render(&vp, vp.samples(2))
             })
             .collect();
@@ -60,13 +76,16 @@ fn main() -> Result<(), String> {
         decode_refinements(&out, &b).map_err(e)
     };
     let (mut pos, mut hits, mut hits2, mut hits_top3, mut fp, mut empties) = (0, 0, 0, 0, 0, 0);
+    let mut hits_top3r = 0;
     let mut bins = [[0usize; 4]; 7];
     // misses by cause: the best coarse cell is not on the trolley (IoU < 0.3) but one of the
     // top three is (IoU >= 0.5) / none is; the refined box fits (IoU >= 0.5) but the score is
     // below the threshold; the refined box does not fit and the score is low; the score is
     // above the threshold but the refined box does not fit
     let mut causes = [0usize; 5];
-    println!("range trunc | coarse conf IoU | top3 IoU | verif IoU | pass2 IoU | score");
+    println!(
+        "range trunc | coarse conf IoU | top3 IoU refined | verif IoU | pass2 IoU | keypoints score"
+    );
     for s in &samples {
         let raw = det
             .forward(&nets::batch(&[&s.image], &dev).map_err(e)?)
@@ -79,11 +98,17 @@ fn main() -> Result<(), String> {
         let Some(best) = cands.first().copied() else {
             continue;
         };
-        let r = refine(&s.scene, &[best])?[0];
-        let score = stage_score(best.confidence, r.confidence, UNVERIFIED_COARSE_WEIGHT);
+        let rs = refine(&s.scene, &cands)?;
+        let r = rs[0];
+        let kp = kp_mean(&s.scene, &r)?;
+        let score = verified_score(
+            stage_score(best.confidence, r.confidence, COARSE_WEIGHT),
+            &[kp],
+            KEYPOINT_WEIGHT,
+        );
         let Some(truth) = s.bbox else {
             empties += 1;
-            if score >= UNVERIFIED_THRESHOLD {
+            if score >= REFINED_THRESHOLD {
                 fp += 1;
                 if let Ok(dump) = std::env::var("DUMP_DIR") {
                     // the false positive's view (full image at 1/2) and its refiner crop
@@ -94,7 +119,7 @@ fn main() -> Result<(), String> {
                         width: 640,
                         height: 360,
                     };
-                    let vp = refine_viewport(&best.bbox);
+                    let vp = refiner.viewport(&best.bbox);
                     for (name, image) in [
                         ("view", s.scene.render(&half, 1)),
                         ("crop", s.scene.render(&vp, vp.samples(2))),
@@ -104,7 +129,7 @@ fn main() -> Result<(), String> {
                     }
                 }
                 println!(
-                    "FALSE POSITIVE coarse {:.2} verif {:.2} score {score:.2}",
+                    "FALSE POSITIVE coarse {:.2} verif {:.2} keypoints {kp:.2} score {score:.2}",
                     best.confidence, r.confidence
                 );
             }
@@ -121,17 +146,20 @@ fn main() -> Result<(), String> {
             .iter()
             .map(|c| iou(&truth, &c.bbox))
             .fold(0.0, f64::max);
+        // the best refined box of the top three candidates
+        let top3r = rs.iter().map(|c| iou(&truth, &c.bbox)).fold(0.0, f64::max);
+        hits_top3r += usize::from(top3r >= 0.5);
         let (qc, qr, qr2) = (
             iou(&truth, &best.bbox),
             iou(&truth, &r.bbox),
             iou(&truth, &r2.bbox),
         );
-        let ok = score >= UNVERIFIED_THRESHOLD && qr >= 0.5;
+        let ok = score >= REFINED_THRESHOLD && qr >= 0.5;
         hits += usize::from(ok);
-        hits2 += usize::from(score >= UNVERIFIED_THRESHOLD && qr2 >= 0.5);
+        hits2 += usize::from(score >= REFINED_THRESHOLD && qr2 >= 0.5);
         hits_top3 += usize::from(top3 >= 0.5);
         if !ok {
-            let low = score < UNVERIFIED_THRESHOLD;
+            let low = score < REFINED_THRESHOLD;
             let cause = if qc < 0.3 {
                 usize::from(top3 < 0.5)
             } else if qr >= 0.5 {
@@ -147,13 +175,13 @@ fn main() -> Result<(), String> {
                 || truth.v_min <= edge
                 || truth.u_max >= 1280.0 - edge
                 || truth.v_max >= 720.0 - edge;
-            if score < UNVERIFIED_THRESHOLD {
+            if score < REFINED_THRESHOLD {
                 bins[bin][2] += 1;
             } else {
                 bins[bin][3] += 1;
             }
             println!(
-                "{:.2} {} | {:.2} {:.2} | {:.2} | {:.2} {:.2} | {:.2} | {score:.2}  w {:.0} h {:.0}",
+                "{:.2} {} | {:.2} {:.2} | {:.2} {top3r:.2} | {:.2} {:.2} | {:.2} | {kp:.2} {score:.2}  w {:.0} h {:.0}",
                 s.range,
                 if trunc { "T" } else { "-" },
                 best.confidence,
@@ -170,7 +198,7 @@ fn main() -> Result<(), String> {
         }
     }
     println!(
-        "{set}, {n} images: {hits} of {pos} trolleys at 1-8 m (recall {:.3}); with a second pass {hits2}; a candidate of the top 3 with IoU >= 0.5: {hits_top3}; false positives {fp} of {empties} empty images",
+        "{set}, {n} images: {hits} of {pos} trolleys at 1-8 m (recall {:.3}); with a second pass {hits2}; a candidate of the top 3 with IoU >= 0.5: {hits_top3}, a refined one: {hits_top3r}; false positives {fp} of {empties} empty images",
         hits as f64 / pos.max(1) as f64
     );
     println!(

@@ -3,7 +3,7 @@
 
 use robot::perception::camera::{BoundingBox, Keypoint, KeypointFrame};
 use robot::perception::learned::candle_core::Device;
-use robot::perception::learned::nets::REFINE_SIZE;
+use robot::perception::learned::nets::{REFINE_SIZE, REFINE_SIZES};
 use robot::perception::learned::train::{
     HELD_OUT_SEED, chain_detections, coarse_detections, detector_samples, evaluate_detections,
     evaluate_detector, evaluate_keypoints, keypoint_samples,
@@ -307,13 +307,53 @@ fn the_keypoints_verify_the_chains_detection() {
 }
 
 #[test]
+fn a_refiner_of_either_crop_side_loads_with_its_side() {
+    use robot::perception::learned::candle_core::DType;
+    use robot::perception::learned::nets::RefineNet;
+    let dir = tmp("refiner-sides");
+    std::fs::create_dir_all(&dir).unwrap();
+    for size in REFINE_SIZES {
+        let varmap = candle_nn::VarMap::new();
+        let vb = candle_nn::VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu);
+        let net = RefineNet::with_size(&vb, size).unwrap();
+        assert_eq!(net.size(), size);
+        let path = dir.join(format!("refiner{size}.safetensors"));
+        varmap.save(&path).unwrap();
+        let loaded = load_refiner(&path, &Device::Cpu).unwrap();
+        assert_eq!(loaded.size(), size);
+        // it runs on crops of its side only
+        let x = robot::perception::learned::nets::batch(&[&Image::new(size, size)], &Device::Cpu)
+            .unwrap();
+        let prior = robot::perception::learned::nets::refine_priors(&[CANDIDATE_BOX], &Device::Cpu)
+            .unwrap();
+        assert_eq!(loaded.forward(&x, &prior).unwrap().dims(), &[1, 5]);
+        let other = if size == 64 { 48 } else { 64 };
+        let y = robot::perception::learned::nets::batch(&[&Image::new(other, other)], &Device::Cpu)
+            .unwrap();
+        assert!(loaded.forward(&y, &prior).is_err());
+    }
+    // a crop side that no refiner has is an error
+    let varmap = candle_nn::VarMap::new();
+    let vb = candle_nn::VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu);
+    assert!(RefineNet::with_size(&vb, 40).is_err());
+    // the keypoint network's file is no refiner (no fc.weight)
+    let err = load_refiner(&shipped_weights_dir().join(KEYPOINTS_FILE), &Device::Cpu).unwrap_err();
+    assert!(matches!(err, LearnedError::Weights { .. }), "{err}");
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
 fn refiner_crops_of_the_wrong_size_are_an_error() {
     let chain = LearnedChain::shipped().unwrap();
     let vp = CANDIDATE_BOX;
-    let err = chain.refine(&[&Image::new(64, 64)], &[vp]).unwrap_err();
+    let size = chain.refiner.as_ref().unwrap().size();
+    let wrong = if size == 64 { 48 } else { 64 };
+    let err = chain
+        .refine(&[&Image::new(wrong, wrong)], &[vp])
+        .unwrap_err();
     assert!(matches!(err, LearnedError::Input(_)), "{err}");
     // as many crops as viewports
-    let image = Image::new(REFINE_SIZE, REFINE_SIZE);
+    let image = Image::new(size, size);
     let err = chain.refine(&[&image], &[vp, vp]).unwrap_err();
     assert!(matches!(err, LearnedError::Input(_)), "{err}");
     assert!(chain.refine(&[], &[]).is_err());
@@ -491,7 +531,7 @@ fn the_refiners_test_time_flip_is_mirror_symmetric() {
     }
     .sample(HELD_OUT_SEED + 7);
     let cand = scene.annotate().bbox.unwrap();
-    let vp = refine_viewport(&cand);
+    let vp = refine_viewport(&cand, refiner.size());
     let image = scene.render(&vp, vp.samples(2));
     let x = batch(&[&image, &image.flipped()], &Device::Cpu).unwrap();
     let prior = refine_priors(&[cand, cand], &Device::Cpu).unwrap();

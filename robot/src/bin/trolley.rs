@@ -252,6 +252,10 @@ enum Command {
         /// 5-8.5 m (default 0).
         #[arg(long)]
         far: Option<usize>,
+        /// Refiner only, from scratch: the side of its crop, 48 (default) or 64 px (a
+        /// fine-tune keeps the side of its --init weights).
+        #[arg(long)]
+        refine_crop: Option<usize>,
         /// Write `detector.safetensors` / `refiner.safetensors` / `keypoints.safetensors` here.
         #[arg(long, default_value = "robot/weights")]
         out: PathBuf,
@@ -492,6 +496,7 @@ fn run(command: Command) -> Result<(), String> {
             ema,
             far,
             keep_best,
+            refine_crop,
             out,
         } => run_train(
             &network,
@@ -511,6 +516,7 @@ fn run(command: Command) -> Result<(), String> {
                 ema,
                 far,
                 keep_best,
+                refine_crop,
             },
             &out,
         ),
@@ -995,6 +1001,7 @@ struct TrainArgs {
     ema: Option<f64>,
     far: Option<usize>,
     keep_best: bool,
+    refine_crop: Option<usize>,
 }
 
 #[cfg(feature = "learned")]
@@ -1015,6 +1022,7 @@ fn run_train(network: &str, args: &TrainArgs, out: &std::path::Path) -> Result<(
         ema,
         far,
         keep_best,
+        refine_crop,
     } = *args;
     use robot::perception::learned::{DETECTOR_FILE, KEYPOINTS_FILE, REFINER_FILE, train};
     let mut cfg = match network {
@@ -1096,6 +1104,24 @@ fn run_train(network: &str, args: &TrainArgs, out: &std::path::Path) -> Result<(
             return Err("train: --far is for the detector and the refiner only".into());
         }
         cfg.far = f;
+    }
+    if let Some(c) = refine_crop {
+        if network != "refiner" {
+            return Err("train: --refine-crop is for the refiner only".into());
+        }
+        if init.is_some() {
+            return Err(
+                "train: --refine-crop is for a refiner from scratch (a fine-tune keeps the crop side of its --init weights)"
+                    .into(),
+            );
+        }
+        if !robot::perception::learned::nets::REFINE_SIZES.contains(&c) {
+            return Err(format!(
+                "train: --refine-crop must be one of {:?}, got {c}",
+                robot::perception::learned::nets::REFINE_SIZES
+            ));
+        }
+        cfg.refine_crop = c;
     }
     if keep_best {
         if network != "detector" {

@@ -28,8 +28,8 @@ use super::mono::{MonoConfig, MonoEstimate, MonoEstimator};
 pub use super::render::{CROP_MARGIN, DETECTOR_VIEWPORT, crop_viewport};
 use super::render::{Image, Scene, Viewport, trolley_box};
 use nets::{
-    DetectorNet, KeypointNet, REFINE_SIZE, RefineNet, decode_candidates, decode_detections,
-    decode_refinements, predict_keypoints, refine_priors, refine_viewport,
+    DetectorNet, KeypointNet, RefineNet, decode_candidates, decode_detections, decode_refinements,
+    predict_keypoints, refine_priors, refine_size_for_inputs,
 };
 
 /// Errors of the learned chain.
@@ -114,12 +114,29 @@ pub fn load_detector(path: &Path, device: &Device) -> Result<DetectorNet, Learne
     load_net(path, device, DetectorNet::new)
 }
 
-/// Loads a box refiner from a safetensors file.
+/// Loads a box refiner from a safetensors file; its crop side ([`RefineNet::size`], 48 or 64)
+/// follows from the shape of its hidden layer (`fc.weight`).
 ///
 /// # Errors
-/// As [`load_detector`].
+/// As [`load_detector`]; also a hidden layer that fits no crop side of [`nets::REFINE_SIZES`].
 pub fn load_refiner(path: &Path, device: &Device) -> Result<RefineNet, LearnedError> {
-    load_net(path, device, RefineNet::new)
+    let ts = load_tensors(path, device)?;
+    let bad = |message: String| LearnedError::Weights {
+        path: path.to_owned(),
+        message,
+    };
+    let inputs = match ts.get("fc.weight").map(Tensor::dims) {
+        Some([_, inputs]) => *inputs,
+        Some(d) => return Err(bad(format!("fc.weight has shape {d:?}"))),
+        None => return Err(bad("no tensor fc.weight".into())),
+    };
+    let size = refine_size_for_inputs(inputs).ok_or_else(|| {
+        bad(format!(
+            "fc.weight takes {inputs} inputs: no refiner crop side"
+        ))
+    })?;
+    let vb = VarBuilder::from_tensors(ts, DType::F32, device);
+    RefineNet::with_size(&vb, size).map_err(|e| bad(e.to_string()))
 }
 
 /// Loads a keypoint network from a safetensors file.
@@ -431,8 +448,8 @@ impl LearnedChain {
         }
     }
 
-    /// Runs the refiner on the 48 x 48 crops of the candidate boxes `cands`, taken through
-    /// their [`nets::refine_viewport`].
+    /// Runs the refiner on the crops of the candidate boxes `cands` (its [`RefineNet::size`]
+    /// square), taken through their [`RefineNet::viewport`].
     ///
     /// # Errors
     /// No refiner, crops of the wrong size, a count that differs from `cands`, an empty batch.
@@ -444,12 +461,13 @@ impl LearnedChain {
         let Some(refiner) = &self.refiner else {
             return Err(LearnedError::Input("no refiner loaded".into()));
         };
+        let size = refiner.size();
         if images
             .iter()
-            .any(|im| im.width != REFINE_SIZE || im.height != REFINE_SIZE)
+            .any(|im| im.width != size || im.height != size)
         {
             return Err(LearnedError::Input(format!(
-                "refiner crops must be {REFINE_SIZE}x{REFINE_SIZE}"
+                "refiner crops must be {size}x{size}"
             )));
         }
         if images.len() != cands.len() {
@@ -508,7 +526,10 @@ impl LearnedChain {
             });
         }
         let boxes: Vec<BoundingBox> = cands.iter().map(|c| c.bbox).collect();
-        let images: Vec<Image> = boxes.iter().map(|b| render(&refine_viewport(b))).collect();
+        let Some(refiner) = &self.refiner else {
+            return Err(LearnedError::Input("no refiner loaded".into()));
+        };
+        let images: Vec<Image> = boxes.iter().map(|b| render(&refiner.viewport(b))).collect();
         let refs: Vec<&Image> = images.iter().collect();
         let mut refined = self.refine(&refs, &boxes)?;
         for (r, c) in refined.iter_mut().zip(&cands) {

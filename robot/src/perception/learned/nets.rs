@@ -4,7 +4,7 @@
 //!   image. Stride-8 grid of 20 x 12 cells fed by stride-8 and stride-16 features and a global
 //!   context vector; per cell an objectness logit, the centre offset in the cell and the log box
 //!   size. The answer is the most confident cell, or "no trolley" below a threshold.
-//! - [`RefineNet`]: the detection stage's second step on a 48 x 48 crop of the full-resolution
+//! - [`RefineNet`]: the detection stage's second step on a 48 x 48 or 64 x 64 crop of the full-resolution
 //!   image around a coarse candidate box: the box in crop coordinates and a verification score
 //!   (two-stage detectors' refinement head).
 //! - [`KeypointNet`]: a one-stack hourglass on the 64 x 64 crop (folded to 16 x 16) predicting
@@ -223,31 +223,42 @@ fn cell_detection(img: &[Vec<f32>], cell: usize) -> Detection {
     }
 }
 
-/// Side of the refinement crop (px).
+/// Side of the refinement crop of round four's refiner (px); [`RefineNet::with_size`] makes
+/// others.
 pub const REFINE_SIZE: usize = 48;
+/// The refinement crop sides a [`RefineNet`] can have (px).
+pub const REFINE_SIZES: [usize; 2] = [48, 64];
 /// Side of the refinement crop relative to the candidate box's larger side.
 pub const REFINE_MARGIN: f64 = 1.5;
 
-/// The square refinement crop around a candidate box: centred on it, side
-/// [`REFINE_MARGIN`] times its larger side (at least 16 full-image px), [`REFINE_SIZE`] px.
+/// The side of the refinement crop around a candidate box in full-image px: [`REFINE_MARGIN`]
+/// times its larger side, at least 16 px (the same for every crop size).
 #[must_use]
-pub fn refine_viewport(bbox: &BoundingBox) -> Viewport {
-    square_viewport(bbox, REFINE_MARGIN, REFINE_SIZE)
+pub fn refine_side(bbox: &BoundingBox) -> f64 {
+    (bbox.width().max(bbox.height()) * REFINE_MARGIN).max(16.0)
 }
 
-/// Width of the refiner at 12 x 12 (channels).
+/// The square refinement crop around a candidate box: centred on it, [`refine_side`] across,
+/// `size` px (the refiner's [`RefineNet::size`]).
+#[must_use]
+pub fn refine_viewport(bbox: &BoundingBox, size: usize) -> Viewport {
+    square_viewport(bbox, REFINE_MARGIN, size)
+}
+
+/// Width of the refiner at a quarter of its crop side (channels).
 const REF_CH: usize = 32;
-/// Width of the refiner at 6 x 6 and 3 x 3 (channels).
+/// Width of the refiner at an eighth and a sixteenth of its crop side (channels).
 const REF_CH2: usize = 64;
 
 /// Hidden units of the refiner's head.
 const REF_HIDDEN: usize = 64;
 
-/// The box refiner and verifier: the 48 x 48 crop folded 4 x 4 into 48 channels (12 x 12),
-/// four convolutions down to 3 x 3, a hidden layer that also sees the candidate box's size in
-/// the crop ([`refine_prior`]) and five outputs: the verification logit and the correction of
-/// the candidate box (R-CNN's box deltas): the centre shift in crop sides and the log ratios of
-/// the width and height to the candidate's. Zero corrections keep the candidate box.
+/// The box refiner and verifier: the crop (48 x 48 or 64 x 64) folded 4 x 4 into 48 channels
+/// (12 x 12 or 16 x 16), four convolutions down to a sixteenth of the crop side, a hidden layer
+/// that also sees the candidate box's size in the crop ([`refine_prior`]) and five outputs: the
+/// verification logit and the correction of the candidate box (R-CNN's box deltas): the centre
+/// shift in crop sides and the log ratios of the width and height to the candidate's. Zero
+/// corrections keep the candidate box.
 #[derive(Debug)]
 pub struct RefineNet {
     c1: Conv2d,
@@ -256,30 +267,68 @@ pub struct RefineNet {
     c4: Conv2d,
     fc: Linear,
     out: Linear,
+    size: usize,
 }
 
 impl RefineNet {
-    /// The network with its parameters taken from (or created in) `vb`.
+    /// The 48 x 48 network ([`REFINE_SIZE`]) with its parameters taken from (or created in)
+    /// `vb`.
     ///
     /// # Errors
     /// A missing or mis-shaped parameter.
     pub fn new(vb: &VarBuilder<'_>) -> candle_core::Result<Self> {
+        Self::with_size(vb, REFINE_SIZE)
+    }
+
+    /// The network on `size` x `size` crops (one of [`REFINE_SIZES`]) with its parameters
+    /// taken from (or created in) `vb`.
+    ///
+    /// # Errors
+    /// A size not in [`REFINE_SIZES`], a missing or mis-shaped parameter.
+    pub fn with_size(vb: &VarBuilder<'_>, size: usize) -> candle_core::Result<Self> {
+        if !REFINE_SIZES.contains(&size) {
+            return Err(candle_core::Error::Msg(format!(
+                "refiner crop side {size} is not one of {REFINE_SIZES:?}"
+            )));
+        }
+        let cells = (size / 16) * (size / 16);
         Ok(Self {
             c1: conv(vb.pp("c1"), 48, REF_CH, 3, 1)?,
             c2: conv(vb.pp("c2"), REF_CH, REF_CH, 3, 1)?,
             c3: conv(vb.pp("c3"), REF_CH, REF_CH2, 3, 2)?,
             c4: conv(vb.pp("c4"), REF_CH2, REF_CH2, 3, 2)?,
-            fc: linear(REF_CH2 * 9 + 2, REF_HIDDEN, vb.pp("fc"))?,
+            fc: linear(REF_CH2 * cells + 2, REF_HIDDEN, vb.pp("fc"))?,
             out: linear(REF_HIDDEN, 5, vb.pp("out"))?,
+            size,
         })
     }
 
-    /// Crops `[B, 3, 48, 48]` and their candidates' [`refine_prior`] `[B, 2]` → `[B, 5]`:
-    /// verification logit, centre shifts, log size ratios.
+    /// The crop side the network was made for (px).
+    #[must_use]
+    pub fn size(&self) -> usize {
+        self.size
+    }
+
+    /// The crop of this network around a candidate box ([`refine_viewport`] at its size).
+    #[must_use]
+    pub fn viewport(&self, bbox: &BoundingBox) -> Viewport {
+        refine_viewport(bbox, self.size)
+    }
+
+    /// Crops `[B, 3, S, S]` (`S` its [`RefineNet::size`]) and their candidates'
+    /// [`refine_prior`] `[B, 2]` → `[B, 5]`: verification logit, centre shifts, log size
+    /// ratios.
     ///
     /// # Errors
     /// A candle error (wrong input shape).
     pub fn forward(&self, x: &Tensor, prior: &Tensor) -> candle_core::Result<Tensor> {
+        let (_, _, h, w) = x.dims4()?;
+        if (h, w) != (self.size, self.size) {
+            return Err(candle_core::Error::Msg(format!(
+                "refiner crops must be {0}x{0}, got {w}x{h}",
+                self.size
+            )));
+        }
         let x = space_to_depth(x, 4)?;
         let x = self.c1.forward(&x)?.relu()?;
         let x = self.c2.forward(&x)?.relu()?;
@@ -317,11 +366,20 @@ impl RefineNet {
     }
 }
 
+/// The crop side of a refiner whose hidden layer takes `inputs` values (the flattened last
+/// feature map and the two prior values), `None` when no crop side of [`REFINE_SIZES`] fits.
+#[must_use]
+pub fn refine_size_for_inputs(inputs: usize) -> Option<usize> {
+    REFINE_SIZES
+        .into_iter()
+        .find(|s| REF_CH2 * (s / 16) * (s / 16) + 2 == inputs)
+}
+
 /// The refiner's second input for a candidate box: the log of its width and height in sides
-/// of its crop ([`refine_viewport`]).
+/// of its crop ([`refine_side`]).
 #[must_use]
 pub fn refine_prior(cand: &BoundingBox) -> [f64; 2] {
-    let side = refine_viewport(cand).scale * REFINE_SIZE as f64;
+    let side = refine_side(cand);
     [
         (cand.width().max(0.5) / side).ln(),
         (cand.height().max(0.5) / side).ln(),
@@ -365,7 +423,7 @@ pub fn decode_refinements(
     Ok(v.iter()
         .zip(cands)
         .map(|(o, c)| {
-            let side = refine_viewport(c).scale * REFINE_SIZE as f64;
+            let side = refine_side(c);
             let cx = 0.5 * (c.u_min + c.u_max) + side * f64::from(o[1]).clamp(-2.0, 2.0);
             let cy = 0.5 * (c.v_min + c.v_max) + side * f64::from(o[2]).clamp(-2.0, 2.0);
             let w = c.width().max(0.5) * f64::from(o[3]).clamp(-4.0, 4.0).exp();
@@ -388,7 +446,7 @@ pub fn decode_refinements(
 /// candidate's (as [`decode_refinements`] reads them).
 #[must_use]
 pub fn refine_target(cand: &BoundingBox, truth: &BoundingBox) -> [f64; 4] {
-    let side = refine_viewport(cand).scale * REFINE_SIZE as f64;
+    let side = refine_side(cand);
     [
         (0.5 * (truth.u_min + truth.u_max - cand.u_min - cand.u_max)) / side,
         (0.5 * (truth.v_min + truth.v_max - cand.v_min - cand.v_max)) / side,
@@ -672,8 +730,12 @@ mod tests {
             u_max: 540.0,
             v_max: 380.0,
         };
-        let vp = refine_viewport(&cand);
-        assert!((vp.scale * REFINE_SIZE as f64 - 1.5 * 110.0).abs() < 1e-9);
+        for size in REFINE_SIZES {
+            let vp = refine_viewport(&cand, size);
+            assert_eq!((vp.width, vp.height), (size, size));
+            assert!((vp.scale * size as f64 - 1.5 * 110.0).abs() < 1e-9);
+        }
+        assert!((refine_side(&cand) - 1.5 * 110.0).abs() < 1e-9);
         let p = refine_prior(&cand);
         assert!((p[0] - (1.0f64 / 1.5).ln()).abs() < 1e-9, "{p:?}");
         let t = refine_target(&cand, &truth);

@@ -10,9 +10,9 @@ use rand_chacha::ChaCha8Rng;
 
 use super::nets::{
     self, BOX_REF, CropKeypoint, Detection, DetectorNet, GRID_H, GRID_STRIDE, GRID_W, HEATMAP,
-    KeypointNet, REFINE_SIZE, RefineNet, crop_to_heatmap, decode_candidates, decode_detections,
-    decode_refinements, predict_keypoints, refine_priors, refine_target, refine_viewport,
-    spatial_softmax_loss,
+    KeypointNet, REFINE_SIZE, REFINE_SIZES, RefineNet, crop_to_heatmap, decode_candidates,
+    decode_detections, decode_refinements, predict_keypoints, refine_priors, refine_target,
+    refine_viewport, spatial_softmax_loss,
 };
 use super::{LearnedError, iou};
 use crate::noise::{standard_normal, uniform};
@@ -310,6 +310,9 @@ pub struct TrainConfig {
     /// Detector and refiner: extra training scenes with the trolley at [`FAR_RANGE`] (0 before
     /// round five).
     pub far: usize,
+    /// Refiner: the crop side of a refiner trained from scratch (one of [`REFINE_SIZES`];
+    /// [`REFINE_SIZE`], 48, before round six); a fine-tune keeps its initial weights' side.
+    pub refine_crop: usize,
 }
 
 impl TrainConfig {
@@ -326,6 +329,7 @@ impl TrainConfig {
             validate_every: 200,
             far: 0,
             keep_best: false,
+            refine_crop: REFINE_SIZE,
         }
     }
 
@@ -342,6 +346,7 @@ impl TrainConfig {
             validate_every: 250,
             far: 0,
             keep_best: false,
+            refine_crop: REFINE_SIZE,
         }
     }
 
@@ -358,6 +363,7 @@ impl TrainConfig {
             validate_every: 200,
             far: 0,
             keep_best: false,
+            refine_crop: REFINE_SIZE,
         }
     }
 }
@@ -609,7 +615,7 @@ pub fn stage_detections(
             .collect();
         let crops = par_map(jobs.len(), |j| {
             let (i, b, _) = jobs[j as usize];
-            let vp = refine_viewport(&b);
+            let vp = refiner.viewport(&b);
             chunk[i].scene.render(&vp, vp.samples(2))
         });
         let mut best: Vec<Detection> = coarse
@@ -1367,7 +1373,7 @@ pub fn hard_crops(
 /// the true box in the refiner's crop terms.
 #[derive(Clone, Debug)]
 pub struct RefineSample {
-    /// The 48 x 48 crop.
+    /// The crop (48 x 48 or 64 x 64).
     pub image: Image,
     /// The candidate box the crop was taken around ([`nets::refine_viewport`]).
     pub cand: BoundingBox,
@@ -1406,7 +1412,7 @@ fn jittered_box(b: &BoundingBox, rng: &mut ChaCha8Rng) -> BoundingBox {
 /// The refiner's training crops from `n` scenes of `sampler` seeded by `base`: around the best
 /// `candidates` cells of `detector` on each scene's downsampled image (its own error
 /// distribution, false positives included) and, with a trolley in view, around
-/// [`REFINE_JITTERED`] jittered true boxes ([`jittered_box`]).
+/// [`REFINE_JITTERED`] jittered true boxes ([`jittered_box`]); the crops `size` x `size` px.
 ///
 /// # Errors
 /// A tensor error.
@@ -1416,6 +1422,7 @@ pub fn refine_samples(
     base: u64,
     n: usize,
     candidates: usize,
+    size: usize,
 ) -> Result<Vec<RefineSample>, LearnedError> {
     let scenes = detector_samples(sampler, base, n, 2);
     let device = Device::Cpu;
@@ -1437,7 +1444,7 @@ pub fn refine_samples(
     Ok(par_map(jobs.len(), |j| {
         let (i, bbox) = jobs[j as usize];
         let s = &scenes[i];
-        let crop = refine_viewport(&bbox);
+        let crop = refine_viewport(&bbox, size);
         let target = s
             .bbox
             .filter(|t| iou(t, &bbox) >= REFINE_POSITIVE_IOU)
@@ -1459,7 +1466,8 @@ fn refine_batch(
     batch: usize,
     device: &Device,
 ) -> Result<[Tensor; 5], LearnedError> {
-    let plane = REFINE_SIZE * REFINE_SIZE;
+    let size = samples.first().map_or(REFINE_SIZE, |s| s.image.width);
+    let plane = size * size;
     let mut cands = Vec::with_capacity(batch);
     let mut x = Vec::with_capacity(batch * 3 * plane);
     let mut score = vec![0f32; batch];
@@ -1487,7 +1495,7 @@ fn refine_batch(
         }
     }
     Ok([
-        Tensor::from_vec(x, (batch, 3, REFINE_SIZE, REFINE_SIZE), device)?,
+        Tensor::from_vec(x, (batch, 3, size, size), device)?,
         refine_priors(&cands, device)?,
         Tensor::from_vec(score, batch, device)?,
         Tensor::from_vec(target, (batch, 4), device)?,
@@ -1568,6 +1576,16 @@ pub fn train_refiner(
     monitor: &mut dyn TrainMonitor,
 ) -> Result<(f64, DetectorMetrics), LearnedError> {
     let device = Device::Cpu;
+    // a fine-tune keeps the crop side of its initial weights
+    let size = match init {
+        Some(path) => super::load_refiner(path, &device)?.size(),
+        None => cfg.refine_crop,
+    };
+    if !REFINE_SIZES.contains(&size) {
+        return Err(LearnedError::Input(format!(
+            "refiner crop side {size} is not one of {REFINE_SIZES:?}"
+        )));
+    }
     // The stage the refiner completes, without the keypoint verification (whose network is
     // not trained here): round four's coarse weight and threshold.
     let stage = super::ChainConfig {
@@ -1577,7 +1595,7 @@ pub fn train_refiner(
         ..super::ChainConfig::default()
     };
     monitor.message(&format!(
-        "rendering {} + {} close-range + {} far-range training scenes (crops around 3 candidates and {REFINE_JITTERED} jittered true boxes each), {} held-out and {} calibration images",
+        "rendering {} + {} close-range + {} far-range training scenes ({size} x {size} crops around 3 candidates and {REFINE_JITTERED} jittered true boxes each), {} held-out and {} calibration images",
         cfg.samples,
         cfg.samples / 3,
         cfg.far,
@@ -1592,6 +1610,7 @@ pub fn train_refiner(
         base,
         cfg.samples,
         3,
+        size,
     )?;
     let close = SceneSampler {
         range: [1.0, 2.5],
@@ -1604,6 +1623,7 @@ pub fn train_refiner(
         base.wrapping_add(CLOSE_RANGE_SEED),
         cfg.samples / 3,
         3,
+        size,
     )?);
     train.extend(refine_samples(
         detector,
@@ -1611,6 +1631,7 @@ pub fn train_refiner(
         base.wrapping_add(FAR_RANGE_SEED),
         cfg.far,
         3,
+        size,
     )?);
     let val = detector_samples(&SceneSampler::default(), HELD_OUT_SEED, cfg.validation, 2);
     let calib = detector_samples(
@@ -1637,7 +1658,7 @@ pub fn train_refiner(
     ));
     let varmap = VarMap::new();
     let vb = VarBuilder::from_varmap(&varmap, DType::F32, &device);
-    let net = RefineNet::new(&vb)?;
+    let net = RefineNet::with_size(&vb, size)?;
     load_init(&varmap, init, monitor)?;
     let mut opt = adamw(&varmap, cfg.learning_rate)?;
     let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ 0x4ef);

@@ -6,14 +6,14 @@
 //! for the refiner alone, with its test-time flip, and as a cascade (a second pass on the
 //! first pass's box, its box and verification score; or its box and the geometric mean of both
 //! passes' verifications):
-//! `cargo run -p robot --release --example calibrate_stage -- [WEIGHTS_DIR] [IMAGES]`
+//! `cargo run -p robot --release --example calibrate_stage -- [WEIGHTS_DIR] [IMAGES] [FP_CAP]`
 //! (default the shipped weights, 300 images; `IMAGES` more images of the same seeds extend the
-//! set).
+//! set; `FP_CAP` a second false-positive cap for the choice below).
 //!
 //! Then the keypoint network as a third verifier ([`verified_score`] with the mean keypoint
 //! confidence on the crop around the refined box of the candidate with the best stage score,
 //! 1-3 candidates), and the setting with the most recall at no more false positives than the
-//! stage without it; for comparison also the keypoints run on every candidate (over the
+//! stage without it (and than `FP_CAP`), per budget of 1-3 candidates; for comparison also the keypoints run on every candidate (over the
 //! inference budget), marked "keypoint-rescored" (not a candidate for the choice).
 //!
 //! The detector and the refiner run once on the best three candidates of every image; each
@@ -74,6 +74,16 @@ fn main() -> Result<(), String> {
         .next()
         .map_or(Ok(300), |s| s.parse())
         .map_err(|e| format!("IMAGES: {e}"))?;
+    let extra_cap: Option<f64> = args
+        .next()
+        .map(|s| s.parse::<f64>())
+        .transpose()
+        .map_err(|e| format!("FP_CAP: {e}"))?;
+    if let Some(c) = extra_cap
+        && !(0.0..=1.0).contains(&c)
+    {
+        return Err(format!("FP_CAP must be in [0, 1], got {c}"));
+    }
     let dev = Device::Cpu;
     let e = |e: robot::perception::learned::LearnedError| e.to_string();
     let det = load_detector(&dir.join(DETECTOR_FILE), &dev).map_err(e)?;
@@ -311,33 +321,42 @@ fn main() -> Result<(), String> {
             r.0 == MODES[0] && r.1 == 1 && r.2 == CANDIDATE_FLOOR && r.3 == UNVERIFIED_COARSE_WEIGHT
         })
         .map_or(1.0, |r| r.5.false_positive_rate);
-    let capped = |scored: &robot::perception::learned::train::Scored| {
-        (5..=95)
-            .map(|i| f64::from(i) / 100.0)
-            .map(|t| (t, metrics_at(scored, t)))
-            .find(|(_, m)| m.false_positive_rate <= cap + 1e-12)
-    };
-    let mut best_capped: Option<(f64, String)> = None;
-    for (mode, candidates, floor, weight, _, _, scored) in &rows {
-        if mode.starts_with("keypoint-rescored") {
-            continue;
+    // an optional second cap (the third argument), e.g. the shipped chain's false-positive
+    // rate, and the choice per candidate budget (the refiner runs once per candidate)
+    let caps: Vec<(f64, &str)> = std::iter::once((cap, "the stage's without the keypoints"))
+        .chain(extra_cap.map(|c| (c, "given")))
+        .collect();
+    for (cap, what) in caps {
+        let capped = |scored: &robot::perception::learned::train::Scored| {
+            (5..=95)
+                .map(|i| f64::from(i) / 100.0)
+                .map(|t| (t, metrics_at(scored, t)))
+                .find(|(_, m)| m.false_positive_rate <= cap + 1e-12)
+        };
+        for max_candidates in (1..=MAX_CANDIDATES).rev() {
+            let mut best_capped: Option<(f64, String)> = None;
+            for (mode, candidates, floor, weight, _, _, scored) in &rows {
+                if mode.starts_with("keypoint-rescored") || *candidates > max_candidates {
+                    continue;
+                }
+                if let Some((t, m)) = capped(scored)
+                    && best_capped.as_ref().is_none_or(|b| m.recall > b.0 + 1e-12)
+                {
+                    best_capped = Some((
+                        m.recall,
+                        format!(
+                            "{mode}, candidates {candidates}, floor {floor}, coarse weight {weight}, threshold {t:.2}: recall {:.3}, mean IoU {:.3}, false positives {:.3}",
+                            m.recall, m.mean_iou, m.false_positive_rate
+                        ),
+                    ));
+                }
+            }
+            if let Some((_, text)) = best_capped {
+                println!(
+                    "most recall at false positives <= {cap:.3} ({what}), at most {max_candidates} candidates: {text}"
+                );
+            }
         }
-        if let Some((t, m)) = capped(scored)
-            && best_capped.as_ref().is_none_or(|b| m.recall > b.0 + 1e-12)
-        {
-            best_capped = Some((
-                m.recall,
-                format!(
-                    "{mode}, candidates {candidates}, floor {floor}, coarse weight {weight}, threshold {t:.2}: recall {:.3}, mean IoU {:.3}, false positives {:.3}",
-                    m.recall, m.mean_iou, m.false_positive_rate
-                ),
-            ));
-        }
-    }
-    if let Some((_, text)) = best_capped {
-        println!(
-            "most recall at false positives <= {cap:.3} (the stage's without the keypoints): {text}"
-        );
     }
     let best = rows
         .iter()

@@ -35,11 +35,14 @@ const KP_WITHIN_3PX: f64 = 0.92;
 const DET_RECALL: f64 = 0.8;
 const DET_FALSE_POSITIVES: f64 = 0.05;
 // The whole detection stage (coarse detector, refiner on its best candidate, the keypoints'
-// verification since round five) on the same sets: 23 of the 24 trolleys (before the
-// verification 22, the coarse detector alone 21), mean IoU 0.788, no false positive in 24
-// empty images; on the README's 500-image set recall 0.937 (before 0.917), so the floor is
-// 0.95 here (one miss of 24 allowed, the stage without the verification fails it).
-const STAGE_RECALL: f64 = 0.95;
+// verification since round five) on the first 64 held-out images: with round six's 64 x 64
+// refiner 45 of the 48 trolleys (0.938), mean IoU 0.784; round five's chain (48 x 48 refiner)
+// 44 (0.917), mean IoU 0.756, so it fails both floors (on the first 32 images, the set of
+// round five's floor, the two were 22 and 23 of 24: too few trolleys to tell them apart). On
+// the README's 500-image set recall 0.966 (round five's 0.937).
+const STAGE_IMAGES: usize = 64;
+const STAGE_RECALL: f64 = 0.93;
+const STAGE_MEAN_IOU: f64 = 0.77;
 const STAGE_FALSE_POSITIVES: f64 = 0.05;
 
 fn tmp(name: &str) -> std::path::PathBuf {
@@ -125,7 +128,7 @@ fn shipped_detector_holds_its_held_out_recall() {
 fn shipped_detection_stage_holds_its_held_out_recall() {
     let chain = LearnedChain::shipped().unwrap();
     assert!(chain.refining(), "the shipped chain refines its boxes");
-    let set = detector_samples(&SceneSampler::default(), HELD_OUT_SEED, 32, 2);
+    let set = detector_samples(&SceneSampler::default(), HELD_OUT_SEED, STAGE_IMAGES, 2);
     let stage = evaluate_detections(
         &set,
         &chain_detections(&chain, &set).unwrap(),
@@ -138,8 +141,9 @@ fn shipped_detection_stage_holds_its_held_out_recall() {
         [1.0, 8.0],
         chain.config.min_detection,
     );
-    assert!(stage.positives >= 15, "{stage:?}");
+    assert!(stage.positives >= 40, "{stage:?}");
     assert!(stage.recall >= STAGE_RECALL, "{stage:?}");
+    assert!(stage.mean_iou >= STAGE_MEAN_IOU, "{stage:?}");
     assert!(stage.recall >= coarse.recall, "{stage:?} {coarse:?}");
     // the refined boxes fit better than the coarse ones
     assert!(stage.mean_iou > coarse.mean_iou, "{stage:?} {coarse:?}");
@@ -198,8 +202,9 @@ fn the_refined_box_fits_better_than_the_coarse_one() {
         robot::perception::learned::iou(&coarse.bbox, &truth),
         robot::perception::learned::iou(&refined.bbox, &truth),
     );
-    // measured: the coarse box misses (IoU 0.485), the refined one does not (0.641)
-    assert!(qc < 0.5 && qr >= 0.6, "coarse IoU {qc:.3}, refined {qr:.3}");
+    // measured: the coarse box misses (IoU 0.485), the refined one does not (round six's
+    // 64 x 64 refiner 0.744, round five's 48 x 48 one 0.641)
+    assert!(qc < 0.5 && qr >= 0.7, "coarse IoU {qc:.3}, refined {qr:.3}");
     // without the refiner the stage is the coarse detector
     let mut plain = LearnedChain::shipped().unwrap();
     plain.config.refine = false;

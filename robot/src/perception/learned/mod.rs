@@ -154,27 +154,29 @@ pub const DETECTION_THRESHOLD: f64 = 0.39;
 /// The shipped chain's threshold on the keypoint-verified score ([`verified_score`] of the
 /// [`stage_score`]): below it the chain answers "no trolley". Chosen with [`COARSE_WEIGHT`]
 /// and [`KEYPOINT_WEIGHT`] on 1200 calibration images (never the held-out set) by `cargo run
-/// -p robot --release --example calibrate_stage -- robot/weights 1200`: the setting with the
-/// most recall (0.939, with round five's keypoint network) at no more false positives (0.036)
-/// than the stage without the keypoints had at its own calibrated threshold (0.51: recall
-/// 0.920, 0.038).
-pub const REFINED_THRESHOLD: f64 = 0.48;
+/// -p robot --release --example calibrate_stage -- robot/weights 1200 0.036`: the setting
+/// with the most recall for one candidate (0.959, with round six's 64 x 64 refiner) at no
+/// more false positives (0.022) than the stage without the keypoints had at its own
+/// calibrated threshold ([`UNVERIFIED_THRESHOLD`]: recall 0.949, 0.022). Round five's (48 x 48
+/// refiner): 0.48 with a coarse weight of 0.7 and a keypoint weight of 0.6.
+pub const REFINED_THRESHOLD: f64 = 0.47;
 
 /// The shipped chain's [`ChainConfig::coarse_weight`], chosen with [`REFINED_THRESHOLD`] (of
-/// 0-0.7; without the keypoint verification 0.5 was best; the refiner's verification alone,
-/// 0, lets in more false positives than the coarse detector).
-pub const COARSE_WEIGHT: f64 = 0.7;
+/// 0.3 / 0.5 / 0.7 with the keypoints; 0.7 for round five's refiner; the refiner's
+/// verification alone, 0, lets in more false positives than the coarse detector).
+pub const COARSE_WEIGHT: f64 = 0.5;
 
-/// The coarse weight of the detection stage without the keypoint verification, as calibrated
-/// in round four (`calibrate_stage`, with [`UNVERIFIED_THRESHOLD`]). The stage's own
-/// diagnostics (`detection_misses`), the baseline of the keypoint weight's calibration and
-/// the refiner's training score the stage with it; the shipped chain uses [`COARSE_WEIGHT`]
-/// and [`KEYPOINT_WEIGHT`].
+/// The coarse weight of the detection stage without the keypoint verification (calibrated
+/// in round four, `calibrate_stage`, and again best for round six's refiner, with
+/// [`UNVERIFIED_THRESHOLD`]). The refiner's training scores the stage with it, and the
+/// calibration's false-positive cap is this stage's; the shipped chain uses
+/// [`COARSE_WEIGHT`] and [`KEYPOINT_WEIGHT`].
 pub const UNVERIFIED_COARSE_WEIGHT: f64 = 0.5;
 
-/// The threshold on the stage's score without the keypoint verification (round four, with
-/// [`UNVERIFIED_COARSE_WEIGHT`]); the shipped chain's is [`REFINED_THRESHOLD`].
-pub const UNVERIFIED_THRESHOLD: f64 = 0.51;
+/// The threshold on the stage's score without the keypoint verification (with
+/// [`UNVERIFIED_COARSE_WEIGHT`]; calibrated for round six's refiner, 0.51 for round four's);
+/// the shipped chain's is [`REFINED_THRESHOLD`].
+pub const UNVERIFIED_THRESHOLD: f64 = 0.45;
 
 /// The score of a refined candidate: `coarse^w * refined^(1 - w)` (a weighted geometric mean of
 /// the coarse detector's confidence and the refiner's verification score), `w` clamped to
@@ -189,9 +191,10 @@ pub fn stage_score(coarse: f64, refined: f64, w: f64) -> f64 {
 /// confidence on the crop around the refined box verifies the detection (see
 /// [`verified_score`]). Chosen of 0.25-0.75 with [`COARSE_WEIGHT`] and [`REFINED_THRESHOLD`]
 /// on the calibration set by `calibrate_stage` (the most recall at no more false positives
-/// than the stage without it). Calibrated for the shipped keypoint network: new keypoint
-/// weights change its confidences and call for a new calibration.
-pub const KEYPOINT_WEIGHT: f64 = 0.6;
+/// than the stage without it; 0.6 with round five's refiner). Calibrated for the shipped
+/// keypoint network and refiner: new weights of either change the confidences and call for a
+/// new calibration.
+pub const KEYPOINT_WEIGHT: f64 = 0.4;
 
 /// The detection's final score with the keypoint verification: `stage^(1 - k) * mean^k`, the
 /// detection stage's [`stage_score`] and the mean of the keypoint confidences, `k` clamped to
@@ -207,8 +210,9 @@ pub fn verified_score(stage: f64, confidences: &[f64], k: f64) -> f64 {
 pub const REFINE_FLIP: bool = false;
 
 /// Coarse candidates (best grid cells after non-maximum suppression) the refiner sees per frame:
-/// on the calibration set 2 and 3 gave the same figures as 1 (`calibrate_stage`), at twice
-/// and three times the refiner's cost.
+/// on the calibration set, with the keypoint verification of the best one, 2 and 3 give
+/// recall 0.965 / 0.967 against 0.959 (`calibrate_stage`, round six's refiner), at twice and
+/// three times the refiner's cost, which the inference budget does not allow.
 pub const REFINE_CANDIDATES: usize = 1;
 
 /// Coarse candidates of a lower detector confidence are not refined (far below

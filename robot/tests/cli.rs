@@ -150,6 +150,9 @@ fn bad_options_are_rejected() {
             ("refiner", "--ema", "0.998"),
             ("detector", "--hard-every", "400"),
             ("keypoints", "--far", "100"),
+            ("refiner", "--refine-crop", "40"),
+            ("detector", "--refine-crop", "64"),
+            ("keypoints", "--refine-crop", "64"),
         ] {
             let out = trolley()
                 .args([
@@ -165,6 +168,22 @@ fn bad_options_are_rejected() {
             let err = String::from_utf8_lossy(&out.stderr);
             assert!(err.contains(flag), "{net} {flag} {value}: {err}");
         }
+        // a refiner fine-tune keeps the crop side of its initial weights
+        let out = trolley()
+            .args([
+                "train",
+                "refiner",
+                "--refine-crop",
+                "64",
+                "--init",
+                "robot/weights/refiner.safetensors",
+                "--out",
+                "no/such/dir",
+            ])
+            .output()
+            .unwrap();
+        assert!(!out.status.success());
+        assert!(String::from_utf8_lossy(&out.stderr).contains("--refine-crop"));
         // a switch of the detector alone
         for net in ["refiner", "keypoints"] {
             let out = trolley()

@@ -3,7 +3,7 @@
 
 use robot::perception::camera::{BoundingBox, Keypoint, KeypointFrame};
 use robot::perception::learned::candle_core::Device;
-use robot::perception::learned::nets::REFINE_SIZE;
+use robot::perception::learned::nets::{REFINE_SIZE, REFINE_SIZES};
 use robot::perception::learned::train::{
     HELD_OUT_SEED, chain_detections, coarse_detections, detector_samples, evaluate_detections,
     evaluate_detector, evaluate_keypoints, keypoint_samples,
@@ -35,11 +35,14 @@ const KP_WITHIN_3PX: f64 = 0.92;
 const DET_RECALL: f64 = 0.8;
 const DET_FALSE_POSITIVES: f64 = 0.05;
 // The whole detection stage (coarse detector, refiner on its best candidate, the keypoints'
-// verification since round five) on the same sets: 23 of the 24 trolleys (before the
-// verification 22, the coarse detector alone 21), mean IoU 0.788, no false positive in 24
-// empty images; on the README's 500-image set recall 0.937 (before 0.917), so the floor is
-// 0.95 here (one miss of 24 allowed, the stage without the verification fails it).
-const STAGE_RECALL: f64 = 0.95;
+// verification since round five) on the first 64 held-out images: with round six's 64 x 64
+// refiner 45 of the 48 trolleys (0.938), mean IoU 0.784; round five's chain (48 x 48 refiner)
+// 44 (0.917), mean IoU 0.756, so it fails both floors (on the first 32 images, the set of
+// round five's floor, the two were 22 and 23 of 24: too few trolleys to tell them apart). On
+// the README's 500-image set recall 0.966 (round five's 0.937).
+const STAGE_IMAGES: usize = 64;
+const STAGE_RECALL: f64 = 0.93;
+const STAGE_MEAN_IOU: f64 = 0.77;
 const STAGE_FALSE_POSITIVES: f64 = 0.05;
 
 fn tmp(name: &str) -> std::path::PathBuf {
@@ -125,7 +128,7 @@ fn shipped_detector_holds_its_held_out_recall() {
 fn shipped_detection_stage_holds_its_held_out_recall() {
     let chain = LearnedChain::shipped().unwrap();
     assert!(chain.refining(), "the shipped chain refines its boxes");
-    let set = detector_samples(&SceneSampler::default(), HELD_OUT_SEED, 32, 2);
+    let set = detector_samples(&SceneSampler::default(), HELD_OUT_SEED, STAGE_IMAGES, 2);
     let stage = evaluate_detections(
         &set,
         &chain_detections(&chain, &set).unwrap(),
@@ -138,8 +141,9 @@ fn shipped_detection_stage_holds_its_held_out_recall() {
         [1.0, 8.0],
         chain.config.min_detection,
     );
-    assert!(stage.positives >= 15, "{stage:?}");
+    assert!(stage.positives >= 40, "{stage:?}");
     assert!(stage.recall >= STAGE_RECALL, "{stage:?}");
+    assert!(stage.mean_iou >= STAGE_MEAN_IOU, "{stage:?}");
     assert!(stage.recall >= coarse.recall, "{stage:?} {coarse:?}");
     // the refined boxes fit better than the coarse ones
     assert!(stage.mean_iou > coarse.mean_iou, "{stage:?} {coarse:?}");
@@ -198,8 +202,9 @@ fn the_refined_box_fits_better_than_the_coarse_one() {
         robot::perception::learned::iou(&coarse.bbox, &truth),
         robot::perception::learned::iou(&refined.bbox, &truth),
     );
-    // measured: the coarse box misses (IoU 0.485), the refined one does not (0.641)
-    assert!(qc < 0.5 && qr >= 0.6, "coarse IoU {qc:.3}, refined {qr:.3}");
+    // measured: the coarse box misses (IoU 0.485), the refined one does not (round six's
+    // 64 x 64 refiner 0.744, round five's 48 x 48 one 0.641)
+    assert!(qc < 0.5 && qr >= 0.7, "coarse IoU {qc:.3}, refined {qr:.3}");
     // without the refiner the stage is the coarse detector
     let mut plain = LearnedChain::shipped().unwrap();
     plain.config.refine = false;
@@ -307,13 +312,53 @@ fn the_keypoints_verify_the_chains_detection() {
 }
 
 #[test]
+fn a_refiner_of_either_crop_side_loads_with_its_side() {
+    use robot::perception::learned::candle_core::DType;
+    use robot::perception::learned::nets::RefineNet;
+    let dir = tmp("refiner-sides");
+    std::fs::create_dir_all(&dir).unwrap();
+    for size in REFINE_SIZES {
+        let varmap = candle_nn::VarMap::new();
+        let vb = candle_nn::VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu);
+        let net = RefineNet::with_size(&vb, size).unwrap();
+        assert_eq!(net.size(), size);
+        let path = dir.join(format!("refiner{size}.safetensors"));
+        varmap.save(&path).unwrap();
+        let loaded = load_refiner(&path, &Device::Cpu).unwrap();
+        assert_eq!(loaded.size(), size);
+        // it runs on crops of its side only
+        let x = robot::perception::learned::nets::batch(&[&Image::new(size, size)], &Device::Cpu)
+            .unwrap();
+        let prior = robot::perception::learned::nets::refine_priors(&[CANDIDATE_BOX], &Device::Cpu)
+            .unwrap();
+        assert_eq!(loaded.forward(&x, &prior).unwrap().dims(), &[1, 5]);
+        let other = if size == 64 { 48 } else { 64 };
+        let y = robot::perception::learned::nets::batch(&[&Image::new(other, other)], &Device::Cpu)
+            .unwrap();
+        assert!(loaded.forward(&y, &prior).is_err());
+    }
+    // a crop side that no refiner has is an error
+    let varmap = candle_nn::VarMap::new();
+    let vb = candle_nn::VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu);
+    assert!(RefineNet::with_size(&vb, 40).is_err());
+    // the keypoint network's file is no refiner (no fc.weight)
+    let err = load_refiner(&shipped_weights_dir().join(KEYPOINTS_FILE), &Device::Cpu).unwrap_err();
+    assert!(matches!(err, LearnedError::Weights { .. }), "{err}");
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
 fn refiner_crops_of_the_wrong_size_are_an_error() {
     let chain = LearnedChain::shipped().unwrap();
     let vp = CANDIDATE_BOX;
-    let err = chain.refine(&[&Image::new(64, 64)], &[vp]).unwrap_err();
+    let size = chain.refiner.as_ref().unwrap().size();
+    let wrong = if size == 64 { 48 } else { 64 };
+    let err = chain
+        .refine(&[&Image::new(wrong, wrong)], &[vp])
+        .unwrap_err();
     assert!(matches!(err, LearnedError::Input(_)), "{err}");
     // as many crops as viewports
-    let image = Image::new(REFINE_SIZE, REFINE_SIZE);
+    let image = Image::new(size, size);
     let err = chain.refine(&[&image], &[vp, vp]).unwrap_err();
     assert!(matches!(err, LearnedError::Input(_)), "{err}");
     assert!(chain.refine(&[], &[]).is_err());
@@ -491,7 +536,7 @@ fn the_refiners_test_time_flip_is_mirror_symmetric() {
     }
     .sample(HELD_OUT_SEED + 7);
     let cand = scene.annotate().bbox.unwrap();
-    let vp = refine_viewport(&cand);
+    let vp = refine_viewport(&cand, refiner.size());
     let image = scene.render(&vp, vp.samples(2));
     let x = batch(&[&image, &image.flipped()], &Device::Cpu).unwrap();
     let prior = refine_priors(&[cand, cand], &Device::Cpu).unwrap();

@@ -34,6 +34,46 @@ use robot::perception::learned::{
 };
 use robot::perception::render::{Image, SceneSampler};
 
+/// A coarse candidate of one image, what the refiner made of it in each of [`MODES`], and the
+/// keypoint network's mean confidence on the crop around its one-pass refined box (as the
+/// chain would take it).
+struct Candidate {
+    coarse: Detection,
+    refined: [Detection; MODES.len()],
+    keypoint_mean: f64,
+}
+
+/// Per image, as `train::stage_detections` does: of the first `candidates` candidates whose
+/// coarse confidence is at least `floor`, the detection of the one `rank` ranks highest (`rank`
+/// gives the ranking score and the detection); without one, the coarse box with confidence 0.
+fn choose(
+    coarse: &[Detection],
+    refined: &[Vec<Candidate>],
+    candidates: usize,
+    floor: f64,
+    rank: impl Fn(&Candidate) -> (f64, Detection),
+) -> Vec<Detection> {
+    coarse
+        .iter()
+        .zip(refined)
+        .map(|(c, cands)| {
+            cands
+                .iter()
+                .take(candidates)
+                .filter(|cand| cand.coarse.confidence >= floor)
+                .map(&rank)
+                .max_by(|a, b| a.0.total_cmp(&b.0))
+                .map_or(
+                    Detection {
+                        confidence: 0.0,
+                        ..*c
+                    },
+                    |(_, d)| d,
+                )
+        })
+        .collect()
+}
+
 /// The refiner's modes compared.
 const MODES: [&str; 4] = [
     "one pass",
@@ -89,13 +129,11 @@ fn main() -> Result<(), String> {
     let det = load_detector(&dir.join(DETECTOR_FILE), &dev).map_err(e)?;
     let refiner = load_refiner(&dir.join(REFINER_FILE), &dev).map_err(e)?;
     let keypoints = load_keypoint_net(&dir.join(KEYPOINTS_FILE), &dev).map_err(e)?;
-    // per image and candidate: the keypoint network's mean confidence on the crop around the
-    // candidate's refined box (as the chain would take it), empty without a candidate
-    let mut kp_conf: Vec<Vec<f64>> = Vec::with_capacity(n);
     let calib = detector_samples(&SceneSampler::calibration(), CALIBRATION_SEED, n, 2);
-    // per image: the coarse best cell, and (coarse candidate, its refinement) of the best three
+    // per image: the coarse best cell, and the best three candidates with their refinements
+    // and keypoint confidences (none without a candidate)
     let mut coarse = Vec::with_capacity(n);
-    let mut refined: Vec<Vec<(Detection, [Detection; MODES.len()])>> = Vec::with_capacity(n);
+    let mut refined: Vec<Vec<Candidate>> = Vec::with_capacity(n);
     for s in &calib {
         let raw = det
             .forward(&nets::batch(&[&s.image], &dev).map_err(e)?)
@@ -108,7 +146,6 @@ fn main() -> Result<(), String> {
             .unwrap_or_default();
         if cands.is_empty() {
             refined.push(Vec::new());
-            kp_conf.push(Vec::new());
             continue;
         }
         // The refiner's full-resolution crops around boxes, as the chain renders them.
@@ -149,11 +186,10 @@ fn main() -> Result<(), String> {
             FLIP_TEST,
         )
         .map_err(e)?;
-        kp_conf.push(
-            kps.iter()
-                .map(|k| k.iter().map(|k| k.confidence).sum::<f64>() / k.len() as f64)
-                .collect(),
-        );
+        let kp_mean: Vec<f64> = kps
+            .iter()
+            .map(|k| k.iter().map(|k| k.confidence).sum::<f64>() / k.len() as f64)
+            .collect();
         // the cascade: the first pass's boxes refined again
         let boxes2: Vec<_> = r[0].iter().map(|d| d.bbox).collect();
         let crops2 = refiner_crops(&boxes2);
@@ -168,13 +204,18 @@ fn main() -> Result<(), String> {
         refined.push(
             cands
                 .into_iter()
+                .zip(kp_mean)
                 .enumerate()
-                .map(|(i, c)| {
+                .map(|(i, (c, keypoint_mean))| {
                     let both = Detection {
                         confidence: (r[0][i].confidence * second[i].confidence).sqrt(),
                         ..second[i]
                     };
-                    (c, [r[0][i], r[1][i], second[i], both])
+                    Candidate {
+                        coarse: c,
+                        refined: [r[0][i], r[1][i], second[i], both],
+                        keypoint_mean,
+                    }
                 })
                 .collect(),
         );
@@ -193,27 +234,17 @@ fn main() -> Result<(), String> {
             for weight in [0.0, 0.3, 0.4, 0.5, 0.6, 0.7] {
                 // as train::stage_detections: the best combined score of the refined
                 // candidates above the floor, the coarse box with confidence 0 without one
-                let dets: Vec<Detection> = coarse
-                    .iter()
-                    .zip(&refined)
-                    .map(|(c, rs)| {
-                        rs.iter()
-                            .take(candidates)
-                            .filter(|(cand, _)| cand.confidence >= floor)
-                            .map(|(cand, r)| {
-                                let r = r[mode];
-                                Detection {
-                                    confidence: stage_score(cand.confidence, r.confidence, weight),
-                                    ..r
-                                }
-                            })
-                            .max_by(|a, b| a.confidence.total_cmp(&b.confidence))
-                            .unwrap_or(Detection {
-                                confidence: 0.0,
-                                ..*c
-                            })
-                    })
-                    .collect();
+                let dets = choose(&coarse, &refined, candidates, floor, |c| {
+                    let r = c.refined[mode];
+                    let score = stage_score(c.coarse.confidence, r.confidence, weight);
+                    (
+                        score,
+                        Detection {
+                            confidence: score,
+                            ..r
+                        },
+                    )
+                });
                 let scored = score_detections(&calib, &dets, [1.0, 8.0]);
                 let (t, m) = best_threshold(&scored);
                 rows.push((MODES[mode], candidates, floor, weight, t, m, scored));
@@ -227,33 +258,12 @@ fn main() -> Result<(), String> {
         for floor in [0.02, 0.05, 0.1] {
             for weight in [0.3, 0.5, 0.7] {
                 for (label, k) in KP_MODES.iter().zip(KP_WEIGHTS) {
-                    let dets: Vec<Detection> = coarse
-                        .iter()
-                        .zip(&refined)
-                        .zip(&kp_conf)
-                        .map(|((c, rs), kc)| {
-                            rs.iter()
-                                .zip(kc)
-                                .take(candidates)
-                                .filter(|((cand, _), _)| cand.confidence >= floor)
-                                .map(|((cand, r), kc)| {
-                                    (
-                                        stage_score(cand.confidence, r[0].confidence, weight),
-                                        r[0],
-                                        kc,
-                                    )
-                                })
-                                .max_by(|a, b| a.0.total_cmp(&b.0))
-                                .map(|(stage, r, kc)| Detection {
-                                    confidence: verified_score(stage, &[*kc], k),
-                                    ..r
-                                })
-                                .unwrap_or(Detection {
-                                    confidence: 0.0,
-                                    ..*c
-                                })
-                        })
-                        .collect();
+                    let dets = choose(&coarse, &refined, candidates, floor, |c| {
+                        let r = c.refined[0];
+                        let stage = stage_score(c.coarse.confidence, r.confidence, weight);
+                        let confidence = verified_score(stage, &[c.keypoint_mean], k);
+                        (stage, Detection { confidence, ..r })
+                    });
                     let scored = score_detections(&calib, &dets, [1.0, 8.0]);
                     let (t, m) = best_threshold(&scored);
                     rows.push((label, candidates, floor, weight, t, m, scored));
@@ -266,30 +276,12 @@ fn main() -> Result<(), String> {
     for candidates in 2..=MAX_CANDIDATES {
         for weight in [0.5, 0.7] {
             for (label, k) in KP_RESCORED.iter().zip(KP_WEIGHTS) {
-                let dets: Vec<Detection> = coarse
-                    .iter()
-                    .zip(&refined)
-                    .zip(&kp_conf)
-                    .map(|((c, rs), kc)| {
-                        rs.iter()
-                            .zip(kc)
-                            .take(candidates)
-                            .filter(|((cand, _), _)| cand.confidence >= CANDIDATE_FLOOR)
-                            .map(|((cand, r), kc)| Detection {
-                                confidence: verified_score(
-                                    stage_score(cand.confidence, r[0].confidence, weight),
-                                    &[*kc],
-                                    k,
-                                ),
-                                ..r[0]
-                            })
-                            .max_by(|a, b| a.confidence.total_cmp(&b.confidence))
-                            .unwrap_or(Detection {
-                                confidence: 0.0,
-                                ..*c
-                            })
-                    })
-                    .collect();
+                let dets = choose(&coarse, &refined, candidates, CANDIDATE_FLOOR, |c| {
+                    let r = c.refined[0];
+                    let stage = stage_score(c.coarse.confidence, r.confidence, weight);
+                    let confidence = verified_score(stage, &[c.keypoint_mean], k);
+                    (confidence, Detection { confidence, ..r })
+                });
                 let scored = score_detections(&calib, &dets, [1.0, 8.0]);
                 let (t, m) = best_threshold(&scored);
                 rows.push((label, candidates, CANDIDATE_FLOOR, weight, t, m, scored));

@@ -1069,36 +1069,30 @@ fn run_train(network: &str, args: &TrainArgs, out: &std::path::Path) -> Result<(
     {
         return Err(format!("train: {flag} is for the keypoints only"));
     }
+    // Each given option is checked on its own by `KeypointEmphasis::validate` (the defaults
+    // are valid), so the error names the flag.
+    let mut set =
+        |flag: &str, apply: &dyn Fn(&mut train::KeypointEmphasis)| -> Result<(), String> {
+            apply(&mut emphasis);
+            emphasis
+                .validate()
+                .map_err(|e| format!("train: {flag}: {e}"))
+        };
     if let Some(w) = hidden_weight {
-        if !(w.is_finite() && w > 0.0) {
-            return Err(format!(
-                "train: --hidden-weight must be a positive number, got {w}"
-            ));
-        }
-        emphasis.hidden_weight = w;
+        set("--hidden-weight", &|e| e.hidden_weight = w)?;
     }
     if let Some(h) = hard_share {
-        if !(0.0..=1.0).contains(&h) {
-            return Err(format!("train: --hard-share must be in [0, 1], got {h}"));
-        }
-        emphasis.hard_share = h;
+        set("--hard-share", &|e| e.hard_share = h)?;
     }
     if let Some(h) = hard_every {
-        emphasis.hard_every = h;
+        set("--hard-every", &|e| e.hard_every = h)?;
     }
     if let Some(f) = focus_share {
-        if !(0.0..=1.0).contains(&f) {
-            return Err(format!("train: --focus-share must be in [0, 1], got {f}"));
-        }
-        emphasis.focus_share = f;
+        set("--focus-share", &|e| e.focus_share = f)?;
     }
     if let Some(d) = ema {
-        if !(0.0..1.0).contains(&d) {
-            return Err(format!("train: --ema must be in [0, 1), got {d}"));
-        }
-        emphasis.ema_decay = d;
+        set("--ema", &|e| e.ema_decay = d)?;
     }
-    emphasis.validate().map_err(|e| format!("train: {e}"))?;
     if let Some(f) = far {
         if network == "keypoints" {
             return Err("train: --far is for the detector and the refiner only".into());

@@ -49,3 +49,26 @@ fn scenario_files_parse() {
     }
     assert!(n >= 4);
 }
+
+#[test]
+fn a_governor_braking_harder_than_the_base_or_invalid_is_refused() {
+    use robot::control::governor::GovernorConfig;
+    let scenario = Scenario::from_toml(SHORT).unwrap();
+    let mut config = SimConfig::default();
+    config.planner.governor = Some(GovernorConfig {
+        decel: 2.0 * config.base.a_max,
+        ..GovernorConfig::default()
+    });
+    let err = Simulation::new(&scenario, config, 7)
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("acceleration limit"), "{err}");
+    config.planner.governor = Some(GovernorConfig {
+        margin: f64::NAN,
+        ..GovernorConfig::default()
+    });
+    let err = Simulation::new(&scenario, config, 7)
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("governor settings"), "{err}");
+}

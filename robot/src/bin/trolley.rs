@@ -59,6 +59,9 @@ enum Command {
         /// One real-time iteration per step instead of the iteration-capped SQP.
         #[arg(long)]
         rti: bool,
+        /// Apply the NMPC's commands as they are, without the braking-distance speed governor.
+        #[arg(long)]
+        no_governor: bool,
         /// Robot pose and obstacles from `truth` (noisy ground truth) or `amcl` (AMCL on the
         /// surveyed map, tracked obstacles from the simulated laser).
         #[arg(long, default_value = "truth")]
@@ -87,6 +90,9 @@ enum Command {
         /// One real-time iteration per step instead of the iteration-capped SQP.
         #[arg(long)]
         rti: bool,
+        /// Apply the NMPC's commands as they are, without the braking-distance speed governor.
+        #[arg(long)]
+        no_governor: bool,
         /// Robot pose and obstacles from `truth` or `amcl` (see `sim`).
         #[arg(long, default_value = "truth")]
         localization: String,
@@ -281,6 +287,7 @@ fn main() -> ExitCode {
         seed: 1,
         out: None,
         rti: false,
+        no_governor: false,
         localization: "truth".to_owned(),
         global_start: false,
         method: "cbf".to_owned(),
@@ -302,13 +309,14 @@ fn run(command: Command) -> Result<(), String> {
             seed,
             out,
             rti,
+            no_governor,
             localization,
             global_start,
             method,
             keypoints,
         } => {
-            let mut config =
-                Method::parse(&method)?.configure(sim_config(rti, &localization, &keypoints)?);
+            let config = sim_config(rti, no_governor, &localization, &keypoints)?;
+            let mut config = Method::parse(&method)?.configure(config);
             config.estimation.global_start = global_start;
             run_sim(&scenario, seed, out.as_deref(), config)
         }
@@ -321,6 +329,7 @@ fn run(command: Command) -> Result<(), String> {
             seeds,
             json,
             rti,
+            no_governor,
             localization,
             baselines,
             method,
@@ -334,7 +343,7 @@ fn run(command: Command) -> Result<(), String> {
             run_batch(
                 &seeds,
                 json.as_deref(),
-                sim_config(rti, &localization, &keypoints)?,
+                sim_config(rti, no_governor, &localization, &keypoints)?,
                 &methods,
             )
         }
@@ -1193,13 +1202,21 @@ fn run_train(network: &str, args: &TrainArgs, out: &std::path::Path) -> Result<(
     Ok(())
 }
 
-fn sim_config(rti: bool, localization: &str, keypoints: &str) -> Result<SimConfig, String> {
+fn sim_config(
+    rti: bool,
+    no_governor: bool,
+    localization: &str,
+    keypoints: &str,
+) -> Result<SimConfig, String> {
     let mut config = SimConfig {
         keypoints: keypoints.parse()?,
         ..SimConfig::default()
     };
     if rti {
         config.planner.mode = robot::control::planner::SolveMode::Rti;
+    }
+    if no_governor {
+        config.planner.governor = None;
     }
     config.localization_mode = match localization {
         "truth" => LocalizationMode::Truth,

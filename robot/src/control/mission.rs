@@ -217,6 +217,8 @@ pub struct MissionInput<'a> {
     pub pose: PlanarPose,
     /// Measured forward speed (m/s).
     pub speed: f64,
+    /// Measured turn rate (rad/s).
+    pub turn_rate: f64,
     /// Camera estimate of the trolley (world), if any.
     pub camera: Option<PlanarPose>,
     /// LiDAR estimate of the trolley (world) with the edges seen, if any.
@@ -435,6 +437,7 @@ impl Mission {
         let plan = self.planner.plan(&PlanRequest {
             stage,
             x0: [input.pose.x, input.pose.y, input.pose.theta],
+            velocity: [input.speed, input.turn_rate],
             goal: [goal.x, goal.y, goal.theta],
             obstacles: input.obstacles,
             target,
@@ -712,6 +715,7 @@ mod tests {
             t,
             pose,
             speed: 0.0,
+            turn_rate: 0.0,
             camera,
             lidar: None,
             fork: ForkReport::default(),

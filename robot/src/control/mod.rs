@@ -2,6 +2,7 @@
 //! NMPC planner and the visual-servoing baseline.
 
 pub mod fork;
+pub mod governor;
 pub mod mission;
 pub mod planner;
 pub mod servo;

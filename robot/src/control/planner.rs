@@ -3,6 +3,9 @@
 //! constraint), calls the solver (full SQP from the shifted previous solution, or one real-time
 //! iteration), and returns the first control, or a safe braking command when the solver fails.
 //!
+//! The first control then passes the braking-distance [`governor`](super::governor), which caps
+//! its speed where the base could not stop short of a static obstacle.
+//!
 //! Obstacles are given with their own radius; the planner adds the robot's radius and a margin
 //! (the return problem adds its two-disc footprint itself). Headings are unwrapped so that the
 //! goal heading is the one nearest to the robot's.
@@ -16,6 +19,7 @@ use runtime::sqp::{
 };
 use serde::Serialize;
 
+use super::governor::{FootprintDisc, GovernorConfig, govern};
 use crate::perception::model::wrap_angle;
 
 /// Radius of the robot's footprint disc (m), as in the return problem.
@@ -97,6 +101,8 @@ pub struct PlannerConfig {
     /// iteration limit: a cold start from standing still is feasible, but ten iterations may
     /// not bring it back to feasibility, and the same cold solve would fail again.
     pub retry_iterations_factor: u32,
+    /// The braking-distance speed governor applied to every command (`None`: off).
+    pub governor: Option<GovernorConfig>,
 }
 
 impl Default for PlannerConfig {
@@ -124,6 +130,7 @@ impl Default for PlannerConfig {
             // off by default: 0.05 gave 45/50 done but one run touched a person (seeds 1..50)
             max_violation_first_step_checked: 1e-3,
             retry_iterations_factor: 5,
+            governor: Some(GovernorConfig::default()),
         }
     }
 }
@@ -135,6 +142,8 @@ pub struct PlanRequest<'a> {
     pub stage: PlanStage,
     /// Robot pose `(x, y, heading)`.
     pub x0: [f64; 3],
+    /// Measured forward speed (m/s) and turn rate (rad/s) of the base, for the governor.
+    pub velocity: [f64; 2],
     /// Goal pose.
     pub goal: [f64; 3],
     /// Obstacles and people.
@@ -152,6 +161,8 @@ pub struct Plan {
     pub status: SolveOutcome,
     /// Whether the safe braking command replaced the solver's.
     pub fallback: bool,
+    /// Whether the governor capped the solver's forward speed.
+    pub speed_capped: bool,
     /// Wall time of the solve (s).
     pub solve_time: f64,
     /// SQP iterations.
@@ -217,7 +228,10 @@ impl Planner {
     ///
     /// # Errors
     /// The solver settings are invalid.
-    pub fn new(config: PlannerConfig) -> Result<Self, SqpError> {
+    pub fn new(config: PlannerConfig) -> Result<Self, PlannerError> {
+        if config.governor.is_some_and(|g| !g.is_valid()) {
+            return Err(PlannerError::Governor);
+        }
         let s = config.sqp;
         let solvers = match config.constraints {
             Constraints::Cbf => Solvers::Cbf {
@@ -386,10 +400,22 @@ impl Planner {
         if usable {
             self.failures = 0;
             self.last = Some(request.stage);
+            let (cmd, speed_capped) = match &config.governor {
+                Some(g) => govern(
+                    g,
+                    &x0,
+                    request.velocity,
+                    cmd,
+                    footprint(request.stage),
+                    request.obstacles,
+                ),
+                None => (cmd, false),
+            };
             Plan {
                 cmd,
                 status: outcome,
                 fallback: false,
+                speed_capped,
                 solve_time: time,
                 iterations,
                 fov_slack: slack,
@@ -403,6 +429,7 @@ impl Planner {
                 cmd: [0.0, 0.0],
                 status: SolveOutcome::Failed,
                 fallback: true,
+                speed_capped: false,
                 solve_time: time,
                 iterations,
                 fov_slack: 0.0,
@@ -457,6 +484,44 @@ pub fn first_step_safe(
             h(&x1) >= (1.0 - rate) * h(x0) - 1e-9
         })
     })
+}
+
+/// A planner set-up error.
+#[derive(Debug, thiserror::Error)]
+pub enum PlannerError {
+    /// The solver settings are invalid.
+    #[error("solver settings: {0}")]
+    Solver(SqpError),
+    /// The governor settings are invalid.
+    #[error(
+        "governor settings: the deceleration and the period must be positive and finite, the margin finite and non-negative"
+    )]
+    Governor,
+}
+
+impl From<SqpError> for PlannerError {
+    fn from(e: SqpError) -> Self {
+        Self::Solver(e)
+    }
+}
+
+/// The footprint of `stage` as the governor checks it: the robot's disc, and the carried
+/// trolley's on the way back.
+fn footprint(stage: PlanStage) -> &'static [FootprintDisc] {
+    const ROBOT: FootprintDisc = FootprintDisc {
+        offset: 0.0,
+        radius: ROBOT_RADIUS,
+    };
+    match stage {
+        PlanStage::Approach | PlanStage::Dock => &[ROBOT],
+        PlanStage::Return => &[
+            ROBOT,
+            FootprintDisc {
+                offset: CARRIED_TROLLEY_OFFSET,
+                radius: CARRIED_TROLLEY_RADIUS,
+            },
+        ],
+    }
 }
 
 /// A solver made in its own stack frame and moved to the heap: the solvers are a few hundred
@@ -515,6 +580,7 @@ mod tests {
         PlanRequest {
             stage: PlanStage::Approach,
             x0: [0.0, 0.0, 0.0],
+            velocity: [0.0, 0.0],
             goal: [3.0, 0.0, 0.0],
             obstacles,
             target: [0.0, 0.0],
@@ -585,6 +651,42 @@ mod tests {
                 "{stage:?} drives towards the goal: {plan:?}"
             );
         }
+    }
+
+    #[test]
+    fn the_governor_scales_a_command_the_base_could_not_brake_from() {
+        // 0.45 m ahead: braking from 1 m/s takes 0.5 m
+        let post = [ObstacleDisc {
+            centre: [0.9, 0.0],
+            radius: 0.1,
+            velocity: [0.0, 0.0],
+        }];
+        let mut moving = request(&post);
+        moving.velocity = [1.0, 0.0];
+        let mut planner = Planner::new(PlannerConfig::default()).unwrap();
+        let governed = planner.plan(&moving);
+        assert!(governed.speed_capped && !governed.fallback, "{governed:?}");
+        // no command stops the base 5 cm short, so it brakes as hard as it can
+        assert_eq!(governed.cmd[0], 0.0, "{governed:?}");
+        let mut free = Planner::new(PlannerConfig {
+            governor: None,
+            ..PlannerConfig::default()
+        })
+        .unwrap();
+        let ungoverned = free.plan(&moving);
+        assert!(!ungoverned.speed_capped);
+        assert!(
+            ungoverned.cmd[0] > governed.cmd[0],
+            "{ungoverned:?} {governed:?}"
+        );
+        let bad = PlannerConfig {
+            governor: Some(GovernorConfig {
+                decel: -1.0,
+                ..GovernorConfig::default()
+            }),
+            ..PlannerConfig::default()
+        };
+        assert!(matches!(Planner::new(bad), Err(PlannerError::Governor)));
     }
 
     #[test]

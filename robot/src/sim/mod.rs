@@ -246,6 +246,14 @@ impl Simulation {
         let world = scenario.world();
         let start = PlanarPose::new(scenario.robot[0], scenario.robot[1], scenario.robot[2]);
         let s = |k: u64| seed.wrapping_mul(0x9e37_79b9_7f4a_7c15).wrapping_add(k);
+        if let Some(g) = config.planner.governor
+            && (g.decel > config.base.a_max || g.angular_decel > config.base.alpha_max)
+        {
+            return Err(SimError::Settings(format!(
+                "the governor brakes at {} m/s^2 and {} rad/s^2, more than the base's acceleration limits {} and {}",
+                g.decel, g.angular_decel, config.base.a_max, config.base.alpha_max
+            )));
+        }
         let planner = Planner::new(config.planner).map_err(|e| SimError::Solver(e.to_string()))?;
         let mut rng = ChaCha8Rng::seed_from_u64(s(6));
         // the trolley's reported location: about a metre off
@@ -610,6 +618,7 @@ impl Simulation {
             t,
             pose: loc,
             speed: self.base.v,
+            turn_rate: self.base.w,
             camera,
             lidar,
             fork: self.fork_report,
@@ -619,6 +628,13 @@ impl Simulation {
         let out = self.mission.step(&input);
         if let Some(plan) = out.plan {
             self.solve_times.push(plan.solve_time);
+            if plan.speed_capped {
+                *self
+                    .metrics
+                    .events
+                    .entry("SpeedCapped".to_owned())
+                    .or_default() += 1;
+            }
             *self
                 .metrics
                 .solver_status

@@ -92,6 +92,18 @@ fn bench(c: &mut Criterion) {
         c.bench_function("refiner", |b| {
             b.iter(|| chain.refine(std::hint::black_box(&crops), &boxes).is_ok())
         });
+        // what more candidates would cost: the first crop repeated, refined as one batch
+        for n in [2usize, 3] {
+            let many: Vec<&Image> = std::iter::repeat_n(crops[0], n).collect();
+            let many_boxes = vec![boxes[0]; n];
+            c.bench_function(&format!("refiner, batch of {n}"), |b| {
+                b.iter(|| {
+                    chain
+                        .refine(std::hint::black_box(&many), &many_boxes)
+                        .is_ok()
+                })
+            });
+        }
     }
     c.bench_function("detector", |b| {
         b.iter(|| chain.detect(std::hint::black_box(&small)).is_ok())

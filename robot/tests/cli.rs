@@ -153,6 +153,12 @@ fn bad_options_are_rejected() {
             ("refiner", "--refine-crop", "40"),
             ("detector", "--refine-crop", "64"),
             ("keypoints", "--refine-crop", "64"),
+            ("detector", "--rank-weight", "-1"),
+            ("detector", "--rank-weight", "NaN"),
+            ("detector", "--off-share", "1.5"),
+            ("detector", "--off-share", "NaN"),
+            ("refiner", "--rank-weight", "1"),
+            ("keypoints", "--off-share", "0.25"),
         ] {
             let out = trolley()
                 .args([
@@ -184,15 +190,20 @@ fn bad_options_are_rejected() {
             .unwrap();
         assert!(!out.status.success());
         assert!(String::from_utf8_lossy(&out.stderr).contains("--refine-crop"));
-        // a switch of the detector alone
-        for net in ["refiner", "keypoints"] {
+        // switches of the detector alone
+        for (net, flag) in [
+            ("refiner", "--keep-best"),
+            ("keypoints", "--keep-best"),
+            ("refiner", "--save-checkpoints"),
+            ("keypoints", "--save-checkpoints"),
+        ] {
             let out = trolley()
-                .args(["train", net, "--keep-best", "--out", "no/such/dir"])
+                .args(["train", net, flag, "--out", "no/such/dir"])
                 .output()
                 .unwrap();
-            assert!(!out.status.success(), "{net} --keep-best");
+            assert!(!out.status.success(), "{net} {flag}");
             let err = String::from_utf8_lossy(&out.stderr);
-            assert!(err.contains("--keep-best"), "{net} --keep-best: {err}");
+            assert!(err.contains(flag), "{net} {flag}: {err}");
         }
     }
     let out = trolley().args(["no-such-command"]).output().unwrap();

@@ -256,6 +256,18 @@ enum Command {
         /// fine-tune keeps the side of its --init weights).
         #[arg(long)]
         refine_crop: Option<usize>,
+        /// Detector only: weight of the ranking term (the trolley's own cell above the most
+        /// confident cell away from it by a margin; default 0, off).
+        #[arg(long)]
+        rank_weight: Option<f64>,
+        /// Detector only: share of every batch drawn from the training images whose best
+        /// cell lies off the trolley (IoU < 0.3), refreshed at every validation (default 0).
+        #[arg(long)]
+        off_share: Option<f64>,
+        /// Detector only: also save every validated checkpoint as
+        /// `detector-step{N}.safetensors` beside the output.
+        #[arg(long)]
+        save_checkpoints: bool,
         /// Write `detector.safetensors` / `refiner.safetensors` / `keypoints.safetensors` here.
         #[arg(long, default_value = "robot/weights")]
         out: PathBuf,
@@ -497,6 +509,9 @@ fn run(command: Command) -> Result<(), String> {
             far,
             keep_best,
             refine_crop,
+            rank_weight,
+            off_share,
+            save_checkpoints,
             out,
         } => run_train(
             &network,
@@ -517,6 +532,9 @@ fn run(command: Command) -> Result<(), String> {
                 far,
                 keep_best,
                 refine_crop,
+                rank_weight,
+                off_share,
+                save_checkpoints,
             },
             &out,
         ),
@@ -1002,6 +1020,9 @@ struct TrainArgs {
     far: Option<usize>,
     keep_best: bool,
     refine_crop: Option<usize>,
+    rank_weight: Option<f64>,
+    off_share: Option<f64>,
+    save_checkpoints: bool,
 }
 
 #[cfg(feature = "learned")]
@@ -1023,6 +1044,9 @@ fn run_train(network: &str, args: &TrainArgs, out: &std::path::Path) -> Result<(
         far,
         keep_best,
         refine_crop,
+        rank_weight,
+        off_share,
+        save_checkpoints,
     } = *args;
     use robot::perception::learned::{DETECTOR_FILE, KEYPOINTS_FILE, REFINER_FILE, train};
     let mut cfg = match network {
@@ -1123,6 +1147,31 @@ fn run_train(network: &str, args: &TrainArgs, out: &std::path::Path) -> Result<(
         }
         cfg.keep_best = true;
     }
+    let detector_options = [
+        ("--rank-weight", rank_weight.is_some()),
+        ("--off-share", off_share.is_some()),
+        ("--save-checkpoints", save_checkpoints),
+    ];
+    if network != "detector"
+        && let Some((flag, _)) = detector_options.iter().find(|(_, given)| *given)
+    {
+        return Err(format!("train: {flag} is for the detector only"));
+    }
+    if let Some(w) = rank_weight {
+        if !(w.is_finite() && w >= 0.0) {
+            return Err(format!(
+                "train: --rank-weight must be a number of at least 0, got {w}"
+            ));
+        }
+        cfg.rank_weight = w;
+    }
+    if let Some(f) = off_share {
+        if !(0.0..=1.0).contains(&f) {
+            return Err(format!("train: --off-share must be in [0, 1], got {f}"));
+        }
+        cfg.off_share = f;
+    }
+    cfg.save_checkpoints = save_checkpoints;
     if cfg.steps == 0 || cfg.samples == 0 || cfg.batch == 0 {
         return Err("train: --steps, --samples and --batch must be positive".into());
     }

@@ -313,6 +313,18 @@ pub struct TrainConfig {
     /// Refiner: the crop side of a refiner trained from scratch (one of [`REFINE_SIZES`];
     /// [`REFINE_SIZE`], 48, before round six); a fine-tune keeps its initial weights' side.
     pub refine_crop: usize,
+    /// Detector: weight of the ranking term of the loss (see [`RANK_MARGIN`]): on an image
+    /// with a trolley the responsible cell's objectness logit should exceed the most
+    /// confident cell's away from it by the margin (0, off, before round seven).
+    pub rank_weight: f64,
+    /// Detector: share of every batch drawn from the training images whose best cell lies off
+    /// the trolley ([`off_trolley_examples`]), refreshed at every validation (0 before round
+    /// seven); the rest as before (every second image a hard example).
+    pub off_share: f64,
+    /// Detector: also save every validated checkpoint beside the output
+    /// (`detector-step{N}.safetensors`), for a choice by the whole detection stage
+    /// (`calibrate_stage`).
+    pub save_checkpoints: bool,
 }
 
 impl TrainConfig {
@@ -330,6 +342,9 @@ impl TrainConfig {
             far: 0,
             keep_best: false,
             refine_crop: REFINE_SIZE,
+            rank_weight: 0.0,
+            off_share: 0.0,
+            save_checkpoints: false,
         }
     }
 
@@ -347,6 +362,9 @@ impl TrainConfig {
             far: 0,
             keep_best: false,
             refine_crop: REFINE_SIZE,
+            rank_weight: 0.0,
+            off_share: 0.0,
+            save_checkpoints: false,
         }
     }
 
@@ -364,6 +382,9 @@ impl TrainConfig {
             far: 0,
             keep_best: false,
             refine_crop: REFINE_SIZE,
+            rank_weight: 0.0,
+            off_share: 0.0,
+            save_checkpoints: false,
         }
     }
 }
@@ -946,31 +967,89 @@ pub fn hard_examples(
     samples: &[DetectorSample],
     threshold: f64,
 ) -> Result<Vec<usize>, LearnedError> {
-    let device = Device::Cpu;
-    let mut hard = Vec::new();
-    for (c, chunk) in samples.chunks(32).enumerate() {
-        let imgs: Vec<&Image> = chunk.iter().map(|s| &s.image).collect();
-        let dets = decode_detections(&net.forward(&nets::batch(&imgs, &device)?)?)?;
-        for (i, (s, d)) in chunk.iter().zip(&dets).enumerate() {
-            let wrong = match s.bbox {
-                Some(b) => d.confidence < threshold || iou(&b, &d.bbox) < 0.5,
-                None => d.confidence >= threshold,
-            };
-            if wrong {
-                hard.push(32 * c + i);
+    Ok(mine_examples(net, samples, threshold)?.0)
+}
+
+/// Below this IoU with the true box the detector's best cell lies off the trolley: the
+/// refiner, which corrects the box of the candidate it is given, cannot recover it.
+pub const OFF_TROLLEY_IOU: f64 = 0.3;
+
+/// The margin (objectness logits) by which the ranking term wants the responsible cell above
+/// the most confident cell away from the trolley ([`TrainConfig::rank_weight`]).
+pub const RANK_MARGIN: f64 = 1.0;
+
+/// The indices of the samples with a trolley on which `net`'s best cell lies off it (IoU with
+/// the true box below [`OFF_TROLLEY_IOU`], whatever its confidence).
+///
+/// # Errors
+/// A tensor error.
+pub fn off_trolley_examples(
+    net: &DetectorNet,
+    samples: &[DetectorSample],
+) -> Result<Vec<usize>, LearnedError> {
+    Ok(mine_examples(net, samples, 0.5)?.1)
+}
+
+/// [`hard_examples`] at `threshold` and [`off_trolley_examples`], in one pass.
+fn mine_examples(
+    net: &DetectorNet,
+    samples: &[DetectorSample],
+    threshold: f64,
+) -> Result<(Vec<usize>, Vec<usize>), LearnedError> {
+    let (mut hard, mut off) = (Vec::new(), Vec::new());
+    for (i, (s, d)) in samples
+        .iter()
+        .zip(coarse_detections(net, samples)?)
+        .enumerate()
+    {
+        let wrong = match s.bbox {
+            Some(b) => {
+                let q = iou(&b, &d.bbox);
+                if q < OFF_TROLLEY_IOU {
+                    off.push(i);
+                }
+                d.confidence < threshold || q < 0.5
             }
+            None => d.confidence >= threshold,
+        };
+        if wrong {
+            hard.push(i);
         }
     }
-    Ok(hard)
+    Ok((hard, off))
+}
+
+/// The share of the samples with a trolley at `range` on which `net`'s best cell lies on it
+/// (IoU with the true box at least [`OFF_TROLLEY_IOU`]), whatever its confidence: what the
+/// refiner can start from.
+///
+/// # Errors
+/// A tensor error.
+pub fn on_trolley_share(
+    net: &DetectorNet,
+    samples: &[DetectorSample],
+    range: [f64; 2],
+) -> Result<f64, LearnedError> {
+    let scored = score_detector(net, samples, range)?;
+    let (on, all) = scored
+        .iter()
+        .filter_map(|(_, q)| *q)
+        .fold((0usize, 0usize), |(on, all), q| {
+            (on + usize::from(q >= OFF_TROLLEY_IOU), all + 1)
+        });
+    Ok(on as f64 / all.max(1) as f64)
 }
 
 /// The detector's training batch: images (augmented), objectness targets and weights, the box
 /// targets and the one-hot of the responsible cell. Every second image is drawn from `hard`
 /// (indices into `samples`, see [`hard_examples`]) when it is not empty, the others from all
-/// of `samples`.
+/// of `samples`; with `off` (see [`off_trolley_examples`]) not empty, each image is drawn
+/// from it instead with probability `off_share`.
 fn detector_batch(
     samples: &[DetectorSample],
     hard: &[usize],
+    off: &[usize],
+    off_share: f64,
     rng: &mut ChaCha8Rng,
     batch: usize,
     device: &Device,
@@ -984,9 +1063,21 @@ fn detector_batch(
     let mut onehot = vec![0f32; batch * cells];
     let mut target = vec![0f32; batch * 4];
     for b in 0..batch {
-        let i = match hard.get(rng.random_range(0..hard.len().max(1))) {
-            Some(&i) if b % 2 == 1 && i < samples.len() => i,
-            _ => rng.random_range(0..samples.len()),
+        // (no draw without off-trolley examples: the batches of rounds one to six)
+        let from_off = off_share > 0.0 && !off.is_empty() && rng.random::<f64>() < off_share;
+        let drawn = if from_off {
+            off.get(rng.random_range(0..off.len()))
+                .copied()
+                .filter(|&i| i < samples.len())
+        } else {
+            None
+        };
+        let i = match drawn {
+            Some(i) => i,
+            None => match hard.get(rng.random_range(0..hard.len().max(1))) {
+                Some(&i) if b % 2 == 1 && i < samples.len() => i,
+                _ => rng.random_range(0..samples.len()),
+            },
         };
         let s = &samples[i];
         let flip = rng.random::<bool>();
@@ -1046,7 +1137,11 @@ fn detector_batch(
     ])
 }
 
-fn detector_loss(net: &DetectorNet, t: &[Tensor; 5]) -> candle_core::Result<Tensor> {
+fn detector_loss(
+    net: &DetectorNet,
+    t: &[Tensor; 5],
+    rank_weight: f64,
+) -> candle_core::Result<Tensor> {
     let [x, obj, weight, onehot, target] = t;
     let out = net.forward(x)?.flatten_from(2)?; // [B, 5, cells]
     let logit = out.narrow(1, 0, 1)?.squeeze(1)?;
@@ -1064,9 +1159,36 @@ fn detector_loss(net: &DetectorNet, t: &[Tensor; 5]) -> candle_core::Result<Tens
     // the confidence is the best cell's: push the most confident cell away from the trolley
     // (every cell of an empty image) below zero
     let far = obj.lt(0.05)?.to_dtype(DType::F32)?;
-    let hardest = (logit + ((far - 1.0)? * 1e4)?)?.max(D::Minus1)?;
-    let hard_bce = (hardest.relu()? + (hardest.abs()?.neg()?.exp()? + 1.0)?.log()?)?;
-    obj_loss + reg_loss + hard_bce.mean_all()?
+    let hardest = (&logit + ((far - 1.0)? * 1e4)?)?.max(D::Minus1)?;
+    let hard_bce = softplus(&hardest)?;
+    let loss = (obj_loss + reg_loss + hard_bce.mean_all()?)?;
+    if rank_weight <= 0.0 {
+        return Ok(loss);
+    }
+    // the ranking term: on an image with a trolley the best cell should be the responsible
+    // one, so its logit should exceed the most confident cell's away from the trolley by
+    // the margin
+    loss + (rank_loss(&logit, obj, onehot)? * rank_weight)?
+}
+
+/// The ranking term of the detector's loss: over the images with a trolley (`onehot`
+/// `[B, 1, cells]` marks its responsible cell), the mean of `softplus(hardest - own +
+/// RANK_MARGIN)`, `own` the responsible cell's objectness logit (`logit` `[B, cells]`) and
+/// `hardest` the largest logit of the cells away from the trolley (objectness target `obj`
+/// below 0.05); 0 without a trolley in the batch.
+fn rank_loss(logit: &Tensor, obj: &Tensor, onehot: &Tensor) -> candle_core::Result<Tensor> {
+    let far = obj.lt(0.05)?.to_dtype(DType::F32)?;
+    let hardest = (logit + ((far - 1.0)? * 1e4)?)?.max(D::Minus1)?; // [B]
+    let onehot = onehot.squeeze(1)?; // [B, cells]
+    let has = onehot.sum(D::Minus1)?; // [B]
+    let own = (logit * &onehot)?.sum(D::Minus1)?; // [B]
+    let rank = (softplus(&((hardest - own)? + RANK_MARGIN)?)? * &has)?;
+    rank.sum_all()?.div(&has.sum_all()?.maximum(1.0)?)
+}
+
+/// `ln(1 + e^x)`, computed stably.
+fn softplus(x: &Tensor) -> candle_core::Result<Tensor> {
+    x.relu()? + (x.abs()?.neg()?.exp()? + 1.0)?.log()?
 }
 
 /// The detection threshold that best separates images with a trolley at `range` (detected with
@@ -1227,10 +1349,10 @@ pub fn train_detector(
     let mut threshold = 0.5;
     // hard-example mining: half of every batch from the training images the current network
     // gets wrong, refreshed at every validation (from the start when fine-tuning)
-    let mut hard = if init.is_some() {
-        hard_examples(&net, &train, super::DETECTION_THRESHOLD)?
+    let (mut hard, mut off) = if init.is_some() {
+        mine_examples(&net, &train, super::DETECTION_THRESHOLD)?
     } else {
-        Vec::new()
+        (Vec::new(), Vec::new())
     };
     // with keep_best the checkpoint kept is the one (of the validations, and the initial
     // weights when fine-tuning) with the best recall minus false-positive rate on the
@@ -1247,27 +1369,74 @@ pub fn train_detector(
         ));
         save(&varmap, out)?;
     }
-    monitor.message(&format!("{} hard examples of {}", hard.len(), train.len()));
+    let mined = |hard: &[usize], off: &[usize]| {
+        format!(
+            "{} hard examples, {} with the best cell off the trolley, of {}",
+            hard.len(),
+            off.len(),
+            train.len()
+        )
+    };
+    monitor.message(&mined(&hard, &off));
+    if init.is_some() && (cfg.rank_weight > 0.0 || cfg.off_share > 0.0) {
+        monitor.message(&format!(
+            "initial: best cell on the trolley (IoU >= {OFF_TROLLEY_IOU}) for {:.3} of the calibration trolleys",
+            on_trolley_share(&net, &calib, [1.0, 8.0])?
+        ));
+    }
     let t_start = std::time::Instant::now();
     for step in 0..cfg.steps {
-        let t = detector_batch(&train, &hard, &mut rng, cfg.batch, &device)?;
-        let loss = detector_loss(&net, &t)?;
+        let t = detector_batch(
+            &train,
+            &hard,
+            &off,
+            cfg.off_share,
+            &mut rng,
+            cfg.batch,
+            &device,
+        )?;
+        let loss = detector_loss(&net, &t, cfg.rank_weight)?;
         optimizer_step(cfg, &mut opt, monitor, step, t_start, &loss)?;
         if validation_due(cfg, step) {
             let (t, c) = calibrate_threshold(&net, &calib, [1.0, 8.0])?;
             let m = evaluate_detector(&net, &val, [1.0, 8.0], t)?;
             let kept = !cfg.keep_best || c.recall - c.false_positive_rate > best;
             report_calibrated(monitor, step + 1, t, &c, "", &m, kept && cfg.keep_best);
+            if cfg.rank_weight > 0.0 || cfg.off_share > 0.0 {
+                monitor.message(&format!(
+                    "step {}: best cell on the trolley for {:.3} of the calibration trolleys",
+                    step + 1,
+                    on_trolley_share(&net, &calib, [1.0, 8.0])?
+                ));
+            }
             if kept {
                 best = c.recall - c.false_positive_rate;
                 (threshold, metrics) = (t, m);
                 save(&varmap, out)?;
             }
-            hard = hard_examples(&net, &train, t)?;
-            monitor.message(&format!("{} hard examples of {}", hard.len(), train.len()));
+            if cfg.save_checkpoints {
+                save(&varmap, &checkpoint_path(out, step + 1))?;
+            }
+            (hard, off) = mine_examples(&net, &train, t)?;
+            monitor.message(&mined(&hard, &off));
         }
     }
     Ok((threshold, metrics))
+}
+
+/// Where [`TrainConfig::save_checkpoints`] saves the checkpoint of `step` beside `out`:
+/// `out`'s stem, `-step{step}`, its extension (`detector.safetensors` →
+/// `detector-step400.safetensors`).
+#[must_use]
+pub fn checkpoint_path(out: &std::path::Path, step: usize) -> std::path::PathBuf {
+    let stem = out
+        .file_stem()
+        .map_or_else(|| "weights".into(), |s| s.to_string_lossy().into_owned());
+    let name = match out.extension() {
+        Some(e) => format!("{stem}-step{step}.{}", e.to_string_lossy()),
+        None => format!("{stem}-step{step}"),
+    };
+    out.with_file_name(name)
 }
 
 /// What the keypoint network's training emphasises and whether it averages the weights (all
@@ -2390,6 +2559,150 @@ mod tests {
             .collect();
         expected.extend([2, 3]);
         assert_eq!(hard_examples(&net, &set, 0.0).unwrap(), expected);
+    }
+
+    #[test]
+    fn off_trolley_examples_are_the_trolleys_whose_best_cell_misses_them() {
+        let varmap = VarMap::new();
+        let net =
+            DetectorNet::new(&VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu)).unwrap();
+        let mut set = detector_samples(
+            &SceneSampler {
+                empty_rate: 0.0,
+                ..SceneSampler::default()
+            },
+            11,
+            4,
+            1,
+        );
+        set.extend(detector_samples(
+            &SceneSampler {
+                empty_rate: 1.0,
+                ..SceneSampler::default()
+            },
+            11,
+            2,
+            1,
+        ));
+        let dets = coarse_detections(&net, &set).unwrap();
+        let expected: Vec<usize> = (0..4)
+            .filter(|&i| iou(&set[i].bbox.unwrap(), &dets[i].bbox) < OFF_TROLLEY_IOU)
+            .collect();
+        let off = off_trolley_examples(&net, &set).unwrap();
+        assert_eq!(off, expected);
+        // never an empty image, and every one of them is also a hard example at any threshold
+        assert!(off.iter().all(|&i| i < 4));
+        for t in [0.0, 0.5, 1.01] {
+            let hard = hard_examples(&net, &set, t).unwrap();
+            assert!(off.iter().all(|i| hard.contains(i)), "{off:?} {hard:?}");
+        }
+        // the share on the trolley is the complement, over the trolleys at the range
+        let share = on_trolley_share(&net, &set, [0.0, 100.0]).unwrap();
+        assert!(
+            (share - (4 - off.len()) as f64 / 4.0).abs() < 1e-12,
+            "{share}"
+        );
+    }
+
+    #[test]
+    fn the_ranking_term_asks_the_trolleys_cell_to_outrank_the_cells_away_from_it() {
+        let cells = GRID_W * GRID_H;
+        let dev = Device::Cpu;
+        // image 0 with a trolley at cell 10 (its neighbour 11 near it), image 1 empty
+        let mut obj = vec![0f32; 2 * cells];
+        let mut onehot = vec![0f32; 2 * cells];
+        obj[10] = 1.0;
+        obj[11] = 0.5;
+        onehot[10] = 1.0;
+        let obj = Tensor::from_vec(obj, (2, cells), &dev).unwrap();
+        let onehot = Tensor::from_vec(onehot, (2, 1, cells), &dev).unwrap();
+        let loss = |own: f32, near: f32, away: f32, empty: f32| {
+            let mut l = vec![-5f32; 2 * cells];
+            l[10] = own;
+            l[11] = near;
+            l[100] = away;
+            l[cells + 7] = empty;
+            let l = Tensor::from_vec(l, (2, cells), &dev).unwrap();
+            f64::from(
+                rank_loss(&l, &obj, &onehot)
+                    .unwrap()
+                    .to_scalar::<f32>()
+                    .unwrap(),
+            )
+        };
+        let softplus = |x: f64| x.exp().ln_1p();
+        // the trolley's cell far above the best cell away from it: almost no loss
+        assert!(loss(12.0, 0.0, -2.0, 0.0) < 1e-4);
+        // a cell away from it on top: the loss of the logit gap plus the margin
+        let l = loss(0.0, 0.0, 2.0, 0.0);
+        assert!((l - softplus(2.0 + RANK_MARGIN)).abs() < 1e-5, "{l}");
+        // a neighbour of the trolley's cell and the empty image do not count
+        assert!((loss(0.0, 9.0, 2.0, 9.0) - l).abs() < 1e-6);
+        // without a trolley in the batch the term is 0
+        let none = Tensor::zeros((2, 1, cells), DType::F32, &dev).unwrap();
+        let l0 = rank_loss(
+            &Tensor::zeros((2, cells), DType::F32, &dev).unwrap(),
+            &obj,
+            &none,
+        )
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap();
+        assert_eq!(l0, 0.0);
+    }
+
+    #[test]
+    fn off_trolley_images_fill_their_share_of_a_batch_and_none_keeps_the_old_batches() {
+        let mut set = detector_samples(
+            &SceneSampler {
+                empty_rate: 0.0,
+                ..SceneSampler::default()
+            },
+            13,
+            3,
+            1,
+        );
+        set.extend(detector_samples(
+            &SceneSampler {
+                empty_rate: 1.0,
+                ..SceneSampler::default()
+            },
+            13,
+            3,
+            1,
+        ));
+        let dev = Device::Cpu;
+        let draw = |off: &[usize], share: f64| {
+            let mut rng = ChaCha8Rng::seed_from_u64(5);
+            detector_batch(&set, &[4], off, share, &mut rng, 12, &dev).unwrap()
+        };
+        let same = |a: &Tensor, b: &Tensor| {
+            let d = (a - b).unwrap().abs().unwrap().sum_all().unwrap();
+            d.to_scalar::<f32>().unwrap() == 0.0
+        };
+        // a share of 0 draws nothing from the list: the same batch as without one
+        let (a, b) = (draw(&[], 0.0), draw(&[1], 0.0));
+        assert!(a.iter().zip(&b).all(|(x, y)| same(x, y)));
+        // a share of 1 draws every image from it: every image has sample 1's trolley (its box
+        // targets, flipped or not, have its size)
+        assert!(set[1].bbox.is_some());
+        let [_, _, _, onehot, target] = draw(&[1], 1.0);
+        assert_eq!(onehot.sum_all().unwrap().to_scalar::<f32>().unwrap(), 12.0);
+        let sizes: Vec<Vec<f32>> = target.narrow(1, 2, 2).unwrap().to_vec2().unwrap();
+        assert!(sizes.iter().all(|s| s == &sizes[0]), "{sizes:?}");
+    }
+
+    #[test]
+    fn checkpoints_are_saved_beside_the_output() {
+        let p = std::path::Path::new("w").join("detector.safetensors");
+        assert_eq!(
+            checkpoint_path(&p, 400),
+            std::path::Path::new("w").join("detector-step400.safetensors")
+        );
+        assert_eq!(
+            checkpoint_path(std::path::Path::new("net"), 2),
+            std::path::Path::new("net-step2")
+        );
     }
 
     #[test]

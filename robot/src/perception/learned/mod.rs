@@ -212,7 +212,9 @@ pub const REFINE_FLIP: bool = false;
 /// Coarse candidates (best grid cells after non-maximum suppression) the refiner sees per frame:
 /// on the calibration set, with the keypoint verification of the best one, 2 and 3 give
 /// recall 0.965 / 0.967 against 0.959 (`calibrate_stage`, round six's refiner), at twice and
-/// three times the refiner's cost, which the inference budget does not allow.
+/// three times the refiner's cost, which the inference budget does not allow (also as one
+/// batch: the `learned_inference` bench, round seven, times a batch of 2 or 3 crops at 2 or 3
+/// single calls).
 pub const REFINE_CANDIDATES: usize = 1;
 
 /// Coarse candidates of a lower detector confidence are not refined (far below

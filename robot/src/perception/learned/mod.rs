@@ -213,8 +213,8 @@ pub const REFINE_FLIP: bool = false;
 /// on the calibration set, with the keypoint verification of the best one, 2 and 3 give
 /// recall 0.965 / 0.967 against 0.959 (`calibrate_stage`, round six's refiner), at twice and
 /// three times the refiner's cost, which the inference budget does not allow (also as one
-/// batch: the `learned_inference` bench, round seven, times a batch of 2 or 3 crops at 2 or 3
-/// single calls).
+/// batch: the `learned_inference` bench, round seven, times a batch of 2 or 3 crops at 1.9-2.0
+/// or 2.7-3.3 single calls).
 pub const REFINE_CANDIDATES: usize = 1;
 
 /// Coarse candidates of a lower detector confidence are not refined (far below

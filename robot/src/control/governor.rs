@@ -11,10 +11,12 @@
 //! robot before any obstacle) to the command of every control period: it simulates the period
 //! (the base ramping from its measured velocity towards the command) followed by braking to a
 //! stop, and scales the command `(v, w)` down, keeping its curvature, to the largest share for
-//! which the footprint comes no nearer a static obstacle than the margin, or, when the robot is
+//! which the footprint comes no nearer an obstacle than the margin, or, when the robot is
 //! already nearer than that, no nearer than it is (to within 2 mm, down to a hard margin:
-//! sliding along a wall of scan points passes from one point to the next). Moving obstacles
-//! (people) are left to the NMPC's predictions: stopping does not keep a walking person away.
+//! sliding along a wall of scan points passes from one point to the next). People count where
+//! they are now: the governor keeps the robot's own motion from running into them (a standing
+//! person is the common case); where they will be is the NMPC's prediction, since stopping does
+//! not keep a walking person away.
 
 use super::planner::ObstacleDisc;
 
@@ -27,7 +29,7 @@ pub struct GovernorConfig {
     /// Angular deceleration the base brakes with (rad/s^2): its angular acceleration limit
     /// (`sim::model::BaseParams::alpha_max`).
     pub angular_decel: f64,
-    /// Clearance kept to static obstacles after the braking (m) ...
+    /// Clearance kept to obstacles after the braking (m) ...
     pub margin: f64,
     /// ... of which a robot already inside it may give up all but this much (m), a few
     /// millimetres per period; a robot nearer still may come no nearer.
@@ -81,8 +83,8 @@ const SLIDE_TOLERANCE: f64 = 0.002;
 const BISECTION_STEPS: usize = 11;
 
 /// The command `cmd = (v, w)`, scaled down so that the base, now at `pose = (x, y, heading)`
-/// with the measured `velocity = (v, w)`, can still brake to a stop clear of every static
-/// obstacle (see the module documentation). Returns the command and whether it was scaled.
+/// with the measured `velocity = (v, w)`, can still brake to a stop clear of every obstacle
+/// as it is now (see the module documentation). Returns the command and whether it was scaled.
 ///
 /// A non-finite pose, velocity or command gives the braking command `(0, 0)` (scaled);
 /// obstacles with non-finite figures are ignored, as the planner ignores them.
@@ -114,8 +116,7 @@ pub fn govern(
     let near: Vec<ObstacleDisc> = obstacles
         .iter()
         .filter(|o| {
-            o.velocity == [0.0, 0.0]
-                && o.radius.is_finite()
+            o.radius.is_finite()
                 && o.centre.iter().all(|c| c.is_finite())
                 && (o.centre[0] - pose[0]).hypot(o.centre[1] - pose[1]) - o.radius <= reach
         })
@@ -124,13 +125,24 @@ pub fn govern(
     if near.is_empty() {
         return (cmd, false);
     }
-    let admissible =
-        |share: f64| braking_clear(config, pose, velocity, share, cmd, footprint, &near);
+    let room = |share: f64| braking_room(config, pose, velocity, share, cmd, footprint, &near);
+    let admissible = |share: f64| room(share) >= 0.0;
     if admissible(1.0) {
         return (cmd, false);
     }
-    // the largest admissible share between 0 (the hardest braking) and the whole command; if
-    // none is, the base brakes as hard as it can
+    if !admissible(0.0) {
+        // no share stops clear (the obstacles are points that move along a wall, or the robot
+        // was already too fast): the share whose path keeps the most room, the least on ties
+        let best = [0.0, 0.25, 0.5, 0.75, 1.0]
+            .into_iter()
+            .map(|share| (share, room(share)))
+            .fold(
+                (0.0, f64::NEG_INFINITY),
+                |a, b| if b.1 > a.1 { b } else { a },
+            );
+        return ([best.0 * cmd[0], best.0 * cmd[1]], true);
+    }
+    // the largest admissible share between 0 (the hardest braking) and the whole command
     let (mut lo, mut hi) = (0.0, 1.0);
     for _ in 0..BISECTION_STEPS {
         let mid = 0.5 * (lo + hi);
@@ -143,9 +155,11 @@ pub fn govern(
     ([lo * cmd[0], lo * cmd[1]], true)
 }
 
-/// Whether applying `share * cmd` for one period from `velocity`, then braking to a stop, keeps
-/// the footprint clear of `obstacles` (no nearer than the margin, or than it is).
-fn braking_clear(
+/// The room left when `share * cmd` is applied for one period from `velocity`, then the base
+/// brakes to a stop: the footprint's least clearance to `obstacles` along the way, less the
+/// margin (or, for a robot already inside it, less the clearance it has now); negative when the
+/// command is not admissible.
+fn braking_room(
     config: &GovernorConfig,
     pose: &[f64; 3],
     velocity: [f64; 2],
@@ -153,7 +167,7 @@ fn braking_clear(
     cmd: [f64; 2],
     footprint: &[FootprintDisc],
     obstacles: &[ObstacleDisc],
-) -> bool {
+) -> f64 {
     let limits = [config.decel, config.angular_decel];
     let nearest = |x: f64, y: f64, th: f64| {
         let (c, s) = (th.cos(), th.sin());
@@ -177,6 +191,7 @@ fn braking_clear(
     let stop_time = (end[0].abs() / limits[0]).max(end[1].abs() / limits[1]);
     let [mut x, mut y, mut th] = *pose;
     let mut vel = velocity;
+    let mut least = f64::INFINITY;
     for (duration, goal) in [(config.period, target), (stop_time, [0.0, 0.0])] {
         let steps = (duration / CHECK_STEP).ceil().max(1.0);
         let dt = duration / steps;
@@ -188,12 +203,10 @@ fn braking_clear(
             y += ds * (th + 0.5 * dth).sin();
             th += dth;
             vel = next;
-            if nearest(x, y, th) < floor {
-                return false;
-            }
+            least = least.min(nearest(x, y, th));
         }
     }
-    true
+    least - floor
 }
 
 #[cfg(test)]
@@ -307,20 +320,31 @@ mod tests {
             &behind,
         );
         assert_eq!((cmd, capped), ([0.8, 0.0], false));
-        // a person ahead is the NMPC's business
-        let person = [ObstacleDisc {
-            velocity: [-0.5, 0.0],
-            ..wall_post(0.9)
-        }];
+        // a person walking up from behind is the NMPC's business, one ahead the governor's too
+        let person = |x: f64| {
+            [ObstacleDisc {
+                velocity: [0.5, 0.0],
+                ..wall_post(x)
+            }]
+        };
         let (_, capped) = govern(
             &config,
-            &[0.0, 0.0, 0.0],
+            &[0.0; 3],
+            [0.3, 0.0],
+            [0.3, 0.0],
+            &ROBOT,
+            &person(-0.6),
+        );
+        assert!(!capped);
+        let (cmd, capped) = govern(
+            &config,
+            &[0.0; 3],
             [1.0, 0.0],
             [1.0, 0.0],
             &ROBOT,
-            &person,
+            &person(0.9),
         );
-        assert!(!capped);
+        assert!(capped && cmd[0] == 0.0, "{cmd:?}");
     }
 
     #[test]
@@ -478,6 +502,26 @@ mod tests {
             &post,
         );
         assert!(capped && (cmd[0] - cmd[1]).abs() < 1e-12, "{cmd:?}");
+    }
+
+    #[test]
+    fn when_no_share_stops_clear_the_one_keeping_the_most_room_is_taken() {
+        let config = GovernorConfig::default();
+        // a wall point ahead on the left, too near to stop short of at 0.6 m/s
+        let point = [ObstacleDisc {
+            centre: [0.45, 0.3],
+            radius: 0.02,
+            velocity: [0.0, 0.0],
+        }];
+        // turning away (slower) keeps more room than braking straight on
+        let (cmd, capped) = govern(&config, &[0.0; 3], [0.6, 0.0], [0.6, -1.0], &ROBOT, &point);
+        assert!(capped && cmd[0] > 0.0 && cmd[1] < 0.0, "{cmd:?}");
+        let room =
+            |c: [f64; 2]| braking_room(&config, &[0.0; 3], [0.6, 0.0], 1.0, c, &ROBOT, &point);
+        assert!(room(cmd) < 0.0 && room(cmd) > room([0.0, 0.0]), "{cmd:?}");
+        // turning towards it keeps less: the hardest braking
+        let (cmd, capped) = govern(&config, &[0.0; 3], [0.6, 0.0], [0.6, 1.0], &ROBOT, &point);
+        assert_eq!((cmd, capped), ([0.0, 0.0], true));
     }
 
     #[test]

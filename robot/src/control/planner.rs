@@ -3,8 +3,8 @@
 //! constraint), calls the solver (full SQP from the shifted previous solution, or one real-time
 //! iteration), and returns the first control, or a safe braking command when the solver fails.
 //!
-//! The first control then passes the braking-distance [`governor`](super::governor), which caps
-//! its speed where the base could not stop short of a static obstacle.
+//! The first control then passes the braking-distance [`governor`](super::governor), which scales
+//! the command where the base could not stop short of an obstacle.
 //!
 //! Obstacles are given with their own radius; the planner adds the robot's radius and a margin
 //! (the return problem adds its two-disc footprint itself). Headings are unwrapped so that the

@@ -220,6 +220,31 @@ mod tests {
         radius: 0.35,
     }];
 
+    /// The robot's disc and the carried trolley's.
+    const CARRYING: [FootprintDisc; 2] = [
+        ROBOT[0],
+        FootprintDisc {
+            offset: 0.8,
+            radius: 0.55,
+        },
+    ];
+
+    /// [`govern`] with the default settings for the robot's disc at the origin, heading along x.
+    fn at_origin(
+        velocity: [f64; 2],
+        cmd: [f64; 2],
+        obstacles: &[ObstacleDisc],
+    ) -> ([f64; 2], bool) {
+        govern(
+            &GovernorConfig::default(),
+            &[0.0; 3],
+            velocity,
+            cmd,
+            &ROBOT,
+            obstacles,
+        )
+    }
+
     fn wall_post(x: f64) -> ObstacleDisc {
         ObstacleDisc {
             centre: [x, 0.0],
@@ -298,27 +323,12 @@ mod tests {
 
     #[test]
     fn commands_with_room_to_brake_pass_unchanged() {
-        let config = GovernorConfig::default();
         let far = [wall_post(3.0)];
-        let (cmd, capped) = govern(
-            &config,
-            &[0.0, 0.0, 0.0],
-            [0.5, 0.0],
-            [1.0, 0.3],
-            &ROBOT,
-            &far,
-        );
+        let (cmd, capped) = at_origin([0.5, 0.0], [1.0, 0.3], &far);
         assert_eq!((cmd, capped), ([1.0, 0.3], false));
         // driving away from a post right behind
         let behind = [wall_post(-0.6)];
-        let (cmd, capped) = govern(
-            &config,
-            &[0.0, 0.0, 0.0],
-            [0.2, 0.0],
-            [0.8, 0.0],
-            &ROBOT,
-            &behind,
-        );
+        let (cmd, capped) = at_origin([0.2, 0.0], [0.8, 0.0], &behind);
         assert_eq!((cmd, capped), ([0.8, 0.0], false));
         // a person walking up from behind is the NMPC's business, one ahead the governor's too
         let person = |x: f64| {
@@ -327,113 +337,49 @@ mod tests {
                 ..wall_post(x)
             }]
         };
-        let (_, capped) = govern(
-            &config,
-            &[0.0; 3],
-            [0.3, 0.0],
-            [0.3, 0.0],
-            &ROBOT,
-            &person(-0.6),
-        );
+        let (_, capped) = at_origin([0.3, 0.0], [0.3, 0.0], &person(-0.6));
         assert!(!capped);
-        let (cmd, capped) = govern(
-            &config,
-            &[0.0; 3],
-            [1.0, 0.0],
-            [1.0, 0.0],
-            &ROBOT,
-            &person(0.9),
-        );
+        let (cmd, capped) = at_origin([1.0, 0.0], [1.0, 0.0], &person(0.9));
         assert!(capped && cmd[0] == 0.0, "{cmd:?}");
     }
 
     #[test]
     fn the_cap_leaves_just_enough_room_to_brake() {
-        let config = GovernorConfig::default();
         let post = [wall_post(1.6)];
         // 1.05 m of room: braking from 1 m/s takes 0.5 m, so the command is kept
-        let (cmd, capped) = govern(
-            &config,
-            &[0.0, 0.0, 0.0],
-            [1.0, 0.0],
-            [1.0, 0.0],
-            &ROBOT,
-            &post,
-        );
+        let (cmd, capped) = at_origin([1.0, 0.0], [1.0, 0.0], &post);
         assert!(!capped, "{cmd:?}");
         // 0.45 m of room at 1 m/s: even the hardest braking (0.5 m) is not enough
         let post = [wall_post(1.0)];
-        let (cmd, capped) = govern(
-            &config,
-            &[0.0, 0.0, 0.0],
-            [1.0, 0.0],
-            [1.0, 0.0],
-            &ROBOT,
-            &post,
-        );
+        let (cmd, capped) = at_origin([1.0, 0.0], [1.0, 0.0], &post);
         assert!(capped);
         assert_eq!(cmd, [0.0, 0.0]);
         // at 0.8 m/s, 0.45 m of room: holding the speed for a period and braking takes 0.4 m
-        let (cmd, capped) = govern(
-            &config,
-            &[0.0, 0.0, 0.0],
-            [0.8, 0.0],
-            [1.0, 0.0],
-            &ROBOT,
-            &post,
-        );
+        let (cmd, capped) = at_origin([0.8, 0.0], [1.0, 0.0], &post);
         assert!(capped);
         assert!((cmd[0] - 0.8).abs() < 0.02, "{cmd:?}");
-        let (ok, _) = govern(&config, &[0.0, 0.0, 0.0], [0.8, 0.0], cmd, &ROBOT, &post);
+        let (ok, _) = at_origin([0.8, 0.0], cmd, &post);
         assert_eq!(ok, cmd, "the capped command is admissible itself");
     }
 
     #[test]
     fn inside_the_margin_the_robot_may_back_away_but_not_close_in() {
-        let config = GovernorConfig::default();
         // 0.02 m from the post
         let post = [wall_post(0.57)];
-        let (cmd, capped) = govern(
-            &config,
-            &[0.0, 0.0, 0.0],
-            [0.2, 0.0],
-            [0.3, 0.0],
-            &ROBOT,
-            &post,
-        );
+        let (cmd, capped) = at_origin([0.2, 0.0], [0.3, 0.0], &post);
         assert!(capped);
         assert!(cmd[0] < 0.01, "{cmd:?}");
-        let (cmd, capped) = govern(
-            &config,
-            &[0.0, 0.0, 0.0],
-            [0.0, 0.0],
-            [-0.3, 0.0],
-            &ROBOT,
-            &post,
-        );
+        let (cmd, capped) = at_origin([0.0, 0.0], [-0.3, 0.0], &post);
         assert_eq!((cmd, capped), ([-0.3, 0.0], false));
     }
 
     #[test]
     fn the_carried_trolley_disc_counts_and_reversing_is_checked_behind() {
         let config = GovernorConfig::default();
-        let footprint = [
-            ROBOT[0],
-            FootprintDisc {
-                offset: 0.8,
-                radius: 0.55,
-            },
-        ];
+        let footprint = CARRYING;
         // 0.6 m beyond the robot disc but only 0.05 m beyond the trolley disc
         let post = [wall_post(1.6)];
-        let (_, capped) = govern(
-            &config,
-            &[0.0, 0.0, 0.0],
-            [0.5, 0.0],
-            [0.5, 0.0],
-            &ROBOT,
-            &post,
-        );
+        let (_, capped) = at_origin([0.5, 0.0], [0.5, 0.0], &post);
         assert!(!capped);
         let (cmd, capped) = govern(
             &config,
@@ -446,27 +392,14 @@ mod tests {
         assert!(capped && cmd[0] == 0.0, "{cmd:?}");
         // reversing at 0.3 m/s towards a post 0.1 m behind
         let behind = [wall_post(-0.65)];
-        let (cmd, capped) = govern(
-            &config,
-            &[0.0, 0.0, 0.0],
-            [-0.3, 0.0],
-            [-0.3, 0.0],
-            &ROBOT,
-            &behind,
-        );
+        let (cmd, capped) = at_origin([-0.3, 0.0], [-0.3, 0.0], &behind);
         assert!(capped && cmd[0] > -0.3 && cmd[0] <= 0.0, "{cmd:?}");
     }
 
     #[test]
     fn turning_the_carried_trolley_into_an_obstacle_is_slowed_the_other_way_not() {
         let config = GovernorConfig::default();
-        let footprint = [
-            ROBOT[0],
-            FootprintDisc {
-                offset: 0.8,
-                radius: 0.55,
-            },
-        ];
+        let footprint = CARRYING;
         // a post 6 cm to the left of the trolley disc
         let post = [ObstacleDisc {
             centre: [0.8, 0.81],
@@ -514,13 +447,13 @@ mod tests {
             velocity: [0.0, 0.0],
         }];
         // turning away (slower) keeps more room than braking straight on
-        let (cmd, capped) = govern(&config, &[0.0; 3], [0.6, 0.0], [0.6, -1.0], &ROBOT, &point);
+        let (cmd, capped) = at_origin([0.6, 0.0], [0.6, -1.0], &point);
         assert!(capped && cmd[0] > 0.0 && cmd[1] < 0.0, "{cmd:?}");
         let room =
             |c: [f64; 2]| braking_room(&config, &[0.0; 3], [0.6, 0.0], 1.0, c, &ROBOT, &point);
         assert!(room(cmd) < 0.0 && room(cmd) > room([0.0, 0.0]), "{cmd:?}");
         // turning towards it keeps less: the hardest braking
-        let (cmd, capped) = govern(&config, &[0.0; 3], [0.6, 0.0], [0.6, 1.0], &ROBOT, &point);
+        let (cmd, capped) = at_origin([0.6, 0.0], [0.6, 1.0], &point);
         assert_eq!((cmd, capped), ([0.0, 0.0], true));
     }
 
@@ -543,14 +476,7 @@ mod tests {
             centre: [f64::NAN, 0.0],
             ..wall_post(0.0)
         }];
-        let (cmd, capped) = govern(
-            &config,
-            &[0.0, 0.0, 0.0],
-            [0.0, 0.0],
-            [1.0, 0.0],
-            &ROBOT,
-            &junk,
-        );
+        let (cmd, capped) = at_origin([0.0, 0.0], [1.0, 0.0], &junk);
         assert_eq!((cmd, capped), ([1.0, 0.0], false));
     }
 }

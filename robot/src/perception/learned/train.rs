@@ -2131,6 +2131,17 @@ pub fn train_keypoints(
 mod tests {
     use super::*;
 
+    /// `trolleys` detector images with a trolley, then `empty` without, from scene seed `base`.
+    fn trolleys_then_empty(base: u64, trolleys: usize, empty: usize) -> Vec<DetectorSample> {
+        let with = |empty_rate| SceneSampler {
+            empty_rate,
+            ..SceneSampler::default()
+        };
+        let mut set = detector_samples(&with(0.0), base, trolleys, 1);
+        set.extend(detector_samples(&with(1.0), base, empty, 1));
+        set
+    }
+
     #[test]
     fn the_flip_partner_is_the_keypoint_of_the_mirrored_pose() {
         // the camera looks along the robot's x axis with its principal point at the image's
@@ -2520,24 +2531,7 @@ mod tests {
         let varmap = VarMap::new();
         let net =
             DetectorNet::new(&VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu)).unwrap();
-        let mut set = detector_samples(
-            &SceneSampler {
-                empty_rate: 0.0,
-                ..SceneSampler::default()
-            },
-            7,
-            2,
-            1,
-        );
-        set.extend(detector_samples(
-            &SceneSampler {
-                empty_rate: 1.0,
-                ..SceneSampler::default()
-            },
-            7,
-            2,
-            1,
-        ));
+        let set = trolleys_then_empty(7, 2, 2);
         assert!(set[0].bbox.is_some() && set[1].bbox.is_some());
         assert!(set[2].bbox.is_none() && set[3].bbox.is_none());
         // above every confidence: every trolley is missed, no empty image is a false positive
@@ -2566,24 +2560,7 @@ mod tests {
         let varmap = VarMap::new();
         let net =
             DetectorNet::new(&VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu)).unwrap();
-        let mut set = detector_samples(
-            &SceneSampler {
-                empty_rate: 0.0,
-                ..SceneSampler::default()
-            },
-            11,
-            4,
-            1,
-        );
-        set.extend(detector_samples(
-            &SceneSampler {
-                empty_rate: 1.0,
-                ..SceneSampler::default()
-            },
-            11,
-            2,
-            1,
-        ));
+        let set = trolleys_then_empty(11, 4, 2);
         let dets = coarse_detections(&net, &set).unwrap();
         let expected: Vec<usize> = (0..4)
             .filter(|&i| iou(&set[i].bbox.unwrap(), &dets[i].bbox) < OFF_TROLLEY_IOU)
@@ -2653,24 +2630,7 @@ mod tests {
 
     #[test]
     fn off_trolley_images_fill_their_share_of_a_batch_and_none_keeps_the_old_batches() {
-        let mut set = detector_samples(
-            &SceneSampler {
-                empty_rate: 0.0,
-                ..SceneSampler::default()
-            },
-            13,
-            3,
-            1,
-        );
-        set.extend(detector_samples(
-            &SceneSampler {
-                empty_rate: 1.0,
-                ..SceneSampler::default()
-            },
-            13,
-            3,
-            1,
-        ));
+        let set = trolleys_then_empty(13, 3, 3);
         let dev = Device::Cpu;
         let draw = |off: &[usize], share: f64| {
             let mut rng = ChaCha8Rng::seed_from_u64(5);

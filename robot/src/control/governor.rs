@@ -125,7 +125,10 @@ pub fn govern(
     if near.is_empty() {
         return (cmd, false);
     }
-    let room = |share: f64| braking_room(config, pose, velocity, share, cmd, footprint, &near);
+    let floor = clearance_floor(config, least_clearance(pose, footprint, &near));
+    let path =
+        |share: f64| braking_path_clearance(config, pose, velocity, share, cmd, footprint, &near);
+    let room = |share: f64| path(share) - floor;
     let admissible = |share: f64| room(share) >= 0.0;
     if admissible(1.0) {
         return (cmd, false);
@@ -155,11 +158,34 @@ pub fn govern(
     ([lo * cmd[0], lo * cmd[1]], true)
 }
 
-/// The room left when `share * cmd` is applied for one period from `velocity`, then the base
-/// brakes to a stop: the footprint's least clearance to `obstacles` along the way, less the
-/// margin (or, for a robot already inside it, less the clearance it has now); negative when the
-/// command is not admissible.
-fn braking_room(
+/// The least clearance an admissible command keeps, for a footprint `now` metres from the
+/// nearest obstacle: the margin, or what it has now less the sliding tolerance, but not less
+/// than the hard margin, or than what it has now.
+fn clearance_floor(config: &GovernorConfig, now: f64) -> f64 {
+    (now.min(config.margin) - SLIDE_TOLERANCE).max(now.min(config.hard_margin))
+}
+
+/// The footprint's least clearance to `obstacles` at `pose` (m).
+fn least_clearance(
+    pose: &[f64; 3],
+    footprint: &[FootprintDisc],
+    obstacles: &[ObstacleDisc],
+) -> f64 {
+    let (c, s) = (pose[2].cos(), pose[2].sin());
+    footprint
+        .iter()
+        .flat_map(|d| {
+            let (cx, cy) = (pose[0] + d.offset * c, pose[1] + d.offset * s);
+            obstacles
+                .iter()
+                .map(move |o| (cx - o.centre[0]).hypot(cy - o.centre[1]) - o.radius - d.radius)
+        })
+        .fold(f64::INFINITY, f64::min)
+}
+
+/// The footprint's least clearance to `obstacles` (m) while `share * cmd` is applied for one
+/// period from `velocity` and the base then brakes to a stop.
+fn braking_path_clearance(
     config: &GovernorConfig,
     pose: &[f64; 3],
     velocity: [f64; 2],
@@ -169,20 +195,6 @@ fn braking_room(
     obstacles: &[ObstacleDisc],
 ) -> f64 {
     let limits = [config.decel, config.angular_decel];
-    let nearest = |x: f64, y: f64, th: f64| {
-        let (c, s) = (th.cos(), th.sin());
-        footprint
-            .iter()
-            .flat_map(|d| {
-                let (cx, cy) = (x + d.offset * c, y + d.offset * s);
-                obstacles
-                    .iter()
-                    .map(move |o| (cx - o.centre[0]).hypot(cy - o.centre[1]) - o.radius - d.radius)
-            })
-            .fold(f64::INFINITY, f64::min)
-    };
-    let now = nearest(pose[0], pose[1], pose[2]);
-    let floor = (now.min(config.margin) - SLIDE_TOLERANCE).max(now.min(config.hard_margin));
     let toward =
         |from: f64, to: f64, limit: f64, dt: f64| from + (to - from).clamp(-limit * dt, limit * dt);
     // the period, the velocity ramping towards the command; then both rates braking to zero
@@ -203,10 +215,10 @@ fn braking_room(
             y += ds * (th + 0.5 * dth).sin();
             th += dth;
             vel = next;
-            least = least.min(nearest(x, y, th));
+            least = least.min(least_clearance(&[x, y, th], footprint, obstacles));
         }
     }
-    least - floor
+    least
 }
 
 #[cfg(test)]
@@ -449,8 +461,10 @@ mod tests {
         // turning away (slower) keeps more room than braking straight on
         let (cmd, capped) = at_origin([0.6, 0.0], [0.6, -1.0], &point);
         assert!(capped && cmd[0] > 0.0 && cmd[1] < 0.0, "{cmd:?}");
-        let room =
-            |c: [f64; 2]| braking_room(&config, &[0.0; 3], [0.6, 0.0], 1.0, c, &ROBOT, &point);
+        let room = |c: [f64; 2]| {
+            braking_path_clearance(&config, &[0.0; 3], [0.6, 0.0], 1.0, c, &ROBOT, &point)
+                - clearance_floor(&config, least_clearance(&[0.0; 3], &ROBOT, &point))
+        };
         assert!(room(cmd) < 0.0 && room(cmd) > room([0.0, 0.0]), "{cmd:?}");
         // turning towards it keeps less: the hardest braking
         let (cmd, capped) = at_origin([0.6, 0.0], [0.6, 1.0], &point);

@@ -161,7 +161,7 @@ pub struct Plan {
     pub status: SolveOutcome,
     /// Whether the safe braking command replaced the solver's.
     pub fallback: bool,
-    /// Whether the governor capped the solver's forward speed.
+    /// Whether the governor scaled the solver's command down.
     pub speed_capped: bool,
     /// Wall time of the solve (s).
     pub solve_time: f64,
@@ -494,7 +494,7 @@ pub enum PlannerError {
     Solver(SqpError),
     /// The governor settings are invalid.
     #[error(
-        "governor settings: the deceleration and the period must be positive and finite, the margin finite and non-negative"
+        "governor settings: the decelerations and the period must be positive and finite, the margins finite with 0 <= hard_margin <= margin"
     )]
     Governor,
 }

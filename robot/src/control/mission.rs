@@ -622,7 +622,14 @@ impl Mission {
             }
             Stage::BackOff => {
                 if t - self.stage_since < c.backoff[1] {
-                    cmd = [c.backoff[0], 0.0];
+                    // blind reversing, held back by the governor like the planner's commands
+                    (cmd, _) = self.planner.govern(
+                        PlanStage::Dock,
+                        &[input.pose.x, input.pose.y, input.pose.theta],
+                        [input.speed, input.turn_rate],
+                        [c.backoff[0], 0.0],
+                        input.obstacles,
+                    );
                 } else {
                     self.enter(Stage::Dock, t);
                 }
@@ -798,6 +805,32 @@ mod tests {
         assert_eq!(out.stage, Stage::Dock);
         assert_eq!(out.fork, Some(ForkCommand::Lower));
         assert_eq!(m.dock_attempts(), 2);
+    }
+
+    #[test]
+    fn backing_off_is_held_back_by_an_obstacle_behind() {
+        let mut m = mission(MissionConfig::default());
+        let catch = m.catch_pose(&TROLLEY);
+        m.step(&input(0.0, catch, Some(TROLLEY)));
+        m.enter(Stage::BackOff, 0.1);
+        let free = m.step(&input(0.2, catch, None));
+        assert_eq!(free.cmd, [MissionConfig::default().backoff[0], 0.0]);
+        // a post just behind the robot, nearer than the braking margin: no reversing into it
+        let behind = catch.compose(&PlanarPose::new(-(ROBOT_RADIUS + 0.1 + 0.03), 0.0, 0.0));
+        let post = [ObstacleDisc {
+            centre: [behind.x, behind.y],
+            radius: 0.1,
+            velocity: [0.0, 0.0],
+        }];
+        let blocked = m.step(&MissionInput {
+            obstacles: &post,
+            ..input(0.3, catch, None)
+        });
+        assert_eq!(blocked.stage, Stage::BackOff);
+        assert!(
+            blocked.cmd[0] > 0.5 * free.cmd[0] && blocked.cmd[0] <= 0.0,
+            "held back: {blocked:?}"
+        );
     }
 
     #[test]

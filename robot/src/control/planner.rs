@@ -321,6 +321,26 @@ impl Planner {
         out
     }
 
+    /// The command `cmd` for the base at `pose` (x, y, heading) with the measured `velocity`
+    /// (v, w) after the planner's braking-distance governor, with the footprint of `stage`,
+    /// and whether the governor scaled it: every command of [`Planner::plan`] passes here, and
+    /// so must any other motion the mission commands near obstacles (backing off). Unchanged
+    /// without a governor ([`PlannerConfig::governor`] `None`).
+    #[must_use]
+    pub fn govern(
+        &self,
+        stage: PlanStage,
+        pose: &[f64; 3],
+        velocity: [f64; 2],
+        cmd: [f64; 2],
+        obstacles: &[ObstacleDisc],
+    ) -> ([f64; 2], bool) {
+        match &self.config.governor {
+            Some(g) => govern(g, pose, velocity, cmd, footprint(stage), obstacles),
+            None => (cmd, false),
+        }
+    }
+
     /// Plans one control step.
     pub fn plan(&mut self, request: &PlanRequest<'_>) -> Plan {
         // unwrap the heading so that x0 is continuous and the goal heading is the nearest one
@@ -400,17 +420,8 @@ impl Planner {
         if usable {
             self.failures = 0;
             self.last = Some(request.stage);
-            let (cmd, speed_capped) = match &config.governor {
-                Some(g) => govern(
-                    g,
-                    &x0,
-                    request.velocity,
-                    cmd,
-                    footprint(request.stage),
-                    request.obstacles,
-                ),
-                None => (cmd, false),
-            };
+            let (cmd, speed_capped) =
+                self.govern(request.stage, &x0, request.velocity, cmd, request.obstacles);
             Plan {
                 cmd,
                 status: outcome,

@@ -19,7 +19,7 @@ use crate::localization::{Amcl, AmclError, AmclParams, Initial, Outcome};
 use crate::mapping::grid::{LikelihoodField, OccupancyMap};
 use crate::perception::PlanarPose;
 use crate::scan::Scan;
-use crate::tracking::{Tracker, TrackerParams, detect};
+use crate::tracking::{SensorView, Tracker, TrackerParams, detect};
 
 /// Where the mission's robot pose and obstacles come from.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize)]
@@ -238,7 +238,8 @@ impl Estimator {
         {
             dets.retain(|d| (d.centre[0] - tr.x).hypot(d.centre[1] - tr.y) > 1.0);
         }
-        self.tracker.update(t, &dets);
+        self.tracker
+            .update(t, &dets, &SensorView::of_scan(&scan, &pose, p.range));
         for tr in self.tracker.tracks() {
             if tr.confirmed(&p) && t - tr.born >= 1.0 {
                 let nearest = world

@@ -11,11 +11,14 @@
 //! covariance inflated. Confirmed tracks become the planner's [`ObstacleDisc`]s (radius plus
 //! the safety margin, velocity zero below a threshold, so that standing things count as static).
 
+use std::f64::consts::PI;
+
 use nalgebra::{Matrix2, Matrix3, Matrix4, Vector2, Vector3, Vector4};
 
 use crate::control::planner::ObstacleDisc;
 use crate::mapping::grid::LikelihoodField;
 use crate::perception::PlanarPose;
+use crate::perception::model::wrap_angle;
 use crate::scan::Scan;
 
 /// Tracker settings.
@@ -66,8 +69,15 @@ pub struct TrackerParams {
     pub sigma_manoeuvre: f64,
     /// Updates before a track is confirmed.
     pub confirm: u32,
-    /// A track without a measurement for this long is dropped (s).
+    /// A track without a measurement for this long is dropped (s) ...
     pub max_missed: f64,
+    /// ... unless it is confirmed and its predicted centre lies outside the scanner's view
+    /// (behind the robot, in the sector the scanner does not cover, or beyond
+    /// [`TrackerParams::range`]): then it coasts on its velocity for up to this long (s), since
+    /// its missing detections say nothing. A person standing behind a reversing robot keeps
+    /// their track; a walker who left the view coasts on and is dropped, or is dropped as soon
+    /// as the prediction comes back into view without a detection.
+    pub max_hidden: f64,
     /// Tracks slower than this are reported as static (m/s).
     pub static_speed: f64,
 }
@@ -91,8 +101,65 @@ impl Default for TrackerParams {
             sigma_manoeuvre: 1.5,
             confirm: 3,
             max_missed: 0.6,
+            max_hidden: 2.0,
             static_speed: 0.15,
         }
+    }
+}
+
+/// What the scanner covers in one scan: the points within `range` of `origin` whose bearing
+/// from `heading` lies in `[angle_min, angle_max]`.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct SensorView {
+    /// The scanner's position (world frame).
+    pub origin: [f64; 2],
+    /// The scanner's heading (rad).
+    pub heading: f64,
+    /// Bearing of the first beam, relative to the heading (rad).
+    pub angle_min: f64,
+    /// Bearing of the last beam, relative to the heading (rad).
+    pub angle_max: f64,
+    /// Range within which the tracker uses points (m).
+    pub range: f64,
+}
+
+impl SensorView {
+    /// A view of everything: every track that misses its detections is dropped after
+    /// [`TrackerParams::max_missed`].
+    pub const EVERYWHERE: Self = Self {
+        origin: [0.0, 0.0],
+        heading: 0.0,
+        angle_min: -PI,
+        angle_max: PI,
+        range: f64::INFINITY,
+    };
+
+    /// The view of `scan`, taken at `pose`, out to the tracker's `range`.
+    #[must_use]
+    pub fn of_scan(scan: &Scan, pose: &PlanarPose, range: f64) -> Self {
+        let last = scan.angle(scan.ranges.len().saturating_sub(1));
+        Self {
+            origin: [pose.x, pose.y],
+            heading: pose.theta,
+            angle_min: scan.angle_min.min(last),
+            angle_max: scan.angle_min.max(last),
+            range: range.min(scan.range_max),
+        }
+    }
+
+    /// Whether the scanner covers `point`. A non-finite point is not seen.
+    #[must_use]
+    pub fn sees(&self, point: [f64; 2]) -> bool {
+        let (dx, dy) = (point[0] - self.origin[0], point[1] - self.origin[1]);
+        let d = dx.hypot(dy);
+        if !(d <= self.range) {
+            return false;
+        }
+        if self.angle_max - self.angle_min >= 2.0 * PI || d == 0.0 {
+            return true;
+        }
+        let bearing = wrap_angle(dy.atan2(dx) - self.heading);
+        (self.angle_min..=self.angle_max).contains(&bearing)
     }
 }
 
@@ -475,9 +542,9 @@ impl Tracker {
         }
     }
 
-    /// Advances to time `t` and updates with `detections` (an empty slice, e.g. from a scan
-    /// without valid beams, only predicts and ages the tracks).
-    pub fn update(&mut self, t: f64, detections: &[Detection]) {
+    /// Advances to time `t` and updates with `detections` of a scan that covered `view` (an
+    /// empty slice, e.g. from a scan without valid beams, only predicts and ages the tracks).
+    pub fn update(&mut self, t: f64, detections: &[Detection], view: &SensorView) {
         let dt = self.time.map_or(0.0, |t0| (t - t0).max(0.0));
         self.time = Some(t);
         if dt > 0.0 {
@@ -568,7 +635,13 @@ impl Tracker {
             tr.hits += 1;
             tr.seen = t;
         }
-        self.tracks.retain(|tr| t - tr.seen <= p.max_missed);
+        self.tracks.retain(|tr| {
+            let missed = t - tr.seen;
+            missed <= p.max_missed
+                || (missed <= p.max_hidden
+                    && tr.confirmed(&p)
+                    && !view.sees([tr.state[0], tr.state[1]]))
+        });
         for (di, d) in detections.iter().enumerate() {
             if det_used[di] {
                 continue;
@@ -695,7 +768,7 @@ mod tests {
             let scan = laser.scan(&world, &robot, vis);
             let dets = detect(&field, &scan, &robot, &params);
             assert!(dets.len() <= 1, "{dets:?}");
-            tracker.update(t, &dets);
+            tracker.update(t, &dets, &SensorView::EVERYWHERE);
             let person = &world.people[0];
             if let Some(tr) = tracker.tracks().iter().find(|tr| t - tr.born >= 1.0) {
                 let ep = (tr.state[0] - person.position[0]).hypot(tr.state[1] - person.position[1]);
@@ -748,7 +821,7 @@ mod tests {
             person: false,
         };
         for k in 0..3 {
-            tracker.update(0.1 * f64::from(k), &[d]);
+            tracker.update(0.1 * f64::from(k), &[d], &SensorView::EVERYWHERE);
         }
         assert_eq!(tracker.obstacles().len(), 1);
         let blind = Scan {
@@ -756,10 +829,112 @@ mod tests {
             ..scan
         };
         assert!(detect(&field, &blind, &robot, &params).is_empty());
-        tracker.update(0.5, &[]);
+        tracker.update(0.5, &[], &SensorView::EVERYWHERE);
         assert_eq!(tracker.obstacles().len(), 1, "coasting");
         assert_eq!(tracker.obstacles()[0].velocity, [0.0, 0.0], "static");
-        tracker.update(1.5, &[]);
+        tracker.update(1.5, &[], &SensorView::EVERYWHERE);
+        assert!(tracker.tracks().is_empty());
+    }
+
+    /// A standing person's detection at `centre`.
+    fn standing_at(centre: [f64; 2]) -> Detection {
+        Detection {
+            centre,
+            radius: 0.3,
+            points: 10,
+            fit_radius: 0.25,
+            centre_per_radius: [0.0, 0.0],
+            body_radius: None,
+            person: false,
+        }
+    }
+
+    #[test]
+    fn the_view_of_a_scan_is_its_sector_out_to_the_range() {
+        let mut laser = SimulatedLaser::new(LaserParams::default(), 5);
+        let (mut world, _) = room();
+        world.people.clear();
+        let robot = PlanarPose::new(5.0, 4.0, 0.3);
+        let scan = laser.scan(
+            &world,
+            &robot,
+            Visible {
+                people: true,
+                trolley: false,
+            },
+        );
+        let view = SensorView::of_scan(&scan, &robot, 8.0);
+        let at = |bearing: f64, d: f64| {
+            let a = robot.theta + bearing;
+            [robot.x + d * a.cos(), robot.y + d * a.sin()]
+        };
+        assert!(view.sees(at(0.0, 2.0)), "ahead");
+        assert!(
+            view.sees(at(2.3, 2.0)),
+            "inside the 270 degrees, to the left"
+        );
+        assert!(
+            view.sees(at(-2.3, 2.0)),
+            "inside the 270 degrees, to the right"
+        );
+        assert!(
+            !view.sees(at(PI, 2.0)),
+            "behind, in the 90 degrees the scanner lacks"
+        );
+        assert!(!view.sees(at(2.5, 2.0)), "just past the last beam");
+        assert!(!view.sees(at(0.0, 8.5)), "beyond the tracker's range");
+        assert!(!view.sees([f64::NAN, 4.0]), "a non-finite point");
+        assert!(SensorView::EVERYWHERE.sees(at(PI, 100.0)));
+    }
+
+    #[test]
+    fn a_confirmed_track_out_of_view_is_held_and_one_in_view_is_dropped() {
+        let params = TrackerParams::default();
+        // the robot at the origin looking along +x; the scanner lacks the sector behind it
+        let view = SensorView {
+            origin: [0.0, 0.0],
+            heading: 0.0,
+            angle_min: -0.75 * PI,
+            angle_max: 0.75 * PI,
+            range: 8.0,
+        };
+        let behind = [-1.5, 0.0];
+        let ahead = [1.5, 0.0];
+        let mut tracker = Tracker::new(params);
+        for k in 0..3 {
+            let t = 0.1 * f64::from(k);
+            tracker.update(t, &[standing_at(behind), standing_at(ahead)], &view);
+        }
+        assert_eq!(tracker.obstacles().len(), 2);
+        // both miss their detections for longer than `max_missed`
+        let t = 0.2 + params.max_missed + 0.2;
+        tracker.update(t, &[], &view);
+        let held = tracker.obstacles();
+        assert_eq!(
+            held.len(),
+            1,
+            "the track ahead is dropped, the one behind held"
+        );
+        assert!((held[0].centre[0] - behind[0]).abs() < 0.05);
+        assert_eq!(held[0].velocity, [0.0, 0.0], "still standing");
+        // ... until `max_hidden`
+        tracker.update(0.2 + params.max_hidden + 0.1, &[], &view);
+        assert!(tracker.tracks().is_empty());
+        // a hidden track whose prediction comes back into view unseen is dropped at once
+        let mut tracker = Tracker::new(params);
+        for k in 0..3 {
+            tracker.update(0.1 * f64::from(k), &[standing_at(behind)], &view);
+        }
+        let turned = SensorView {
+            heading: PI,
+            ..view
+        };
+        tracker.update(0.2 + params.max_missed + 0.2, &[], &turned);
+        assert!(tracker.tracks().is_empty());
+        // a tentative track is not held
+        let mut tracker = Tracker::new(params);
+        tracker.update(0.0, &[standing_at(behind)], &view);
+        tracker.update(params.max_missed + 0.1, &[], &view);
         assert!(tracker.tracks().is_empty());
     }
 
@@ -786,7 +961,7 @@ mod tests {
         // the front half of a pillar of radius 0.3 m centred 2.3 m ahead
         let arc: Vec<[f64; 2]> = (0..=20)
             .map(|k| {
-                let a = std::f64::consts::PI * (0.5 + f64::from(k) / 20.0);
+                let a = PI * (0.5 + f64::from(k) / 20.0);
                 [2.3 + 0.3 * a.cos(), 0.3 * a.sin()]
             })
             .collect();
@@ -884,7 +1059,7 @@ mod tests {
             let pts = scanned_disc(centre, 0.3, u64::from(k));
             let d = disc_of(&pts, &pose, &params).unwrap();
             let det = Detection::from(d);
-            tracker.update(t, &[det]);
+            tracker.update(t, &[det], &SensorView::EVERYWHERE);
             let tr = &tracker.tracks()[0];
             if t >= 1.0 {
                 worst = worst.max((tr.state[0] - centre[0]).hypot(tr.state[1] - centre[1]));
@@ -920,7 +1095,7 @@ mod tests {
             let mut last_error = 0.0;
             for k in 0..=20u32 {
                 let t = 0.1 * f64::from(k);
-                tracker.update(t, &[det(path(t))]);
+                tracker.update(t, &[det(path(t))], &SensorView::EVERYWHERE);
                 let first = tracker.tracks().iter().find(|tr| tr.id == 0);
                 if t >= 1.5 {
                     assert_eq!(first.is_some_and(|tr| t - tr.seen < 1e-9), keeps, "{t}");

@@ -152,7 +152,7 @@ impl SensorView {
     pub fn sees(&self, point: [f64; 2]) -> bool {
         let (dx, dy) = (point[0] - self.origin[0], point[1] - self.origin[1]);
         let d = dx.hypot(dy);
-        if !(d <= self.range) {
+        if d.is_nan() || d > self.range {
             return false;
         }
         if self.angle_max - self.angle_min >= 2.0 * PI || d == 0.0 {

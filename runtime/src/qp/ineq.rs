@@ -231,11 +231,14 @@ impl<const M: usize> IneqWork<M> {
         }
     }
 
-    /// Warm slacks from the values `v` and the given multipliers, both floored.
+    /// Warm slacks at the distance of the values `v` to their bounds, and the given
+    /// multipliers, both floored. A side that `v` violates gets its violation as the slack,
+    /// not the floor: under a large multiplier the floor would be a Newton weight `lam / s` of
+    /// order `1e12` that holds the first steps of the QP to a fraction of their length.
     pub(crate) fn init_warm(&self, d: &mut IneqDuals<M>, v: &[f64; M], floor: f64) {
         for i in 0..M {
-            let sl = (v[i] - self.lb[i]).max(floor);
-            let su = (self.ub[i] - v[i]).max(floor);
+            let sl = (v[i] - self.lb[i]).abs().max(floor);
+            let su = (self.ub[i] - v[i]).abs().max(floor);
             d.s_l[i] = self.on_l[i] * sl + (1.0 - self.on_l[i]);
             d.s_u[i] = self.on_u[i] * su + (1.0 - self.on_u[i]);
             // `max` also replaces a NaN multiplier by the floor.

@@ -793,47 +793,20 @@ mod tests {
         );
     }
 
-    #[test]
-    fn nothing_unexplained_gives_no_tracks_and_an_invalid_scan_ages_them_out() {
+    /// A scan of the room without its people, taken at `robot`, and the room's likelihood field.
+    fn empty_room_scan(robot: &PlanarPose) -> (Scan, LikelihoodField) {
         let (mut world, field) = room();
         world.people.clear();
-        let params = TrackerParams::default();
         let mut laser = SimulatedLaser::new(LaserParams::default(), 5);
-        let robot = PlanarPose::new(5.0, 4.0, 0.3);
         let scan = laser.scan(
             &world,
-            &robot,
+            robot,
             Visible {
                 people: true,
                 trolley: false,
             },
         );
-        assert!(detect(&field, &scan, &robot, &params).is_empty());
-        // a confirmed track coasts through scans with no valid range, then is dropped
-        let mut tracker = Tracker::new(params);
-        let d = Detection {
-            centre: [3.0, 3.0],
-            radius: 0.3,
-            points: 10,
-            fit_radius: 0.25,
-            centre_per_radius: [0.0, 0.0],
-            body_radius: None,
-            person: false,
-        };
-        for k in 0..3 {
-            tracker.update(0.1 * f64::from(k), &[d], &SensorView::EVERYWHERE);
-        }
-        assert_eq!(tracker.obstacles().len(), 1);
-        let blind = Scan {
-            ranges: vec![f64::NAN; scan.ranges.len()],
-            ..scan
-        };
-        assert!(detect(&field, &blind, &robot, &params).is_empty());
-        tracker.update(0.5, &[], &SensorView::EVERYWHERE);
-        assert_eq!(tracker.obstacles().len(), 1, "coasting");
-        assert_eq!(tracker.obstacles()[0].velocity, [0.0, 0.0], "static");
-        tracker.update(1.5, &[], &SensorView::EVERYWHERE);
-        assert!(tracker.tracks().is_empty());
+        (scan, field)
     }
 
     /// A standing person's detection at `centre`.
@@ -850,19 +823,34 @@ mod tests {
     }
 
     #[test]
-    fn the_view_of_a_scan_is_its_sector_out_to_the_range() {
-        let mut laser = SimulatedLaser::new(LaserParams::default(), 5);
-        let (mut world, _) = room();
-        world.people.clear();
+    fn nothing_unexplained_gives_no_tracks_and_an_invalid_scan_ages_them_out() {
+        let params = TrackerParams::default();
         let robot = PlanarPose::new(5.0, 4.0, 0.3);
-        let scan = laser.scan(
-            &world,
-            &robot,
-            Visible {
-                people: true,
-                trolley: false,
-            },
-        );
+        let (scan, field) = empty_room_scan(&robot);
+        assert!(detect(&field, &scan, &robot, &params).is_empty());
+        // a confirmed track coasts through scans with no valid range, then is dropped
+        let mut tracker = Tracker::new(params);
+        let d = standing_at([3.0, 3.0]);
+        for k in 0..3 {
+            tracker.update(0.1 * f64::from(k), &[d], &SensorView::EVERYWHERE);
+        }
+        assert_eq!(tracker.obstacles().len(), 1);
+        let blind = Scan {
+            ranges: vec![f64::NAN; scan.ranges.len()],
+            ..scan
+        };
+        assert!(detect(&field, &blind, &robot, &params).is_empty());
+        tracker.update(0.5, &[], &SensorView::EVERYWHERE);
+        assert_eq!(tracker.obstacles().len(), 1, "coasting");
+        assert_eq!(tracker.obstacles()[0].velocity, [0.0, 0.0], "static");
+        tracker.update(1.5, &[], &SensorView::EVERYWHERE);
+        assert!(tracker.tracks().is_empty());
+    }
+
+    #[test]
+    fn the_view_of_a_scan_is_its_sector_out_to_the_range() {
+        let robot = PlanarPose::new(5.0, 4.0, 0.3);
+        let (scan, _) = empty_room_scan(&robot);
         let view = SensorView::of_scan(&scan, &robot, 8.0);
         let at = |bearing: f64, d: f64| {
             let a = robot.theta + bearing;

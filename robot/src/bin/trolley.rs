@@ -207,73 +207,8 @@ enum Command {
     Train {
         /// `detector`, `refiner` or `keypoints`.
         network: String,
-        /// Optimiser steps (default: 800 for the detector, 900 for the keypoints).
-        #[arg(long)]
-        steps: Option<usize>,
-        /// Seed of the training images and batches.
-        #[arg(long, default_value_t = 1)]
-        seed: u64,
-        /// Rendered training samples (default: 1200 images / 1500 crops).
-        #[arg(long)]
-        samples: Option<usize>,
-        /// Samples per step (default: 8 images / 12 crops).
-        #[arg(long)]
-        batch: Option<usize>,
-        /// Held-out samples validated during training.
-        #[arg(long)]
-        validation: Option<usize>,
-        /// Start from these weights instead of a random initialisation.
-        #[arg(long)]
-        init: Option<PathBuf>,
-        /// Peak learning rate (default 2e-3; lower to fine-tune from --init).
-        #[arg(long)]
-        learning_rate: Option<f64>,
-        /// Validate (and save, and refresh the hard crops) every this many steps (default 200).
-        #[arg(long)]
-        validate_every: Option<usize>,
-        /// Keypoints only: loss weight of a hidden keypoint relative to a visible one.
-        #[arg(long)]
-        hidden_weight: Option<f64>,
-        /// Keypoints only: share of every batch drawn from the training crops the current
-        /// network gets wrong (a keypoint more than 3 px off), refreshed at every validation.
-        #[arg(long)]
-        hard_share: Option<f64>,
-        /// Keypoints only: share of the training crops rendered at the back, side and front
-        /// views at 4-8 m, where the errors were largest.
-        #[arg(long)]
-        focus_share: Option<f64>,
-        /// Keypoints only: refresh the hard crops at the first validation at least this many
-        /// steps after the last refresh (default: at every validation).
-        #[arg(long)]
-        hard_every: Option<usize>,
-        /// Keypoints only: validate and keep an exponential moving average of the weights
-        /// with this decay per step (e.g. 0.998) instead of the current weights.
-        #[arg(long)]
-        ema: Option<f64>,
-        /// Detector only: keep the checkpoint with the best recall minus false-positive rate
-        /// on the calibration set instead of the last one.
-        #[arg(long)]
-        keep_best: bool,
-        /// Detector and refiner only: this many extra training scenes with the trolley at
-        /// 5-8.5 m (default 0).
-        #[arg(long)]
-        far: Option<usize>,
-        /// Refiner only, from scratch: the side of its crop, 48 (default) or 64 px (a
-        /// fine-tune keeps the side of its --init weights).
-        #[arg(long)]
-        refine_crop: Option<usize>,
-        /// Detector only: weight of the ranking term (the trolley's own cell above the most
-        /// confident cell away from it by a margin; default 0, off).
-        #[arg(long)]
-        rank_weight: Option<f64>,
-        /// Detector only: share of every batch drawn from the training images whose best
-        /// cell lies off the trolley (IoU < 0.3), refreshed at every validation (default 0).
-        #[arg(long)]
-        off_share: Option<f64>,
-        /// Detector only: also save every validated checkpoint as
-        /// `detector-step{N}.safetensors` beside the output.
-        #[arg(long)]
-        save_checkpoints: bool,
+        #[command(flatten)]
+        args: TrainArgs,
         /// Write `detector.safetensors` / `refiner.safetensors` / `keypoints.safetensors` here.
         #[arg(long, default_value = "robot/weights")]
         out: PathBuf,
@@ -500,53 +435,7 @@ fn run(command: Command) -> Result<(), String> {
             Ok(())
         }
         #[cfg(feature = "learned")]
-        Command::Train {
-            network,
-            steps,
-            seed,
-            samples,
-            batch,
-            validation,
-            init,
-            learning_rate,
-            validate_every,
-            hidden_weight,
-            hard_share,
-            focus_share,
-            hard_every,
-            ema,
-            far,
-            keep_best,
-            refine_crop,
-            rank_weight,
-            off_share,
-            save_checkpoints,
-            out,
-        } => run_train(
-            &network,
-            &TrainArgs {
-                steps,
-                seed,
-                samples,
-                batch,
-                validation,
-                init,
-                learning_rate,
-                validate_every,
-                hidden_weight,
-                hard_share,
-                focus_share,
-                hard_every,
-                ema,
-                far,
-                keep_best,
-                refine_crop,
-                rank_weight,
-                off_share,
-                save_checkpoints,
-            },
-            &out,
-        ),
+        Command::Train { network, args, out } => run_train(&network, &args, &out),
         Command::EvalFork { seed, trials, json } => {
             let report = eval_fork(seed, trials);
             print_fork(&report);
@@ -1010,27 +899,76 @@ impl robot::perception::learned::train::TrainMonitor for BarMonitor {
     }
 }
 
+/// The options of `trolley train` (each network reads its own; see `run_train`).
 #[cfg(feature = "learned")]
-#[cfg(feature = "learned")]
+#[derive(Debug, clap::Args)]
 struct TrainArgs {
+    /// Optimiser steps (default: 800 for the detector, 900 for the keypoints).
+    #[arg(long)]
     steps: Option<usize>,
+    /// Seed of the training images and batches.
+    #[arg(long, default_value_t = 1)]
     seed: u64,
+    /// Rendered training samples (default: 1200 images / 1500 crops).
+    #[arg(long)]
     samples: Option<usize>,
+    /// Samples per step (default: 8 images / 12 crops).
+    #[arg(long)]
     batch: Option<usize>,
+    /// Held-out samples validated during training.
+    #[arg(long)]
     validation: Option<usize>,
+    /// Start from these weights instead of a random initialisation.
+    #[arg(long)]
     init: Option<PathBuf>,
+    /// Peak learning rate (default 2e-3; lower to fine-tune from --init).
+    #[arg(long)]
     learning_rate: Option<f64>,
+    /// Validate (and save, and refresh the hard crops) every this many steps (default 200).
+    #[arg(long)]
     validate_every: Option<usize>,
+    /// Keypoints only: loss weight of a hidden keypoint relative to a visible one.
+    #[arg(long)]
     hidden_weight: Option<f64>,
+    /// Keypoints only: share of every batch drawn from the training crops the current
+    /// network gets wrong (a keypoint more than 3 px off), refreshed at every validation.
+    #[arg(long)]
     hard_share: Option<f64>,
+    /// Keypoints only: share of the training crops rendered at the back, side and front
+    /// views at 4-8 m, where the errors were largest.
+    #[arg(long)]
     focus_share: Option<f64>,
+    /// Keypoints only: refresh the hard crops at the first validation at least this many
+    /// steps after the last refresh (default: at every validation).
+    #[arg(long)]
     hard_every: Option<usize>,
+    /// Keypoints only: validate and keep an exponential moving average of the weights
+    /// with this decay per step (e.g. 0.998) instead of the current weights.
+    #[arg(long)]
     ema: Option<f64>,
-    far: Option<usize>,
+    /// Detector only: keep the checkpoint with the best recall minus false-positive rate
+    /// on the calibration set instead of the last one.
+    #[arg(long)]
     keep_best: bool,
+    /// Detector and refiner only: this many extra training scenes with the trolley at
+    /// 5-8.5 m (default 0).
+    #[arg(long)]
+    far: Option<usize>,
+    /// Refiner only, from scratch: the side of its crop, 48 (default) or 64 px (a
+    /// fine-tune keeps the side of its --init weights).
+    #[arg(long)]
     refine_crop: Option<usize>,
+    /// Detector only: weight of the ranking term (the trolley's own cell above the most
+    /// confident cell away from it by a margin; default 0, off).
+    #[arg(long)]
     rank_weight: Option<f64>,
+    /// Detector only: share of every batch drawn from the training images whose best
+    /// cell lies off the trolley (IoU < 0.3), refreshed at every validation (default 0).
+    #[arg(long)]
     off_share: Option<f64>,
+    /// Detector only: also save every validated checkpoint as
+    /// `detector-step{N}.safetensors` beside the output.
+    #[arg(long)]
     save_checkpoints: bool,
 }
 

@@ -8,7 +8,9 @@
 //! to it. Data association: Mahalanobis gating (chi-square, 2 degrees of freedom), then nearest
 //! neighbour, cheapest pair first; the leftovers within [`TrackerParams::manoeuvre_gate`] are
 //! paired as manoeuvres (a person starting, stopping or turning back) with the velocity
-//! covariance inflated. Confirmed tracks become the planner's [`ObstacleDisc`]s (radius plus
+//! covariance inflated. A track that misses its detections is dropped after
+//! [`TrackerParams::max_missed`], or held up to [`TrackerParams::max_hidden`] while its
+//! prediction lies out of the scanner's view ([`SensorView`]). Confirmed tracks become the planner's [`ObstacleDisc`]s (radius plus
 //! the safety margin, velocity zero below a threshold, so that standing things count as static).
 
 use std::f64::consts::PI;

@@ -485,3 +485,36 @@ impl<const M: usize> IneqWork<M> {
         worst
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn warm_slacks_are_the_distances_to_the_bounds_also_for_a_violated_side() {
+        let mut work = IneqWork::<3>::new();
+        let (lb, ub) = ([0.0, 0.0, f64::NEG_INFINITY], [1.0, 1.0, 2.0]);
+        assert!(work.setup(&lb, &ub, true).is_ok());
+        let mut d = IneqDuals::<3>::new();
+        d.lam_l = [1e2, f64::NAN, 0.0];
+        d.lam_u = [0.0, 3.0, 5.0];
+        // row 0 inside, row 1 violating its lower bound by 0.25, row 2 violating its upper
+        // bound (the only side) by 0.5
+        work.init_warm(&mut d, &[0.25, -0.25, 2.5], 1e-10);
+        assert_eq!(
+            d.s_l,
+            [0.25, 0.25, 1.0],
+            "lower slacks (row 2 has no lower side)"
+        );
+        assert_eq!(d.s_u, [0.75, 1.25, 0.5], "upper slacks");
+        assert_eq!(
+            d.lam_l,
+            [1e2, 1e-10, 0.0],
+            "a NaN multiplier becomes the floor"
+        );
+        assert_eq!(d.lam_u, [1e-10, 3.0, 5.0], "multipliers floored");
+        // a value on the bound gets the floor
+        work.init_warm(&mut d, &[0.0, 1.0, 2.0], 1e-10);
+        assert_eq!((d.s_l[0], d.s_u[1], d.s_u[2]), (1e-10, 1e-10, 1e-10));
+    }
+}

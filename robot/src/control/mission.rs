@@ -242,6 +242,9 @@ pub struct MissionOutput {
     pub plan: Option<Plan>,
     /// An event, if any.
     pub event: Option<MissionEvent>,
+    /// Whether the braking-distance governor scaled this step's base command: the planner's
+    /// ([`Plan::speed_capped`]) or the blind reversing of [`Stage::BackOff`].
+    pub speed_capped: bool,
 }
 
 /// The mission state machine.
@@ -469,6 +472,7 @@ impl Mission {
         let t = input.t;
         let mut cmd = [0.0, 0.0];
         let mut plan = None;
+        let mut backoff_capped = false;
         let estimate = self.filter.estimate();
         let lost = self.last_measurement.is_none_or(|m| t - m > c.lost_timeout);
         match self.stage {
@@ -623,7 +627,7 @@ impl Mission {
             Stage::BackOff => {
                 if t - self.stage_since < c.backoff[1] {
                     // blind reversing, held back by the governor like the planner's commands
-                    (cmd, _) = self.planner.govern(
+                    (cmd, backoff_capped) = self.planner.govern(
                         PlanStage::Dock,
                         &[input.pose.x, input.pose.y, input.pose.theta],
                         [input.speed, input.turn_rate],
@@ -663,12 +667,14 @@ impl Mission {
             }
             Stage::Done | Stage::Failed(_) => {}
         }
+        let speed_capped = backoff_capped || plan.as_ref().is_some_and(|p: &Plan| p.speed_capped);
         MissionOutput {
             cmd,
             fork: self.fork_cmd,
             stage: self.stage,
             plan,
             event: self.event,
+            speed_capped,
         }
     }
 
@@ -815,6 +821,10 @@ mod tests {
         m.enter(Stage::BackOff, 0.1);
         let free = m.step(&input(0.2, catch, None));
         assert_eq!(free.cmd, [MissionConfig::default().backoff[0], 0.0]);
+        assert!(
+            !free.speed_capped,
+            "nothing behind: the command as configured"
+        );
         // a post just behind the robot, nearer than the braking margin: no reversing into it
         let behind = catch.compose(&PlanarPose::new(-(ROBOT_RADIUS + 0.1 + 0.03), 0.0, 0.0));
         let post = [ObstacleDisc {
@@ -831,6 +841,7 @@ mod tests {
             blocked.cmd[0] > 0.5 * free.cmd[0] && blocked.cmd[0] <= 0.0,
             "held back: {blocked:?}"
         );
+        assert!(blocked.speed_capped, "the scaled back-off is reported");
     }
 
     #[test]

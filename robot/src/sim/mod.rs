@@ -626,15 +626,15 @@ impl Simulation {
         };
         let before = self.mission.stage();
         let out = self.mission.step(&input);
+        if out.speed_capped {
+            *self
+                .metrics
+                .events
+                .entry("SpeedCapped".to_owned())
+                .or_default() += 1;
+        }
         if let Some(plan) = out.plan {
             self.solve_times.push(plan.solve_time);
-            if plan.speed_capped {
-                *self
-                    .metrics
-                    .events
-                    .entry("SpeedCapped".to_owned())
-                    .or_default() += 1;
-            }
             *self
                 .metrics
                 .solver_status

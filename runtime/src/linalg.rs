@@ -55,15 +55,26 @@ pub fn all_finite<const M: usize>(a: &[f64; M]) -> bool {
 #[inline]
 #[must_use]
 pub fn all_finite_slice(a: &[f64]) -> bool {
-    // `v * 0` is `0` for a finite `v` and NaN otherwise: one branch-free sum.
-    a.iter().fold(0.0, |acc, &v| acc + v * 0.0) == 0.0
+    // `v * 0` is `0` for a finite `v` and NaN otherwise: branch-free sums, which are NaN exactly
+    // when some entry is not finite whatever the order of summation. Two of them, over the even
+    // and the odd entries, run as one packed sum.
+    let mut acc = [0.0; 2];
+    let mut pairs = a.chunks_exact(2);
+    for p in &mut pairs {
+        acc[0] += p[0] * 0.0;
+        acc[1] += p[1] * 0.0;
+    }
+    for &v in pairs.remainder() {
+        acc[0] += v * 0.0;
+    }
+    acc[0] + acc[1] == 0.0
 }
 
 /// `true` if every entry of the matrix is finite.
 #[inline]
 #[must_use]
 pub fn all_finite_mat<const R: usize, const C: usize>(a: &Mat<R, C>) -> bool {
-    a.iter().all(all_finite)
+    all_finite_slice(a.as_flattened())
 }
 
 /// `y += alpha * x`.

@@ -48,7 +48,7 @@ pub mod regularize;
 
 use core::marker::PhantomData;
 
-use crate::linalg::all_finite_slice;
+use crate::linalg::{all_finite_mat, all_finite_slice};
 use crate::qp::{OcpQp, QpBackend, QpSettings, QpSettingsError, QpSolver, QpStatus, WarmStart};
 use crate::{OcpProblem, StageLinearization};
 use globalization::{Filter, FilterStep, MeritTerms, merit_terms};
@@ -1867,10 +1867,13 @@ impl<
                 }
             }
             finite &= all_finite_slice(&st.b) && all_finite_slice(&st.q) && all_finite_slice(&st.r);
-            finite &=
-                all_finite_slice(g) && (0..NX + NU).all(|i| all_finite_slice(&h[i][..NX + NU]));
-            finite &= st.A.iter().chain(st.C.iter()).all(|r| all_finite_slice(r));
-            finite &= st.B.iter().chain(st.D.iter()).all(|r| all_finite_slice(r));
+            // Q, S and R hold every entry of the leading block of `h` (its upper right is S').
+            finite &= all_finite_slice(g)
+                && all_finite_mat(&st.Q)
+                && all_finite_mat(&st.S)
+                && all_finite_mat(&st.R);
+            finite &= all_finite_mat(&st.A) && all_finite_mat(&st.C);
+            finite &= all_finite_mat(&st.B) && all_finite_mat(&st.D);
         }
 
         // Terminal stage.
@@ -1935,8 +1938,7 @@ impl<
             }
         }
         finite &= all_finite_slice(&t.q) && all_finite_slice(&g) && objective.is_finite();
-        finite &= (0..NX).all(|i| all_finite_slice(&h[i][..NX]));
-        finite &= t.C.iter().all(|r| all_finite_slice(r));
+        finite &= all_finite_mat(&t.Q) && all_finite_mat(&t.C);
 
         self.regularized = 0;
         if !finite {

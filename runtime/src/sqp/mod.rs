@@ -779,12 +779,17 @@ fn scatter_stage_jacobian<const R: usize, const NX: usize, const NU: usize>(
     }
 }
 
-/// Largest `|v|` over a slice (NaN propagates as infinity).
+/// The larger of `acc` (not NaN) and the largest `|v|` over a slice (NaN propagates as
+/// infinity).
 fn max_abs(v: &[f64], acc: f64) -> f64 {
-    v.iter().fold(acc, |a, &b| {
+    let (mut max, mut nan) = (acc, false);
+    for &b in v {
         let b = b.abs();
-        if b.is_nan() { f64::INFINITY } else { a.max(b) }
-    })
+        // A NaN never wins `b > max`; the flag reports it (and needs no branch).
+        nan |= b.is_nan();
+        max = if b > max { b } else { max };
+    }
+    if nan { f64::INFINITY } else { max }
 }
 
 /// SQP solver for the problem `P` with all storage inline (see the [module documentation](self)).

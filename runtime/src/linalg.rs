@@ -26,6 +26,15 @@ pub fn dot<const M: usize>(a: &[f64; M], b: &[f64; M]) -> f64 {
     acc
 }
 
+/// The larger of an accumulator `acc` that is not NaN and `b`: `b` if `b > acc`, else `acc`.
+/// Equal to `acc.max(b)` for such an `acc` (a NaN `b` is ignored, as by [`f64::max`]), and a
+/// single `maxsd`, where `f64::max` also has to handle a NaN `acc`.
+#[inline]
+#[must_use]
+pub fn max_acc(acc: f64, b: f64) -> f64 {
+    if b > acc { b } else { acc }
+}
+
 /// `max_i |a_i|` (0 for an empty vector). A NaN entry makes the result NaN.
 #[inline]
 #[must_use]

@@ -11,6 +11,7 @@
 //! converges like the proximal method of multipliers.
 
 use super::riccati::StepStats;
+use crate::linalg::max_acc;
 
 /// Regularisation `EQ_REG` of the Newton rows of equality constraints (see the module docs).
 const EQ_REG: f64 = 1e-8;
@@ -430,7 +431,7 @@ impl<const M: usize> IneqWork<M> {
                 c2 += ds * dlam;
             }
         }
-        let r = rate[0].max(rate[1]).max(rate[2].max(rate[3]));
+        let r = max_acc(max_acc(rate[0], rate[1]), max_acc(rate[2], rate[3]));
         if r * stats.alpha_max > 1.0 {
             stats.alpha_max = 1.0 / r;
         }

@@ -5,7 +5,9 @@
 use super::ineq::{BlockStats, IneqDuals, IneqWork};
 use super::riccati::{self, Rhs};
 use super::{OcpQp, QpInfo, QpResiduals, QpSettings, QpSettingsError, QpStatus, WarmStart};
-use crate::linalg::{CholeskyError, Mat, all_finite, dot, gemv_add, gemv_t_add, norm_inf, zeros};
+use crate::linalg::{
+    CholeskyError, Mat, all_finite, dot, gemv_add, gemv_t_add, max_acc, norm_inf, zeros,
+};
 
 /// Smallest primal step (infinity norm) examined as a direction of dual infeasibility.
 const DUAL_INFEASIBLE_MIN_STEP: f64 = 1e3;
@@ -192,9 +194,9 @@ struct Summary {
 
 impl Summary {
     fn absorb(&mut self, b: BlockStats) {
-        self.ineq = self.ineq.max(b.r_max);
+        self.ineq = max_acc(self.ineq, b.r_max);
         self.comp += b.comp;
-        self.w_max = self.w_max.max(b.w_max);
+        self.w_max = max_acc(self.w_max, b.w_max);
     }
 }
 
@@ -573,12 +575,12 @@ impl<const N: usize, const NX: usize, const NU: usize, const NG: usize, const NG
             let mut ru = st.r;
             gemv_add(&st.R, u, &mut ru);
             gemv_add(&st.S, x, &mut ru);
-            s.stat_scale = s.stat_scale.max(norm_inf(&ru));
+            s.stat_scale = max_acc(s.stat_scale, norm_inf(&ru));
             for i in 0..NU {
                 ru[i] += mu_[i];
             }
-            s.mult_stat = s.mult_stat.max(norm_inf(&mu_));
-            s.stat = s.stat.max(norm_inf(&ru));
+            s.mult_stat = max_acc(s.mult_stat, norm_inf(&mu_));
+            s.stat = max_acc(s.stat, norm_inf(&ru));
             w.r_u = ru;
             // Stationarity in x (k >= 1): (Q x + S' u + q) + (A' pi - pi_prev - C' lam_g - lam_x).
             if k > 0 {
@@ -592,12 +594,12 @@ impl<const N: usize, const NX: usize, const NU: usize, const NG: usize, const NG
                 let mut rx = st.q;
                 gemv_add(&st.Q, x, &mut rx);
                 gemv_t_add(&st.S, u, &mut rx);
-                s.stat_scale = s.stat_scale.max(norm_inf(&rx));
+                s.stat_scale = max_acc(s.stat_scale, norm_inf(&rx));
                 for i in 0..NX {
                     rx[i] += mx[i];
                 }
-                s.mult_stat = s.mult_stat.max(norm_inf(&mx));
-                s.stat = s.stat.max(norm_inf(&rx));
+                s.mult_stat = max_acc(s.mult_stat, norm_inf(&mx));
+                s.stat = max_acc(s.stat, norm_inf(&rx));
                 w.r_x = rx;
             }
             // Dynamics A x + B u + b - x_next, and the certificate value.
@@ -608,7 +610,7 @@ impl<const N: usize, const NX: usize, const NU: usize, const NG: usize, const NG
             for i in 0..NX {
                 rd[i] -= x_next[i];
             }
-            s.eq = s.eq.max(norm_inf(&rd));
+            s.eq = max_acc(s.eq, norm_inf(&rd));
             w.r_dyn = rd;
             pi_prev = *pi;
         }
@@ -633,13 +635,13 @@ impl<const N: usize, const NX: usize, const NU: usize, const NG: usize, const NG
         }
         let mut rx = t.q;
         gemv_add(&t.Q, x, &mut rx);
-        s.stat_scale = s.stat_scale.max(norm_inf(&rx));
+        s.stat_scale = max_acc(s.stat_scale, norm_inf(&rx));
         for i in 0..NX {
             rx[i] += mx[i];
         }
-        s.mult_stat = s.mult_stat.max(norm_inf(&mx));
-        s.stat_scale = s.stat_scale.max(s.mult_stat);
-        s.stat = s.stat.max(norm_inf(&rx));
+        s.mult_stat = max_acc(s.mult_stat, norm_inf(&mx));
+        s.stat_scale = max_acc(s.stat_scale, s.mult_stat);
+        s.stat = max_acc(s.stat, norm_inf(&rx));
         w.r_x = rx;
         s
     }
@@ -668,7 +670,7 @@ impl<const N: usize, const NX: usize, const NU: usize, const NG: usize, const NG
             for i in 0..NU {
                 gu[i] -= dl[i] + dlam_u[i];
             }
-            rho_stat = rho_stat.max(norm_inf(&gu));
+            rho_stat = max_acc(rho_stat, norm_inf(&gu));
             w.gu = gu;
             if k > 0 {
                 // x rows: r_x + Q dx + S' du + A' dpi - dpi_prev - C' dlam_g - dlam_x
@@ -681,7 +683,7 @@ impl<const N: usize, const NX: usize, const NU: usize, const NG: usize, const NG
                 for i in 0..NX {
                     gx[i] -= dpi_prev[i] + cl[i] + dlam_x[i];
                 }
-                rho_stat = rho_stat.max(norm_inf(&gx));
+                rho_stat = max_acc(rho_stat, norm_inf(&gx));
                 w.gx = gx;
             }
             dpi_prev = w.dpi;
@@ -700,7 +702,7 @@ impl<const N: usize, const NX: usize, const NU: usize, const NG: usize, const NG
             for i in 0..NX {
                 e[i] -= dx_next[i];
             }
-            rho_eq = rho_eq.max(norm_inf(&e));
+            rho_eq = max_acc(rho_eq, norm_inf(&e));
             w.e = e;
         }
         let t = &qp.terminal;
@@ -714,7 +716,7 @@ impl<const N: usize, const NX: usize, const NU: usize, const NG: usize, const NG
         for i in 0..NX {
             gx[i] -= dpi_prev[i] + cl[i] + dlam_x[i];
         }
-        rho_stat = rho_stat.max(norm_inf(&gx));
+        rho_stat = max_acc(rho_stat, norm_inf(&gx));
         w.gx = gx;
         (rho_stat, rho_eq)
     }

@@ -23,7 +23,7 @@ use super::OcpQp;
 use super::ipm::{QpIterate, Work};
 use crate::linalg::{
     CholeskyError, Mat, gemm_nn, gemm_tda_add_lower, gemm_tdn_add, gemm_tn_add, gemm_tn_add_lower,
-    gemv_add, gemv_t_add, ldlt, ldlt_solve, mirror_lower, norm_inf, zeros,
+    gemv_add, gemv_t_add, ldlt, ldlt_solve, max_acc, mirror_lower, norm_inf, zeros,
 };
 
 /// Smallest accepted Cholesky pivot, relative to `1 + |diagonal|`.
@@ -267,7 +267,7 @@ pub(crate) fn solve<
             sw.xb.recover(&it.x_bounds[k], &tdx, &mut stats);
         }
         sw.g.recover(&it.g[k], &dv, &mut stats);
-        stats.d_norm = stats.d_norm.max(norm_inf(&tdx)).max(norm_inf(&tdu));
+        stats.d_norm = max_acc(max_acc(stats.d_norm, norm_inf(&tdx)), norm_inf(&tdu));
         dx = dxn;
     }
     let tw = &mut work.term;
@@ -283,6 +283,6 @@ pub(crate) fn solve<
     gemv_add(&t.C, &tdx, &mut dv);
     tw.xb.recover(&it.x_n_bounds, &tdx, &mut stats);
     tw.g.recover(&it.g_n, &dv, &mut stats);
-    stats.d_norm = stats.d_norm.max(norm_inf(&tdx));
+    stats.d_norm = max_acc(stats.d_norm, norm_inf(&tdx));
     stats
 }

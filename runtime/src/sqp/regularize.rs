@@ -165,7 +165,42 @@ fn is_at_least<const M: usize>(h: &[[f64; M]; M], n: usize, eps: f64) -> bool {
 #[inline(always)]
 pub fn jacobi_eigen<const M: usize>(a: &mut [[f64; M]; M], n: usize, v: &mut [[f64; M]; M]) {
     let n = n.min(M);
+    let mut vt = [[0.0; M]; M];
+    jacobi_rotations(a, n, &mut vt);
     for (i, row) in v.iter_mut().enumerate().take(n) {
+        for (j, e) in row.iter_mut().enumerate().take(n) {
+            *e = vt[j][i];
+        }
+    }
+}
+
+/// Rows `p` and `q > p` of `m`.
+#[inline(always)]
+fn rows_mut<const M: usize>(
+    m: &mut [[f64; M]; M],
+    p: usize,
+    q: usize,
+) -> (&mut [f64; M], &mut [f64; M]) {
+    let (head, tail) = m.split_at_mut(q);
+    (&mut head[p], &mut tail[0])
+}
+
+/// `(x, y) <- (c x - s y, s x + c y)` entry by entry over the first `n` entries of two rows.
+#[inline(always)]
+fn rotate<const M: usize>(x: &mut [f64; M], y: &mut [f64; M], n: usize, c: f64, s: f64) {
+    for (xk, yk) in x.iter_mut().zip(y.iter_mut()).take(n) {
+        let (a, b) = (*xk, *yk);
+        *xk = c * a - s * b;
+        *yk = s * a + c * b;
+    }
+}
+
+/// [`jacobi_eigen`] with the eigenvectors in the rows of `vt` (`n <= M`): the rotations of the
+/// eigenvectors, like those of the rows of `a`, are then on whole rows, which the compiler
+/// vectorises, and each entry sees the same operations as in the column form.
+#[inline(always)]
+fn jacobi_rotations<const M: usize>(a: &mut [[f64; M]; M], n: usize, vt: &mut [[f64; M]; M]) {
+    for (i, row) in vt.iter_mut().enumerate().take(n) {
         for (j, e) in row.iter_mut().enumerate().take(n) {
             *e = if i == j { 1.0 } else { 0.0 };
         }
@@ -200,26 +235,18 @@ pub fn jacobi_eigen<const M: usize>(a: &mut [[f64; M]; M], n: usize, v: &mut [[f
                 };
                 let c = 1.0 / libm::sqrt(t * t + 1.0);
                 let s = t * c;
-                for k in 0..n {
-                    let akp = a[k][p];
-                    let akq = a[k][q];
-                    a[k][p] = c * akp - s * akq;
-                    a[k][q] = s * akp + c * akq;
+                // Columns p and q, then rows p and q (which read the new columns' entries).
+                for row in a.iter_mut().take(n) {
+                    let (akp, akq) = (row[p], row[q]);
+                    row[p] = c * akp - s * akq;
+                    row[q] = s * akp + c * akq;
                 }
-                for k in 0..n {
-                    let apk = a[p][k];
-                    let aqk = a[q][k];
-                    a[p][k] = c * apk - s * aqk;
-                    a[q][k] = s * apk + c * aqk;
-                }
+                let (ap, aq) = rows_mut(a, p, q);
+                rotate(ap, aq, n, c, s);
                 a[p][q] = 0.0;
                 a[q][p] = 0.0;
-                for k in 0..n {
-                    let vkp = v[k][p];
-                    let vkq = v[k][q];
-                    v[k][p] = c * vkp - s * vkq;
-                    v[k][q] = s * vkp + c * vkq;
-                }
+                let (vp, vq) = rows_mut(vt, p, q);
+                rotate(vp, vq, n, c, s);
             }
         }
     }
@@ -247,8 +274,8 @@ fn convexify_dense<const M: usize>(
         }
         return true;
     }
-    let mut v = [[0.0; M]; M];
-    jacobi_eigen(h, n, &mut v);
+    let mut vt = [[0.0; M]; M];
+    jacobi_rotations(h, n, &mut vt);
     let mut lambda = [0.0; M];
     for (i, l) in lambda.iter_mut().enumerate().take(n) {
         let e = h[i][i];
@@ -261,7 +288,7 @@ fn convexify_dense<const M: usize>(
         for j in 0..=i {
             let mut acc = 0.0;
             for k in 0..n {
-                acc += v[i][k] * lambda[k] * v[j][k];
+                acc += vt[k][i] * lambda[k] * vt[k][j];
             }
             h[i][j] = acc;
             h[j][i] = acc;

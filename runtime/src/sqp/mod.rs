@@ -792,6 +792,42 @@ fn max_abs(v: &[f64], acc: f64) -> f64 {
     if nan { f64::INFINITY } else { max }
 }
 
+/// Writes the non-zeros of the symmetric Hessian block `[Q S'; S R]` with respect to `[x; u]`
+/// (one triangle: rows, columns, values in table order) into `q`, `s` and `r`, mirrored and
+/// with the rest zero, and adds `shift` to the diagonal. Indices were checked against the block
+/// size when the solver was built; `s` and `r` have `NU` rows.
+fn scatter_stage_hessian<const NX: usize, const NU: usize>(
+    rows: &[u16],
+    cols: &[u16],
+    values: &[f64],
+    shift: f64,
+    q: &mut [[f64; NX]; NX],
+    s: &mut [[f64; NX]; NU],
+    r: &mut [[f64; NU]; NU],
+) {
+    *q = [[0.0; NX]; NX];
+    *s = [[0.0; NX]; NU];
+    *r = [[0.0; NU]; NU];
+    // Entry (i, j) of the block; the upper right S' is not stored (its mirror is).
+    let mut set = |i: usize, j: usize, v: f64| match (i.checked_sub(NX), j.checked_sub(NX)) {
+        (None, None) => q[i][j] = v,
+        (Some(i), None) => s[i][j] = v,
+        (Some(i), Some(j)) => r[i][j] = v,
+        (None, Some(_)) => {}
+    };
+    for ((&i, &j), &v) in rows.iter().zip(cols).zip(values) {
+        let (i, j) = (usize::from(i), usize::from(j));
+        set(i, j, v);
+        set(j, i, v);
+    }
+    for (i, row) in q.iter_mut().enumerate() {
+        row[i] += shift;
+    }
+    for (i, row) in r.iter_mut().enumerate() {
+        row[i] += shift;
+    }
+}
+
 /// SQP solver for the problem `P` with all storage inline (see the [module documentation](self)).
 ///
 /// The const generics must equal `P::N`, `P::NX`, `P::NU`, `P::NG`, `P::NG_TERMINAL`
@@ -1681,8 +1717,9 @@ impl<
             }
         };
         let mut changed = 0;
+        // Every stage writes the whole leading `NX + NU` block, and nothing else is touched.
+        let mut h: Block = [[0.0; MAX_BLOCK]; MAX_BLOCK];
         for st in &mut self.qp.stages {
-            let mut h: Block = [[0.0; MAX_BLOCK]; MAX_BLOCK];
             for i in 0..NX {
                 h[i][..NX].copy_from_slice(&st.Q[i]);
             }
@@ -1706,7 +1743,7 @@ impl<
             }
         }
         let t = &mut self.qp.terminal;
-        let mut h: Block = [[0.0; MAX_BLOCK]; MAX_BLOCK];
+        h = [[0.0; MAX_BLOCK]; MAX_BLOCK];
         for i in 0..NX {
             h[i][..NX].copy_from_slice(&t.Q[i]);
         }
@@ -1845,34 +1882,16 @@ impl<
 
             // Hessian of the Lagrangian (convexified later, see `convexify_qp`).
             let hess = &out[layout.hessian.clone()];
-            let mut h: Block = [[0.0; MAX_BLOCK]; MAX_BLOCK];
-            for ((&r, &c), &v) in P::HESS_STAGE_ROWS
-                .iter()
-                .zip(P::HESS_STAGE_COLS)
-                .zip(hess.iter())
-            {
-                let (r, c) = (usize::from(r), usize::from(c));
-                h[r][c] = v;
-                h[c][r] = v;
-            }
-            for i in 0..NX + NU {
-                h[i][i] += lm;
-            }
-            for i in 0..NX {
-                for j in 0..NX {
-                    st.Q[i][j] = h[i][j];
-                }
-            }
-            for i in 0..NU {
-                for j in 0..NX {
-                    st.S[i][j] = h[NX + i][j];
-                }
-                for j in 0..NU {
-                    st.R[i][j] = h[NX + i][NX + j];
-                }
-            }
+            scatter_stage_hessian(
+                P::HESS_STAGE_ROWS,
+                P::HESS_STAGE_COLS,
+                hess,
+                lm,
+                &mut st.Q,
+                &mut st.S,
+                &mut st.R,
+            );
             finite &= all_finite_slice(&st.b) && all_finite_slice(&st.q) && all_finite_slice(&st.r);
-            // Q, S and R hold every entry of the leading block of `h` (its upper right is S').
             finite &= all_finite_slice(g)
                 && all_finite_mat(&st.Q)
                 && all_finite_mat(&st.S)
@@ -1924,24 +1943,16 @@ impl<
             P::terminal_hessian_lagrangian(xn, p, &it.nu_gn, 1.0, hess)
         }
         .map_err(kernel)?;
-        let mut h: Block = [[0.0; MAX_BLOCK]; MAX_BLOCK];
-        for ((&r, &c), &v) in P::HESS_TERMINAL_ROWS
-            .iter()
-            .zip(P::HESS_TERMINAL_COLS)
-            .zip(hess.iter())
-        {
-            let (r, c) = (usize::from(r), usize::from(c));
-            h[r][c] = v;
-            h[c][r] = v;
-        }
-        for i in 0..NX {
-            h[i][i] += lm;
-        }
-        for i in 0..NX {
-            for j in 0..NX {
-                t.Q[i][j] = h[i][j];
-            }
-        }
+        let mut no_input = [[0.0; NX]; 0];
+        scatter_stage_hessian(
+            P::HESS_TERMINAL_ROWS,
+            P::HESS_TERMINAL_COLS,
+            hess,
+            lm,
+            &mut t.Q,
+            &mut no_input,
+            &mut [],
+        );
         finite &= all_finite_slice(&t.q) && all_finite_slice(&g) && objective.is_finite();
         finite &= all_finite_mat(&t.Q) && all_finite_mat(&t.C);
 

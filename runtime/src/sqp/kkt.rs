@@ -17,6 +17,7 @@
 //! Lagrangian `f + sum pi_k' (F(x_k, u_k) - x_{k+1}) + nu' v`.
 
 use super::{KktResiduals, SqpIterate};
+use crate::linalg::gemv_t_add;
 use crate::qp::OcpQp;
 
 /// Max of `acc` and `|v|`, propagating NaN.
@@ -78,28 +79,27 @@ pub(crate) fn residuals<
     let mut comp: f64 = 0.0;
     for k in 0..N {
         let st = &qp.stages[k];
-        // Stationarity in u_k.
+        // Stationarity in u_k; the transposed products add their terms to each entry in the
+        // order of the rows, i.e. `((r + nu_u) + B_0j pi_0) + ...`.
+        let mut v = [0.0; NU];
         for j in 0..NU {
-            let mut v = st.r[j] + it.nu_u[k][j];
-            for i in 0..NX {
-                v += st.B[i][j] * it.pi[k][i];
-            }
-            for i in 0..NG {
-                v += st.D[i][j] * it.nu_g[k][i];
-            }
-            stat = amax(stat, v);
+            v[j] = st.r[j] + it.nu_u[k][j];
+        }
+        gemv_t_add(&st.B, &it.pi[k], &mut v);
+        gemv_t_add(&st.D, &it.nu_g[k], &mut v);
+        for &vj in &v {
+            stat = amax(stat, vj);
         }
         // Stationarity in x_k (x_0 is fixed).
         if k > 0 {
+            let mut v = [0.0; NX];
             for j in 0..NX {
-                let mut v = st.q[j] + it.nu_x[k][j] - it.pi[k - 1][j];
-                for i in 0..NX {
-                    v += st.A[i][j] * it.pi[k][i];
-                }
-                for i in 0..NG {
-                    v += st.C[i][j] * it.nu_g[k][i];
-                }
-                stat = amax(stat, v);
+                v[j] = st.q[j] + it.nu_x[k][j] - it.pi[k - 1][j];
+            }
+            gemv_t_add(&st.A, &it.pi[k], &mut v);
+            gemv_t_add(&st.C, &it.nu_g[k], &mut v);
+            for &vj in &v {
+                stat = amax(stat, vj);
             }
             rows(&st.x_lb, &st.x_ub, &it.nu_x[k], &mut ineq, &mut comp);
         }
@@ -110,15 +110,16 @@ pub(crate) fn residuals<
         rows(&st.g_lb, &st.g_ub, &it.nu_g[k], &mut ineq, &mut comp);
     }
     let t = &qp.terminal;
+    let mut v = [0.0; NX];
     for j in 0..NX {
-        let mut v = t.q[j] + it.nu_xn[j];
+        v[j] = t.q[j] + it.nu_xn[j];
         if N > 0 {
-            v -= it.pi[N - 1][j];
+            v[j] -= it.pi[N - 1][j];
         }
-        for i in 0..NGN {
-            v += t.C[i][j] * it.nu_gn[i];
-        }
-        stat = amax(stat, v);
+    }
+    gemv_t_add(&t.C, &it.nu_gn, &mut v);
+    for &vj in &v {
+        stat = amax(stat, vj);
     }
     rows(&t.x_lb, &t.x_ub, &it.nu_xn, &mut ineq, &mut comp);
     rows(&t.g_lb, &t.g_ub, &it.nu_gn, &mut ineq, &mut comp);

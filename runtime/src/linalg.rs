@@ -26,9 +26,10 @@ pub fn dot<const M: usize>(a: &[f64; M], b: &[f64; M]) -> f64 {
     acc
 }
 
-/// The larger of an accumulator `acc` that is not NaN and `b`: `b` if `b > acc`, else `acc`.
-/// Equal to `acc.max(b)` for such an `acc` (a NaN `b` is ignored, as by [`f64::max`]), and a
-/// single `maxsd`, where `f64::max` also has to handle a NaN `acc`.
+/// The larger of `acc`, which must not be NaN (an accumulator, a floor), and `b`: `b` if
+/// `b > acc`, else `acc`. Equal to `acc.max(b)` for such an `acc` (a NaN `b` is ignored, as by
+/// [`f64::max`]) unless both are zeros of different signs, and a single `maxsd`, where
+/// `f64::max` also has to handle a NaN `acc`.
 #[inline]
 #[must_use]
 pub fn max_acc(acc: f64, b: f64) -> f64 {

@@ -222,8 +222,8 @@ impl<const M: usize> IneqWork<M> {
     /// Cold slacks and multipliers at the constraint values `v`.
     pub(crate) fn init_cold(&self, d: &mut IneqDuals<M>, v: &[f64; M], slack_min: f64, mu0: f64) {
         for i in 0..M {
-            let sl = (v[i] - self.lb[i]).max(slack_min);
-            let su = (self.ub[i] - v[i]).max(slack_min);
+            let sl = max_acc(slack_min, v[i] - self.lb[i]);
+            let su = max_acc(slack_min, self.ub[i] - v[i]);
             d.s_l[i] = self.on_l[i] * sl + (1.0 - self.on_l[i]);
             d.s_u[i] = self.on_u[i] * su + (1.0 - self.on_u[i]);
             d.lam_l[i] = self.on_l[i] * mu0 / d.s_l[i];
@@ -238,13 +238,13 @@ impl<const M: usize> IneqWork<M> {
     /// order `1e12` that holds the first steps of the QP to a fraction of their length.
     pub(crate) fn init_warm(&self, d: &mut IneqDuals<M>, v: &[f64; M], floor: f64) {
         for i in 0..M {
-            let sl = (v[i] - self.lb[i]).abs().max(floor);
-            let su = (self.ub[i] - v[i]).abs().max(floor);
+            let sl = max_acc(floor, (v[i] - self.lb[i]).abs());
+            let su = max_acc(floor, (self.ub[i] - v[i]).abs());
             d.s_l[i] = self.on_l[i] * sl + (1.0 - self.on_l[i]);
             d.s_u[i] = self.on_u[i] * su + (1.0 - self.on_u[i]);
-            // `max` also replaces a NaN multiplier by the floor.
-            d.lam_l[i] = self.on_l[i] * d.lam_l[i].max(floor);
-            d.lam_u[i] = self.on_u[i] * d.lam_u[i].max(floor);
+            // The maximum also replaces a NaN multiplier by the floor.
+            d.lam_l[i] = self.on_l[i] * max_acc(floor, d.lam_l[i]);
+            d.lam_u[i] = self.on_u[i] * max_acc(floor, d.lam_u[i]);
             let y = if d.y[i].is_finite() { d.y[i] } else { 0.0 };
             d.y[i] = self.on_e[i] * y;
         }

@@ -26,6 +26,16 @@ pub fn dot<const M: usize>(a: &[f64; M], b: &[f64; M]) -> f64 {
     acc
 }
 
+/// The larger of `acc`, which must not be NaN (an accumulator, a floor), and `b`: `b` if
+/// `b > acc`, else `acc`. Equal to `acc.max(b)` for such an `acc` (a NaN `b` is ignored, as by
+/// [`f64::max`]) unless both are zeros of different signs, and a single `maxsd`, where
+/// `f64::max` also has to handle a NaN `acc`.
+#[inline]
+#[must_use]
+pub fn max_acc(acc: f64, b: f64) -> f64 {
+    if b > acc { b } else { acc }
+}
+
 /// `max_i |a_i|` (0 for an empty vector). A NaN entry makes the result NaN.
 #[inline]
 #[must_use]
@@ -55,15 +65,26 @@ pub fn all_finite<const M: usize>(a: &[f64; M]) -> bool {
 #[inline]
 #[must_use]
 pub fn all_finite_slice(a: &[f64]) -> bool {
-    // `v * 0` is `0` for a finite `v` and NaN otherwise: one branch-free sum.
-    a.iter().fold(0.0, |acc, &v| acc + v * 0.0) == 0.0
+    // `v * 0` is `0` for a finite `v` and NaN otherwise: branch-free sums, which are NaN exactly
+    // when some entry is not finite whatever the order of summation. Two of them, over the even
+    // and the odd entries, run as one packed sum.
+    let mut acc = [0.0; 2];
+    let mut pairs = a.chunks_exact(2);
+    for p in &mut pairs {
+        acc[0] += p[0] * 0.0;
+        acc[1] += p[1] * 0.0;
+    }
+    for &v in pairs.remainder() {
+        acc[0] += v * 0.0;
+    }
+    acc[0] + acc[1] == 0.0
 }
 
 /// `true` if every entry of the matrix is finite.
 #[inline]
 #[must_use]
 pub fn all_finite_mat<const R: usize, const C: usize>(a: &Mat<R, C>) -> bool {
-    a.iter().all(all_finite)
+    all_finite_slice(a.as_flattened())
 }
 
 /// `y += alpha * x`.

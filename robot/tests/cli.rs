@@ -1,4 +1,5 @@
-//! The `trolley` command: the evaluation subcommands run, write their JSON, and reject bad options.
+//! The `trolley` command: the evaluation subcommands run, write their JSON, and reject bad options;
+//! `--no-governor` turns the braking governor off.
 
 use std::process::Command;
 
@@ -208,4 +209,39 @@ fn bad_options_are_rejected() {
     }
     let out = trolley().args(["no-such-command"]).output().unwrap();
     assert!(!out.status.success());
+}
+
+#[test]
+fn no_governor_turns_the_braking_governor_off() {
+    // Random scenario seed 1: the governor scales some of the planner's commands.
+    let dir = std::env::temp_dir().join(format!("trolley-cli-governor-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let speed_capped = |extra: &[&str]| {
+        let json = dir.join(format!("batch{}.json", extra.len()));
+        let out = trolley()
+            .args(["batch", "--seeds", "1..2"])
+            .args(extra)
+            .arg("--json")
+            .arg(&json)
+            .output()
+            .unwrap();
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let runs: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+        assert_eq!(runs.as_array().map(Vec::len), Some(1), "{runs}");
+        runs[0]["events"]["SpeedCapped"].as_u64().unwrap_or(0)
+    };
+    let governed = speed_capped(&[]);
+    let ungoverned = speed_capped(&["--no-governor"]);
+    assert!(
+        governed > 0,
+        "the governor scaled no command of seed 1: if the mission changed, pick a seed whose \
+         `trolley batch` run counts SpeedCapped events"
+    );
+    assert_eq!(ungoverned, 0, "--no-governor still scaled commands");
+    std::fs::remove_dir_all(&dir).ok();
 }

@@ -7,34 +7,40 @@ fn trolley() -> Command {
     Command::new(env!("CARGO_BIN_EXE_trolley"))
 }
 
+/// Runs `command` and asserts that it succeeded (showing its stderr if not).
+fn run_ok(command: &mut Command) -> std::process::Output {
+    let out = command.output().unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    out
+}
+
 #[test]
 fn eval_perception_writes_the_report_and_the_dump() {
     let dir = std::env::temp_dir().join(format!("trolley-cli-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let json = dir.join("report.json");
     let dump = dir.join("dump.json");
-    let out = trolley()
-        .args([
-            "eval-perception",
-            "--seed",
-            "3",
-            "--trials",
-            "30",
-            "--lidar-trials",
-            "10",
-            "--sigma",
-            "2",
-        ])
-        .arg("--json")
-        .arg(&json)
-        .arg("--dump")
-        .arg(&dump)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
+    let out = run_ok(
+        trolley()
+            .args([
+                "eval-perception",
+                "--seed",
+                "3",
+                "--trials",
+                "30",
+                "--lidar-trials",
+                "10",
+                "--sigma",
+                "2",
+            ])
+            .arg("--json")
+            .arg(&json)
+            .arg("--dump")
+            .arg(&dump),
     );
     let text = String::from_utf8_lossy(&out.stdout);
     assert!(
@@ -218,17 +224,12 @@ fn no_governor_turns_the_braking_governor_off() {
     std::fs::create_dir_all(&dir).unwrap();
     let speed_capped = |extra: &[&str]| {
         let json = dir.join(format!("batch{}.json", extra.len()));
-        let out = trolley()
-            .args(["batch", "--seeds", "1..2"])
-            .args(extra)
-            .arg("--json")
-            .arg(&json)
-            .output()
-            .unwrap();
-        assert!(
-            out.status.success(),
-            "{}",
-            String::from_utf8_lossy(&out.stderr)
+        run_ok(
+            trolley()
+                .args(["batch", "--seeds", "1..2"])
+                .args(extra)
+                .arg("--json")
+                .arg(&json),
         );
         let runs: serde_json::Value =
             serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();

@@ -101,14 +101,25 @@ fn report(stage: &str, mut periods: Periods) {
     );
 }
 
+/// The solver's default settings, with `rti_qp_tol_max` from the optional argument; a value
+/// that is not a number or that the settings refuse is an error naming the argument.
+fn settings_from(arg: Option<&str>) -> Result<SqpSettings, String> {
+    let settings = SqpSettings::default();
+    let Some(arg) = arg else {
+        return Ok(settings);
+    };
+    let cap: f64 = arg
+        .parse()
+        .map_err(|e| format!("RTI_QP_TOL_MAX {arg:?}: {e}"))?;
+    let settings = settings.with_rti_qp_tol_max(cap);
+    settings
+        .validate()
+        .map_err(|e| format!("RTI_QP_TOL_MAX {arg:?}: {e}"))?;
+    Ok(settings)
+}
+
 fn main() -> Result<(), Box<dyn std::error::Error>> {
-    let mut settings = SqpSettings::default();
-    if let Some(arg) = std::env::args().nth(1) {
-        let cap: f64 = arg
-            .parse()
-            .map_err(|e| format!("RTI_QP_TOL_MAX {arg:?}: {e}"))?;
-        settings = settings.with_rti_qp_tol_max(cap);
-    }
+    let settings = settings_from(std::env::args().nth(1).as_deref())?;
     let set = load(&reference_path())?;
     let of = |stage: Stage| -> Vec<&Instance> {
         set.instances.iter().filter(|i| i.stage == stage).collect()
@@ -120,4 +131,22 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     report("approach", run(&mut approach, &of(Stage::Approach)));
     report("dock", run(&mut dock, &of(Stage::Dock)));
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_argument_sets_the_cap_and_bad_ones_are_named() {
+        assert_eq!(
+            settings_from(None).unwrap().rti_qp_tol_max,
+            SqpSettings::default().rti_qp_tol_max
+        );
+        assert_eq!(settings_from(Some("1e-2")).unwrap().rti_qp_tol_max, 1e-2);
+        for bad in ["abc", "-1", "NaN", "inf"] {
+            let err = settings_from(Some(bad)).unwrap_err();
+            assert!(err.starts_with("RTI_QP_TOL_MAX"), "{bad}: {err}");
+        }
+    }
 }

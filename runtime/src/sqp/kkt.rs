@@ -17,28 +17,26 @@
 //! Lagrangian `f + sum pi_k' (F(x_k, u_k) - x_{k+1}) + nu' v`.
 
 use super::{KktResiduals, SqpIterate};
-use crate::linalg::gemv_t_add;
+use crate::linalg::{gemv_t_add, max_acc};
 use crate::qp::OcpQp;
 
 /// Max of `acc` and `|v|`, propagating NaN.
 #[inline]
 fn amax(acc: f64, v: f64) -> f64 {
     let a = v.abs();
-    if a.is_nan() || acc.is_nan() {
-        f64::NAN
-    } else if a > acc {
-        a
-    } else {
-        acc
-    }
+    // Two selects and no branch: a NaN `acc` (always `f64::NAN`) never loses `a > acc`, a NaN
+    // `a` is caught by its own test.
+    let max = if a > acc { a } else { acc };
+    if a.is_nan() { f64::NAN } else { max }
 }
 
 /// Violation and complementarity of one row whose shifted bounds are `dl = lb - v`,
 /// `du = ub - v` and whose signed multiplier is `nu`.
 #[inline]
 fn row(dl: f64, du: f64, nu: f64, ineq: &mut f64, comp: &mut f64) {
-    *ineq = amax(*ineq, dl.max(0.0));
-    *ineq = amax(*ineq, (-du).max(0.0));
+    // `ineq` starts at zero and is never NaN; a NaN side counts as no violation (`max_acc`
+    // ignores it), so the violations need neither a floor at zero nor a NaN test.
+    *ineq = max_acc(max_acc(*ineq, dl), -du);
     if nu < 0.0 {
         // Lower side: needs a finite lower bound.
         *comp = amax(*comp, if dl.is_finite() { nu * dl } else { nu });

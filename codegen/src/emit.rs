@@ -73,6 +73,7 @@ fn output_size(kernel: &Kernel) -> Ident {
         (KernelOutput::Sparse(_), Some(pattern)) => format_ident!("NNZ_{}", pattern),
         _ if kernel.name == "dynamics" => ident("NX"),
         _ if kernel.name == "stage_linearization" => ident("STAGE_LINEARIZATION_LEN"),
+        _ if kernel.name == "stage_values" => ident("STAGE_VALUES_LEN"),
         _ if kernel.name.starts_with("terminal") => ident("NG_TERMINAL"),
         _ => ident("NG"),
     }
@@ -411,6 +412,13 @@ pub fn emit(ocp: &Ocp, config: &Config) -> Result<TokenStream, CodegenError> {
             sparsity.push(quote! {
                 #[doc = " Number of values written by [`stage_linearization`]."]
                 pub const STAGE_LINEARIZATION_LEN: usize = #len;
+            });
+        }
+        if kernel.name == "stage_values" {
+            let len = Literal::usize_unsuffixed(kernel.output_len());
+            sparsity.push(quote! {
+                #[doc = " Number of values written by [`stage_values`]."]
+                pub const STAGE_VALUES_LEN: usize = #len;
             });
         }
         let lowered = lower(&g, kernel)?;

@@ -164,6 +164,10 @@ pub const STAGE_LINEARIZATION_PARTS: [&str; 7] = [
     "stage_hessian_lagrangian",
 ];
 
+/// The kernels whose outputs `stage_values` writes, in this order (all take the stage
+/// arguments).
+pub const STAGE_VALUES_PARTS: [&str; 3] = ["dynamics", "stage_cost", "stage_constraints"];
+
 /// Derives all kernels of `ocp`.
 pub(crate) fn derive(ocp: &Ocp) -> Vec<Kernel> {
     let graph = ocp.shared_graph().clone();
@@ -306,6 +310,25 @@ pub(crate) fn derive(ocp: &Ocp) -> Vec<Kernel> {
         output: KernelOutput::Dense(linearization),
         pattern_name: None,
     });
+
+    // The values the line search evaluates at a stage, in one kernel: constraints written
+    // through the integrator (the CBFs) repeat the dynamics' stages and their sines and cosines.
+    let values: Vec<Id> = STAGE_VALUES_PARTS
+        .iter()
+        .filter_map(|name| kernels.iter().find(|k| k.name == *name))
+        .flat_map(|k| k.output.exprs().iter().copied())
+        .collect();
+    kernels.push(kernel(
+        "stage_values",
+        &format!(
+            "The outputs of `{}`, one after the other, computed in one pass that shares \
+             their common subexpressions.",
+            STAGE_VALUES_PARTS.join("`, `")
+        ),
+        stage_args(),
+        KernelOutput::Dense(values),
+        None,
+    ));
 
     let scaled_terminal = g.mul(sigma_node, ocp.terminal_cost());
     let terminal_con_part = weighted_sum(&mut g, &lam_gn, &terminal_g);

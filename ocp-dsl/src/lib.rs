@@ -50,6 +50,6 @@ pub use error::OcpError;
 pub use expr::{Expr, SharedGraph, norm2};
 pub use graph::{ExprGraph, Symbol, SymbolKind};
 pub use integrator::{Integrator, discretize};
-pub use kernels::{Kernel, KernelArg, KernelOutput, STAGE_LINEARIZATION_PARTS};
+pub use kernels::{Kernel, KernelArg, KernelOutput, STAGE_LINEARIZATION_PARTS, STAGE_VALUES_PARTS};
 pub use node::{BinaryOp, Id, Node, SymbolId, UnaryOp};
 pub use ocp::{Bounds, Constraint, Ocp, OcpBuilder, Softness};

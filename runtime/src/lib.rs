@@ -19,5 +19,5 @@ pub mod sqp;
 
 pub use problem::{
     KernelError, OcpProblem, StageLinearization, as_array, as_array_mut,
-    stage_linearization_by_parts,
+    stage_linearization_by_parts, stage_values_by_parts,
 };

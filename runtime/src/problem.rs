@@ -229,6 +229,42 @@ pub trait OcpProblem {
     ) -> Result<(), KernelError> {
         stage_linearization_by_parts::<Self>(x, u, p, lam_dynamics, lam_constraints, sigma, out)
     }
+
+    /// The values the line search evaluates at a stage, one after the other: `F` (`NX`
+    /// entries), `l` (one) and `g` (`NG`). Generated problems compute them in one pass, sharing
+    /// the subexpressions of the parts; this default calls the separate kernels.
+    ///
+    /// # Errors
+    /// A slice of the wrong length; `out` must have `NX + 1 + NG` entries.
+    fn stage_values(x: &[f64], u: &[f64], p: &[f64], out: &mut [f64]) -> Result<(), KernelError> {
+        stage_values_by_parts::<Self>(x, u, p, out)
+    }
+}
+
+/// [`OcpProblem::stage_values`] from the separate kernels of `P`, each writing its part of
+/// `out` (the default of the method).
+///
+/// # Errors
+/// A slice of the wrong length.
+pub fn stage_values_by_parts<P: OcpProblem + ?Sized>(
+    x: &[f64],
+    u: &[f64],
+    p: &[f64],
+    out: &mut [f64],
+) -> Result<(), KernelError> {
+    let expected = P::NX + 1 + P::NG;
+    if out.len() != expected {
+        return Err(KernelError::Dimension {
+            argument: "out",
+            expected,
+            got: out.len(),
+        });
+    }
+    let (f, rest) = out.split_at_mut(P::NX);
+    let (cost, g) = rest.split_at_mut(1);
+    P::dynamics(x, u, p, f)?;
+    cost[0] = P::stage_cost(x, u, p)?;
+    P::stage_constraints(x, u, p, g)
 }
 
 /// [`OcpProblem::stage_linearization`] from the separate kernels of `P`, each writing its part

@@ -75,6 +75,7 @@ pub fn call_generated<P: OcpProblem>(
             pt.sigma,
             &mut out,
         )?,
+        "stage_values" => P::stage_values(x, u, p, &mut out)?,
         "terminal_hessian_lagrangian" => {
             P::terminal_hessian_lagrangian(x, p, &pt.lam_terminal, pt.sigma, &mut out)?
         }

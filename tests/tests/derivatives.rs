@@ -7,7 +7,10 @@ mod trolley;
 
 use integration_tests::{Point, SplitMix, call_interpreted, check_generated_equals_interpreted};
 use ocp_dsl::{Kernel, Ocp};
-use runtime::{KernelError, OcpProblem, StageLinearization, stage_linearization_by_parts};
+use runtime::{
+    KernelError, OcpProblem, StageLinearization, stage_linearization_by_parts,
+    stage_values_by_parts,
+};
 
 const POINTS: usize = 100;
 
@@ -201,6 +204,41 @@ fn assert_linearization_is_the_separate_kernels<P: OcpProblem>(pt: &Point) {
     }
 }
 
+/// The fused `stage_values` writes, to the last bit, what the separate generated kernels write
+/// (the line search relies on it: its iterates must not depend on the fusion); a short output
+/// is an error.
+fn assert_values_are_the_separate_kernels<P: OcpProblem>(pt: &Point) {
+    let len = P::NX + 1 + P::NG;
+    let (x, u, p) = (&pt.x[..], &pt.u[..], &pt.p[..]);
+    let mut fused = vec![f64::NAN; len];
+    P::stage_values(x, u, p, &mut fused).unwrap();
+    let mut parts = vec![f64::NAN; len];
+    stage_values_by_parts::<P>(x, u, p, &mut parts).unwrap();
+    for (i, (f, s)) in fused.iter().zip(&parts).enumerate() {
+        assert_eq!(
+            f.to_bits(),
+            s.to_bits(),
+            "{}: stage_values[{i}] {f}, by parts {s}",
+            P::NAME
+        );
+    }
+    for wrong in [len - 1, len + 1] {
+        let mut out = vec![0.0; wrong];
+        for err in [
+            P::stage_values(x, u, p, &mut out).unwrap_err(),
+            stage_values_by_parts::<P>(x, u, p, &mut out).unwrap_err(),
+        ] {
+            assert!(matches!(
+                err,
+                KernelError::Dimension {
+                    argument: "out",
+                    ..
+                }
+            ));
+        }
+    }
+}
+
 fn check_problem<P: OcpProblem>(ocp: &Ocp, seed: u64) {
     assert_eq!(P::NAME, ocp.name());
     assert_eq!(
@@ -219,6 +257,7 @@ fn check_problem<P: OcpProblem>(ocp: &Ocp, seed: u64) {
         let pt = random_point(&mut rng, ocp);
         worst = worst.max(check_generated_equals_interpreted::<P>(ocp, &pt));
         assert_linearization_is_the_separate_kernels::<P>(&pt);
+        assert_values_are_the_separate_kernels::<P>(&pt);
         // first derivatives against differences of values
         for (jac, value, ncols) in [
             ("dynamics_jacobian", "dynamics", nxu),

@@ -71,14 +71,17 @@ pub(crate) fn merit_terms<
     for k in 0..N {
         let xk = &x[k];
         let next = x.get(k + 1).unwrap_or(x_n);
-        objective += P::stage_cost(xk, &u[k], p).map_err(kernel)?;
-        let mut f = [0.0; NX];
-        P::dynamics(xk, &u[k], p, &mut f).map_err(kernel)?;
+        // `F`, `l` and `g` in one kernel call.
+        let out = scratch
+            .get_mut(..NX + 1 + NG)
+            .ok_or(SqpStatus::InvalidInput)?;
+        P::stage_values(xk, &u[k], p, out).map_err(kernel)?;
+        let (f, rest) = out.split_at(NX);
+        let (cost, g) = rest.split_at(1);
+        objective += cost[0];
         for i in 0..NX {
             violation += (f[i] - next[i]).abs();
         }
-        let g = scratch.get_mut(..NG).ok_or(SqpStatus::InvalidInput)?;
-        P::stage_constraints(xk, &u[k], p, g).map_err(kernel)?;
         violation += violation_l1(g, P::G_LB, P::G_UB);
         violation += violation_l1(&u[k], P::U_LB, P::U_UB);
         if k > 0 {

@@ -195,9 +195,10 @@ fn rotate<const M: usize>(x: &mut [f64; M], y: &mut [f64; M], n: usize, c: f64, 
     }
 }
 
-/// [`jacobi_eigen`] with the eigenvectors in the rows of `vt` (`n <= M`): the rotations of the
-/// eigenvectors, like those of the rows of `a`, are then on whole rows, which the compiler
-/// vectorises, and each entry sees the same operations as in the column form.
+/// [`jacobi_eigen`] with the eigenvectors in the rows of `vt` (`n <= M`; the leading part of `a`
+/// must be exactly symmetric, and stays so): the rotations of the eigenvectors, like those of
+/// the rows of `a`, are then on whole rows, which the compiler vectorises, and each entry sees
+/// the same operations as in the column form.
 #[inline(always)]
 fn jacobi_rotations<const M: usize>(a: &mut [[f64; M]; M], n: usize, vt: &mut [[f64; M]; M]) {
     for (i, row) in vt.iter_mut().enumerate().take(n) {
@@ -236,15 +237,22 @@ fn jacobi_rotations<const M: usize>(a: &mut [[f64; M]; M], n: usize, vt: &mut [[
                 let c = 1.0 / libm::sqrt(t * t + 1.0);
                 let s = t * c;
                 // Columns p and q, then rows p and q (which read the new columns' entries).
-                for row in a.iter_mut().take(n) {
-                    let (akp, akq) = (row[p], row[q]);
-                    row[p] = c * akp - s * akq;
-                    row[q] = s * akp + c * akq;
+                // The columns are rotated in rows p and q only: in any other row k they take
+                // `c a_kp - s a_kq` and `s a_kp + c a_kq`, which for the symmetric `a` are the
+                // same operations on the same values as the rows' new entries `(p, k)` and
+                // `(q, k)`, so they are copied from there.
+                for k in [p, q] {
+                    let (akp, akq) = (a[k][p], a[k][q]);
+                    a[k][p] = c * akp - s * akq;
+                    a[k][q] = s * akp + c * akq;
                 }
                 let (ap, aq) = rows_mut(a, p, q);
                 rotate(ap, aq, n, c, s);
                 a[p][q] = 0.0;
                 a[q][p] = 0.0;
+                for k in 0..n {
+                    (a[k][p], a[k][q]) = (a[p][k], a[q][k]);
+                }
                 let (vp, vq) = rows_mut(vt, p, q);
                 rotate(vp, vq, n, c, s);
             }

@@ -47,6 +47,8 @@ fn row(dl: f64, du: f64, nu: f64, ineq: &mut f64, comp: &mut f64) {
     }
 }
 
+/// [`row`] for every row of a block (inlined: three blocks per stage and linearisation).
+#[inline(always)]
 fn rows<const M: usize>(
     lb: &[f64; M],
     ub: &[f64; M],

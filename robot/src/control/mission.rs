@@ -667,7 +667,7 @@ impl Mission {
             }
             Stage::Done | Stage::Failed(_) => {}
         }
-        let speed_capped = backoff_capped || plan.as_ref().is_some_and(|p: &Plan| p.speed_capped);
+        let speed_capped = backoff_capped || plan.as_ref().is_some_and(|p| p.speed_capped);
         MissionOutput {
             cmd,
             fork: self.fork_cmd,

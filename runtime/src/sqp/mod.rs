@@ -56,7 +56,8 @@ use regularize::{Block, BlockGroups, EigenFix, MAX_BLOCK, convexify};
 
 /// Capacity (number of `f64`) of the scratch buffers that receive the kernel outputs; every
 /// `*_ROWS` table of the problem, `NG`, `NGN` and the whole output of
-/// [`OcpProblem::stage_linearization`] must fit ([`Sqp::new`] checks).
+/// [`OcpProblem::stage_linearization`] must fit ([`Sqp::new`] checks); the output of
+/// [`OcpProblem::stage_values`] (`F`, `l`, `g`) is a part of that, so it fits too.
 pub const KERNEL_CAPACITY: usize = 512;
 
 /// Largest [`SqpSettings::nonmonotone_memory`].

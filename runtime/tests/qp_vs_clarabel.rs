@@ -12,7 +12,9 @@ mod common;
 use common::{Shape, random_qp};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use runtime::qp::{IneqDuals, OcpQp, QpBackend, QpSettings, QpSolver, QpStatus, WarmStart};
+use runtime::qp::{
+    IneqDuals, OcpQp, QpBackend, QpIterate, QpSettings, QpSolver, QpStatus, WarmStart,
+};
 use runtime::reference::{ClarabelQp, solve_reference};
 
 /// Settings for the comparisons: default, but complementarity `1e-11`. On degenerate QPs (an
@@ -88,6 +90,100 @@ fn pin_weakly_active<
     }
 }
 
+/// Largest residual of the slack equations `v - lb - s_l = 0`, `ub - v - s_u = 0` (and
+/// `v - lb` of the rows with `lb = ub`) at the iterate `it`, `v` computed from the QP's data.
+fn slack_residual<
+    const N: usize,
+    const NX: usize,
+    const NU: usize,
+    const NG: usize,
+    const NGN: usize,
+>(
+    qp: &OcpQp<N, NX, NU, NG, NGN>,
+    it: &QpIterate<N, NX, NU, NG, NGN>,
+) -> f64 {
+    fn block<const M: usize>(v: &[f64; M], lb: &[f64; M], ub: &[f64; M], d: &IneqDuals<M>) -> f64 {
+        let mut r: f64 = 0.0;
+        for i in 0..M {
+            if lb[i] == ub[i] {
+                r = r.max((v[i] - lb[i]).abs());
+                continue;
+            }
+            if lb[i] > f64::NEG_INFINITY {
+                r = r.max((v[i] - lb[i] - d.s_l[i]).abs());
+            }
+            if ub[i] < f64::INFINITY {
+                r = r.max((ub[i] - v[i] - d.s_u[i]).abs());
+            }
+        }
+        r
+    }
+    let mut r: f64 = 0.0;
+    for (k, st) in qp.stages.iter().enumerate() {
+        let (x, u) = (&it.x[k], &it.u[k]);
+        r = r.max(block(u, &st.u_lb, &st.u_ub, &it.u_bounds[k]));
+        if k > 0 {
+            r = r.max(block(x, &st.x_lb, &st.x_ub, &it.x_bounds[k]));
+        }
+        let mut v = [0.0; NG];
+        for (i, vi) in v.iter_mut().enumerate() {
+            *vi = (0..NX).map(|j| st.C[i][j] * x[j]).sum::<f64>()
+                + (0..NU).map(|j| st.D[i][j] * u[j]).sum::<f64>();
+        }
+        r = r.max(block(&v, &st.g_lb, &st.g_ub, &it.g[k]));
+    }
+    let t = &qp.terminal;
+    r = r.max(block(&it.x_n, &t.x_lb, &t.x_ub, &it.x_n_bounds));
+    let mut v = [0.0; NGN];
+    for (i, vi) in v.iter_mut().enumerate() {
+        *vi = (0..NX).map(|j| t.C[i][j] * it.x_n[j]).sum::<f64>();
+    }
+    r.max(block(&v, &t.g_lb, &t.g_ub, &it.g_n))
+}
+
+/// The residuals a solve stopped on (carried from step to step, see
+/// `QpSolver::carried_residuals`) are those of its iterate: evaluated afresh by a solve with
+/// the same tolerances that starts there (without floors) and need take no step, they meet the
+/// tolerances again and agree with the reported ones far below them.
+fn assert_stopped_on_its_own_residuals<
+    const N: usize,
+    const NX: usize,
+    const NU: usize,
+    const NG: usize,
+    const NGN: usize,
+>(
+    solver: &QpSolver<N, NX, NU, NG, NGN>,
+    qp: &OcpQp<N, NX, NU, NG, NGN>,
+    settings: QpSettings,
+    case: usize,
+) {
+    let fresh_settings = settings.with_max_iter(0).with_warm_start_floor(1e-300);
+    let mut fresh = QpSolver::<N, NX, NU, NG, NGN>::new(fresh_settings).expect("valid");
+    *fresh.iterate_mut() = *solver.iterate();
+    assert_eq!(
+        fresh.solve(qp, WarmStart::PrimalDual),
+        QpStatus::Solved,
+        "case {case}: the solution evaluated afresh"
+    );
+    // The fresh solve resets the slacks to the distances to the bounds: the inequality
+    // residuals are evaluated here, from the QP's data.
+    let (got, want) = (solver.info().residuals, fresh.info().residuals);
+    for (name, a, b) in [
+        ("stationarity", got.stat, want.stat),
+        ("dynamics", got.eq, want.eq),
+        (
+            "inequalities",
+            got.ineq,
+            slack_residual(qp, solver.iterate()),
+        ),
+    ] {
+        assert!(
+            (a - b).abs() <= 1e-10,
+            "case {case}: {name} residual {a:e} reported, {b:e} evaluated"
+        );
+    }
+}
+
 /// Solves `count` random feasible QPs of each shape and asserts agreement with Clarabel; then a
 /// primal-dual warm start from the solution must converge in at most 3 iterations.
 fn check_feasible<
@@ -154,6 +250,21 @@ fn check_feasible<
             }
             assert!(dual_gap <= 1e-4, "case {case}: costate gap {dual_gap:e}");
         }
+        assert_stopped_on_its_own_residuals(&solver, &qp, accurate(), case);
+        // Loose tolerances (as in the SQP's early QPs) stop more often on carried residuals.
+        let mut loose = QpSolver::<N, NX, NU, NG, NGN>::new(QpSettings::default().with_tol(1e-6))
+            .expect("valid");
+        assert_eq!(
+            loose.solve(&qp, WarmStart::Cold),
+            QpStatus::Solved,
+            "case {case} loose"
+        );
+        assert_stopped_on_its_own_residuals(
+            &loose,
+            &qp,
+            QpSettings::default().with_tol(1e-6),
+            case,
+        );
         let cold_iters = info.iterations;
         assert_eq!(solver.solve(&qp, WarmStart::PrimalDual), QpStatus::Solved);
         assert!(

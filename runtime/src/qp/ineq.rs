@@ -252,20 +252,13 @@ impl<const M: usize> IneqWork<M> {
 
     /// Residuals at the values `v` and the Newton weights `lam / s` of both sides.
     pub(crate) fn residuals(&mut self, d: &IneqDuals<M>, v: &[f64; M]) -> BlockStats {
-        let mut st = match (self.any_l, self.any_u) {
-            (true, true) => self.residuals_sides::<true, true>(d, v),
-            (true, false) => self.residuals_sides::<true, false>(d, v),
-            (false, true) => self.residuals_sides::<false, true>(d, v),
-            (false, false) => BlockStats::default(),
-        };
+        let mut st = self.weights::<false>(d, v, 0.0);
         if self.any_e {
             for i in 0..M {
                 let e = self.on_e[i];
                 let r = e * (v[i] - self.lb[i]);
                 self.r_e[i] = r;
-                if r.abs() > st.r_max {
-                    st.r_max = r.abs();
-                }
+                st.r_max = max_acc(st.r_max, r.abs());
                 // NaN in the residual or the multiplier still reaches `comp`.
                 st.comp += (r + d.y[i]) * 0.0;
                 self.w[i] = e * INV_EQ_REG + (1.0 - e) * self.w[i];
@@ -274,13 +267,50 @@ impl<const M: usize> IneqWork<M> {
         st
     }
 
-    /// [`IneqWork::residuals`] for a block whose lower (`L`) / upper (`U`) sides are present
-    /// in at least one row; the other side's arrays keep their neutral values.
-    #[inline(always)]
-    fn residuals_sides<const L: bool, const U: bool>(
+    /// [`IneqWork::residuals`] after a step of length `alpha` from the iterate whose residuals
+    /// are stored, without the values `v`: the residual rows are linear and the Newton step
+    /// solves them, so `v - lb - s` and `ub - v - s` shrink by exactly `1 - alpha`, and an
+    /// equality row's `v - lb` becomes `(1 - alpha) (v - lb) - alpha EQ_REG dy` (its regularised
+    /// Newton row). Exact up to the rounding of the Newton step.
+    pub(crate) fn carried_residuals(&mut self, d: &IneqDuals<M>, alpha: f64) -> BlockStats {
+        let shrink = 1.0 - alpha;
+        let mut st = self.weights::<true>(d, &[0.0; M], shrink);
+        if self.any_e {
+            for i in 0..M {
+                let r = shrink * self.r_e[i] - alpha * EQ_REG * self.on_e[i] * self.dy[i];
+                self.r_e[i] = r;
+                st.r_max = max_acc(st.r_max, r.abs());
+                st.comp += (r + d.y[i]) * 0.0;
+                self.w[i] = self.on_e[i] * INV_EQ_REG + (1.0 - self.on_e[i]) * self.w[i];
+            }
+        }
+        st
+    }
+
+    /// The inequality sides' residuals (from the values `v`, or with `CARRIED` the stored
+    /// ones times `shrink`), inverses and weights.
+    fn weights<const CARRIED: bool>(
         &mut self,
         d: &IneqDuals<M>,
         v: &[f64; M],
+        shrink: f64,
+    ) -> BlockStats {
+        match (self.any_l, self.any_u) {
+            (true, true) => self.residuals_sides::<true, true, CARRIED>(d, v, shrink),
+            (true, false) => self.residuals_sides::<true, false, CARRIED>(d, v, shrink),
+            (false, true) => self.residuals_sides::<false, true, CARRIED>(d, v, shrink),
+            (false, false) => BlockStats::default(),
+        }
+    }
+
+    /// [`IneqWork::weights`] for a block whose lower (`L`) / upper (`U`) sides are present
+    /// in at least one row; the other side's arrays keep their neutral values.
+    #[inline(always)]
+    fn residuals_sides<const L: bool, const U: bool, const CARRIED: bool>(
+        &mut self,
+        d: &IneqDuals<M>,
+        v: &[f64; M],
+        shrink: f64,
     ) -> BlockStats {
         let mut st = BlockStats::default();
         // `if b > a` maxima (a NaN never wins them; `comp` still carries it).
@@ -292,7 +322,11 @@ impl<const M: usize> IneqWork<M> {
         for i in 0..M {
             let mut w = 0.0;
             if L {
-                let r_l = self.on_l[i] * (v[i] - self.lb[i] - d.s_l[i]);
+                let r_l = if CARRIED {
+                    shrink * self.r_l[i]
+                } else {
+                    self.on_l[i] * (v[i] - self.lb[i] - d.s_l[i])
+                };
                 self.r_l[i] = r_l;
                 up(&mut st.r_max, r_l.abs());
                 st.comp += d.s_l[i] * d.lam_l[i] + r_l * 0.0;
@@ -302,7 +336,11 @@ impl<const M: usize> IneqWork<M> {
                 w += d.lam_l[i] * inv;
             }
             if U {
-                let r_u = self.on_u[i] * (self.ub[i] - v[i] - d.s_u[i]);
+                let r_u = if CARRIED {
+                    shrink * self.r_u[i]
+                } else {
+                    self.on_u[i] * (self.ub[i] - v[i] - d.s_u[i])
+                };
                 self.r_u[i] = r_u;
                 up(&mut st.r_max, r_u.abs());
                 st.comp += d.s_u[i] * d.lam_u[i] + r_u * 0.0;

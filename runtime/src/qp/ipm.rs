@@ -19,6 +19,11 @@ const REFINE_W_MIN: f64 = 1e8;
 /// Newton-system residual (relative to the tolerances) below which no refinement is done.
 const REFINE_FRACTION: f64 = 0.1;
 
+/// Shortest step after which the next residuals are carried from the last ones
+/// ([`QpSolver::carried_residuals`]); after shorter ones (a stalling solve, such as one on an
+/// infeasible problem) they are evaluated afresh, which the infeasibility certificate needs.
+const CARRY_ALPHA_MIN: f64 = 0.1;
+
 /// Residual growth over the best iterate that ends a solve with [`QpStatus::NumericalError`].
 const DIVERGENCE: f64 = 1e6;
 
@@ -193,6 +198,15 @@ struct Summary {
 }
 
 impl Summary {
+    /// Whether these residuals meet the tolerances of `set` (`inv_m`: one over the number of
+    /// inequality sides, for the mean complementarity).
+    fn meets(&self, set: &QpSettings, inv_m: f64) -> bool {
+        self.eq <= set.tol_eq
+            && self.ineq <= set.tol_ineq
+            && self.stat <= set.tol_stat * self.stat_scale.max(1.0)
+            && self.comp * inv_m <= set.tol_comp
+    }
+
     fn absorb(&mut self, b: BlockStats) {
         self.ineq = max_acc(self.ineq, b.r_max);
         self.comp += b.comp;
@@ -309,8 +323,24 @@ impl<const N: usize, const NX: usize, const NU: usize, const NG: usize, const NG
         let mut reg = 0.0;
         let mut iter = 0;
         let mut best_error = f64::INFINITY;
+        // The last iterate's residuals and, when the step from it solved the linear rows
+        // accurately, its length: the next residuals are then carried (`carried_residuals`).
+        let mut last = Summary::default();
+        let mut carry: Option<f64> = None;
         loop {
-            let sum = self.residuals(qp);
+            let (sum, exact) = match carry.take() {
+                Some(alpha) => {
+                    let carried = self.carried_residuals(alpha, &last);
+                    // Carried residuals end no solve: the Newton steps' rounding accumulates in
+                    // them, so ones that meet the tolerances are evaluated afresh.
+                    if carried.meets(&set, inv_m) {
+                        (self.residuals(qp), true)
+                    } else {
+                        (carried, false)
+                    }
+                }
+                None => (self.residuals(qp), true),
+            };
             let mu = sum.comp * inv_m;
             self.info.iterations = iter;
             self.info.residuals = QpResiduals {
@@ -327,12 +357,12 @@ impl<const N: usize, const NX: usize, const NU: usize, const NG: usize, const NG
             if !finite {
                 return QpStatus::NumericalError;
             }
-            let primal_ok = sum.eq <= set.tol_eq && sum.ineq <= set.tol_ineq;
-            let tol_stat = set.tol_stat * sum.stat_scale.max(1.0);
-            if primal_ok && sum.stat <= tol_stat && mu <= set.tol_comp {
+            if sum.meets(&set, inv_m) {
                 return QpStatus::Solved;
             }
-            if !primal_ok && self.farkas_certificate(qp, sum.mult_stat, set.tol_infeas) {
+            let primal_ok = sum.eq <= set.tol_eq && sum.ineq <= set.tol_ineq;
+            let tol_stat = set.tol_stat * sum.stat_scale.max(1.0);
+            if exact && !primal_ok && self.farkas_certificate(qp, sum.mult_stat, set.tol_infeas) {
                 return QpStatus::PrimalInfeasible;
             }
             // Residuals (not complementarity, which grows on infeasible problems) that grow far
@@ -421,6 +451,15 @@ impl<const N: usize, const NX: usize, const NU: usize, const NG: usize, const NG
             }
             self.update(alpha);
             iter += 1;
+            // The residuals a solve stops on (at the iteration limit included) are evaluated.
+            if reg == 0.0
+                && sum.w_max <= REFINE_W_MIN
+                && alpha >= CARRY_ALPHA_MIN
+                && iter < set.max_iter
+            {
+                carry = Some(alpha);
+            }
+            last = sum;
         }
     }
 
@@ -643,6 +682,55 @@ impl<const N: usize, const NX: usize, const NU: usize, const NG: usize, const NG
         s.stat_scale = max_acc(s.stat_scale, s.mult_stat);
         s.stat = max_acc(s.stat, norm_inf(&rx));
         w.r_x = rx;
+        s
+    }
+
+    /// [`QpSolver::residuals`] after [`QpSolver::update`] with the step length `alpha`, from
+    /// the residuals of the iterate before (`last`, which the work arrays still hold). The
+    /// stationarity, dynamics and inequality rows are linear in the iterate and the Newton
+    /// step solves them, so each residual is the old one times `1 - alpha`, without the
+    /// matrix-vector products; only the complementarity, the inverses and the weights are
+    /// evaluated. Valid when the step solved those rows: no regularisation of the
+    /// factorisation, weights below the refinement range (see [`QpSolver::run`]). The
+    /// stationarity scale and the multipliers' part are kept from `last`.
+    fn carried_residuals(&mut self, alpha: f64, last: &Summary) -> Summary {
+        let shrink = 1.0 - alpha;
+        let it = &self.iterate;
+        let mut s = Summary {
+            stat: shrink * last.stat,
+            stat_scale: last.stat_scale,
+            eq: shrink * last.eq,
+            mult_stat: last.mult_stat,
+            ..Summary::default()
+        };
+        for k in 0..N {
+            let w = &mut self.work.stages[k];
+            for b in [
+                w.ub.carried_residuals(&it.u_bounds[k], alpha),
+                w.xb.carried_residuals(&it.x_bounds[k], alpha),
+                w.g.carried_residuals(&it.g[k], alpha),
+            ] {
+                s.absorb(b);
+            }
+            for r in w
+                .r_u
+                .iter_mut()
+                .chain(w.r_x.iter_mut())
+                .chain(w.r_dyn.iter_mut())
+            {
+                *r *= shrink;
+            }
+        }
+        let w = &mut self.work.term;
+        for b in [
+            w.xb.carried_residuals(&it.x_n_bounds, alpha),
+            w.g.carried_residuals(&it.g_n, alpha),
+        ] {
+            s.absorb(b);
+        }
+        for r in &mut w.r_x {
+            *r *= shrink;
+        }
         s
     }
 

@@ -4,7 +4,7 @@
 //! inputs (as in the paper), so the NMPC believes the robot can stop at once. The base cannot:
 //! it follows a command at its acceleration limits. Driving at 1 m/s it needs half a metre to
 //! stop, and an NMPC that keeps its obstacle CBFs in the model can still run the real base into
-//! an obstacle (seen with AMCL's pose errors: `README`, "The braking-distance governor").
+//! an obstacle (seen with AMCL's pose errors: `docs/mission.md`, "The braking-distance governor").
 //!
 //! The governor applies the admissibility condition of the dynamic window approach (Fox,
 //! Burgard & Thrun 1997: a velocity is admissible when braking at the limits from it stops the

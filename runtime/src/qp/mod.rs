@@ -595,7 +595,9 @@ pub struct QpInfo {
     pub iterations: u32,
     /// Objective value at the final iterate.
     pub objective: f64,
-    /// Residuals at the final iterate.
+    /// Residuals at the final iterate: evaluated afresh when the solve ends `Solved` or at the
+    /// iteration limit; after another failure they may be the ones carried from the step before
+    /// (the interior point scales the linear rows' residuals by `1 - alpha` between evaluations).
     pub residuals: QpResiduals,
     /// Regularisation that was added to the input Hessian in the last factorisation (0 if none).
     pub regularisation: f64,

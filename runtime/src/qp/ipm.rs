@@ -24,6 +24,12 @@ const REFINE_FRACTION: f64 = 0.1;
 /// infeasible problem) they are evaluated afresh, which the infeasibility certificate needs.
 const CARRY_ALPHA_MIN: f64 = 0.1;
 
+/// Largest fraction of the step to the boundary (see [`QpSettings::step_fraction`]). Without a
+/// cap, the complementarity of degenerate QPs collapses to `1e-25` while their stationarity
+/// residual is still `1e-6` (a random QP of `runtime/tests/qp_vs_clarabel.rs`); `1 - 1e-4`
+/// leaves the warm-started real-time QPs more iterations.
+const STEP_FRACTION_MAX: f64 = 1.0 - 1e-5;
+
 /// Residual growth over the best iterate that ends a solve with [`QpStatus::NumericalError`].
 const DIVERGENCE: f64 = 1e6;
 
@@ -410,7 +416,10 @@ impl<const N: usize, const NX: usize, const NU: usize, const NG: usize, const NG
                 let ratio = if mu > 0.0 { mu_aff / mu } else { 0.0 };
                 let sigma = (ratio * ratio * ratio).clamp(0.0, 1.0);
                 // Corrector with centring.
-                let alpha_start = 1.0 / set.step_fraction;
+                // Fraction of the step to the boundary: nearer to it as the complementarity
+                // falls (see `QpSettings::step_fraction`).
+                let tau = set.step_fraction.max((1.0 - mu).min(STEP_FRACTION_MAX));
+                let alpha_start = 1.0 / tau;
                 let mut step = riccati::solve(
                     qp,
                     &self.iterate,
@@ -442,7 +451,7 @@ impl<const N: usize, const NX: usize, const NU: usize, const NG: usize, const NG
                         alpha_start,
                     );
                 }
-                ((set.step_fraction * step.alpha_max).min(1.0), step.d_norm)
+                ((tau * step.alpha_max).min(1.0), step.d_norm)
             } else {
                 (1.0, aff.d_norm)
             };

@@ -385,7 +385,10 @@ pub struct QpSettings {
     pub mu0: f64,
     /// Lower limit of cold-start slacks.
     pub slack_min: f64,
-    /// Fraction of the step to the boundary that is taken (in `(0, 1)`).
+    /// Smallest fraction of the step to the boundary that is taken (in `(0, 1)`). The fraction is
+    /// `max(step_fraction, 1 - mu)` for the mean complementarity `mu`, at most `1 - 1e-5`: close
+    /// to a solution the iterates may go nearer to the boundary (as IPOPT's `tau = max(tau_min,
+    /// 1 - mu)`), so a well warm-started QP is solved in one step.
     pub step_fraction: f64,
     /// Floor for slacks and multipliers of a [`WarmStart::PrimalDual`] start.
     pub warm_start_floor: f64,

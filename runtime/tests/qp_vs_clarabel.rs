@@ -251,7 +251,8 @@ fn check_feasible<
             assert!(dual_gap <= 1e-4, "case {case}: costate gap {dual_gap:e}");
         }
         assert_stopped_on_its_own_residuals(&solver, &qp, accurate(), case);
-        // Loose tolerances (as in the SQP's early QPs) stop more often on carried residuals.
+        // Loose tolerances (as in the SQP's early QPs) stop after more carried steps, whose
+        // rounding the fresh evaluation before the stop must not let through.
         let mut loose = QpSolver::<N, NX, NU, NG, NGN>::new(QpSettings::default().with_tol(1e-6))
             .expect("valid");
         assert_eq!(

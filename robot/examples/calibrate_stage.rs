@@ -16,9 +16,9 @@
 //! stage without it (and than `FP_CAP`), per budget of 1-3 candidates; for comparison also the keypoints run on every candidate (over the
 //! inference budget), marked "keypoint-rescored" (not a candidate for the choice).
 //!
-//! The detector and the refiner run once on the best three candidates of every image; each
-//! setting then only recombines their outputs (as `train::stage_detections` would compute
-//! them).
+//! The detector and the refiner run once on the best three candidates of every image (their
+//! frozen forms, as the chain runs them); each setting then only recombines their outputs (as
+//! `train::stage_detections` would compute them).
 
 use robot::perception::camera::BoundingBox;
 use robot::perception::learned::nets::{
@@ -28,9 +28,9 @@ use robot::perception::learned::train::{
     CALIBRATION_SEED, best_threshold, detector_samples, metrics_at, score_detections,
 };
 use robot::perception::learned::{
-    CANDIDATE_FLOOR, CROP_MARGIN, DETECTION_THRESHOLD, DETECTOR_FILE, FLIP_TEST, KEYPOINTS_FILE,
-    REFINER_FILE, UNVERIFIED_COARSE_WEIGHT, candle_core::Device, crop_viewport, load_detector,
-    load_keypoint_net, load_refiner, shipped_weights_dir, stage_score, verified_score,
+    CANDIDATE_FLOOR, CROP_MARGIN, ChainConfig, DETECTION_THRESHOLD, FLIP_TEST, LearnedChain,
+    REFINER_FILE, UNVERIFIED_COARSE_WEIGHT, candle_core::Device, crop_viewport,
+    shipped_weights_dir, stage_score, verified_score,
 };
 use robot::perception::render::{Image, SceneSampler};
 
@@ -126,9 +126,11 @@ fn main() -> Result<(), String> {
     }
     let dev = Device::Cpu;
     let e = |e: robot::perception::learned::LearnedError| e.to_string();
-    let det = load_detector(&dir.join(DETECTOR_FILE), &dev).map_err(e)?;
-    let refiner = load_refiner(&dir.join(REFINER_FILE), &dev).map_err(e)?;
-    let keypoints = load_keypoint_net(&dir.join(KEYPOINTS_FILE), &dev).map_err(e)?;
+    let chain = LearnedChain::load(&dir, ChainConfig::default()).map_err(e)?;
+    let (det, keypoints) = (&chain.frozen().detector, &chain.frozen().keypoints);
+    let Some(refiner) = &chain.frozen().refiner else {
+        return Err(format!("no {REFINER_FILE} in {}", dir.display()));
+    };
     let calib = detector_samples(&SceneSampler::calibration(), CALIBRATION_SEED, n, 2);
     // per image: the coarse best cell, and the best three candidates with their refinements
     // and keypoint confidences (none without a candidate)
@@ -180,12 +182,9 @@ fn main() -> Result<(), String> {
             })
             .collect();
         let krefs: Vec<&Image> = kimgs.iter().collect();
-        let kps = nets::predict_keypoints(
-            &keypoints,
-            &nets::batch(&krefs, &dev).map_err(e)?,
-            FLIP_TEST,
-        )
-        .map_err(e)?;
+        let kps =
+            nets::predict_keypoints(keypoints, &nets::batch(&krefs, &dev).map_err(e)?, FLIP_TEST)
+                .map_err(e)?;
         let kp_mean: Vec<f64> = kps
             .iter()
             .map(|k| k.iter().map(|k| k.confidence).sum::<f64>() / k.len() as f64)
@@ -195,9 +194,10 @@ fn main() -> Result<(), String> {
         let crops2 = refiner_crops(&boxes2);
         let refs2: Vec<&Image> = crops2.iter().collect();
         let out = refiner
-            .forward(
+            .forward_flip(
                 &nets::batch(&refs2, &dev).map_err(e)?,
                 &refine_priors(&boxes2, &dev).map_err(e)?,
+                false,
             )
             .map_err(|e| e.to_string())?;
         let second = decode_refinements(&out, &boxes2).map_err(e)?;

@@ -646,3 +646,95 @@ fn an_estimate_that_does_not_explain_the_detected_box_is_rejected() {
     chain.config.min_box_iou = 0.0;
     assert!(chain.estimate(&mono, &shifted).is_some());
 }
+
+/// The largest difference between two tensors of one shape, relative to the first's largest
+/// magnitude.
+fn relative_difference(
+    a: &robot::perception::learned::candle_core::Tensor,
+    b: &robot::perception::learned::candle_core::Tensor,
+) -> f32 {
+    assert_eq!(a.dims(), b.dims());
+    let a: Vec<f32> = a.flatten_all().unwrap().to_vec1().unwrap();
+    let b: Vec<f32> = b.flatten_all().unwrap().to_vec1().unwrap();
+    let scale = a.iter().fold(0f32, |m, v| m.max(v.abs()));
+    let diff = a
+        .iter()
+        .zip(&b)
+        .fold(0f32, |m, (x, y)| m.max((x - y).abs()));
+    diff / scale.max(1e-12)
+}
+
+#[test]
+fn the_frozen_networks_compute_what_candle_computes() {
+    // the robot runs the inference forms; candle's forward passes are their oracle, on a
+    // rendered image (and crops) and on noise, two to a batch
+    use robot::perception::learned::candle_core::Tensor;
+    use robot::perception::learned::nets::{
+        FrozenDetector, FrozenKeypoints, FrozenRefiner, batch, refine_priors, refine_viewport,
+    };
+    let chain = LearnedChain::shipped().unwrap();
+    let scene = SceneSampler {
+        range: [3.0, 7.0],
+        empty_rate: 0.0,
+        ..SceneSampler::default()
+    }
+    .sample(HELD_OUT_SEED + 11);
+    let noise = |shape: (usize, usize, usize, usize)| {
+        Tensor::rand(-0.5f32, 0.5, shape, &Device::Cpu).unwrap()
+    };
+    let pair = |image: &Image| {
+        let x = batch(&[image], &Device::Cpu).unwrap();
+        let (_, c, h, w) = x.dims4().unwrap();
+        Tensor::cat(&[&x, &noise((1, c, h, w))], 0).unwrap()
+    };
+
+    let small = scene.render(&DETECTOR_VIEWPORT, 2);
+    let x = pair(&small);
+    let frozen = FrozenDetector::new(&chain.detector).unwrap();
+    let d = relative_difference(
+        &chain.detector.forward(&x).unwrap(),
+        &frozen.forward(&x).unwrap(),
+    );
+    assert!(d < 1e-5, "detector {d}");
+
+    let refiner = chain.refiner.as_ref().unwrap();
+    let frozen = FrozenRefiner::new(refiner).unwrap();
+    let cand = scene.annotate().bbox.unwrap();
+    let vp = refine_viewport(&cand, refiner.size());
+    let x = pair(&scene.render(&vp, vp.samples(2)));
+    let prior = refine_priors(&[cand, cand], &Device::Cpu).unwrap();
+    for flip in [false, true] {
+        let d = relative_difference(
+            &refiner.forward_flip(&x, &prior, flip).unwrap(),
+            &frozen.forward_flip(&x, &prior, flip).unwrap(),
+        );
+        assert!(d < 1e-5, "refiner (flip {flip}) {d}");
+    }
+
+    let frozen = FrozenKeypoints::new(&chain.keypoints).unwrap();
+    let crop = crop_viewport(&cand, CROP_MARGIN);
+    let x = pair(&scene.render(&crop, crop.samples(2)));
+    let d = relative_difference(
+        &chain.keypoints.forward(&x).unwrap(),
+        &frozen.forward(&x).unwrap(),
+    );
+    assert!(d < 1e-5, "keypoints {d}");
+
+    // and they refuse inputs of the wrong shape
+    assert!(frozen.forward(&noise((1, 3, 32, 32))).is_err());
+    assert!(frozen.forward(&noise((1, 4, 64, 64))).is_err());
+    let detector = FrozenDetector::new(&chain.detector).unwrap();
+    assert!(detector.forward(&noise((1, 3, 96, 150))).is_err());
+    assert!(detector.forward(&noise((1, 1, 96, 160))).is_err());
+    let refiner = FrozenRefiner::new(refiner).unwrap();
+    assert!(
+        refiner
+            .forward_flip(&noise((1, 3, 32, 32)), &prior, false)
+            .is_err()
+    );
+    let one_prior = refine_priors(&[cand], &Device::Cpu).unwrap();
+    assert!(
+        refiner.forward_flip(&x, &one_prior, false).is_err(),
+        "two crops, one prior"
+    );
+}

@@ -732,7 +732,7 @@ fn print_learned(
     let det_set =
         train::detector_samples(&SceneSampler::default(), train::HELD_OUT_SEED, trials, 2);
     let coarse_dets =
-        train::coarse_detections(&chain.detector, &det_set).map_err(|e| e.to_string())?;
+        train::coarse_detections(&chain.frozen().detector, &det_set).map_err(|e| e.to_string())?;
     let coarse = train::evaluate_detections(
         &det_set,
         &coarse_dets,
@@ -747,7 +747,7 @@ fn print_learned(
     };
     let kp_set = train::keypoint_samples(&kp_sampler, train::HELD_OUT_SEED, trials, true, 2);
     let kp = train::evaluate_keypoints(
-        &chain.keypoints,
+        &chain.frozen().keypoints,
         &kp_set,
         chain.config.min_keypoint,
         chain.config.flip_test,
@@ -809,7 +809,7 @@ fn print_learned(
             ))
             .collect::<String>()
     );
-    let kb = train::keypoint_breakdown(&chain.keypoints, &kp_set, chain.config.flip_test)
+    let kb = train::keypoint_breakdown(&chain.frozen().keypoints, &kp_set, chain.config.flip_test)
         .map_err(|e| e.to_string())?;
     let cell = |e: &train::ErrorStats| {
         format!(

@@ -1,15 +1,19 @@
 //! The learned long-range chain (feature `learned`): a grid detector on the downsampled image,
 //! a refiner on full-resolution crops around its best candidates (box and verification score),
 //! a crop of the full-resolution image around the refined box, a hourglass keypoint network on the crop,
-//! the keypoints back in full-image coordinates. Networks run on the CPU with candle.
+//! the keypoints back in full-image coordinates. candle trains the networks on the CPU; the
+//! chain runs their frozen forms ([`infer`]), which compute the same forward passes without
+//! candle's per-call repacking.
 //!
-//! - [`nets`]: the networks, their decoders and the heatmap loss.
+//! - [`nets`]: the networks, their frozen forms, their decoders and the heatmap loss.
+//! - [`infer`]: the frozen forms' feature maps and convolutions.
 //! - [`train`]: data sets rendered by [`crate::perception::render`], augmentation, the training
 //!   loops behind `trolley train` and the held-out evaluation.
 //! - [`LearnedChain`]: the trained networks, loaded from safetensors; [`LearnedKeypoints`], the
 //!   [`KeypointSource`] that renders the simulated scene and runs the chain.
 
 pub mod eval;
+pub mod infer;
 /// The tensor library, for callers that pick a device.
 pub use candle_core;
 pub mod nets;
@@ -28,8 +32,9 @@ use super::mono::{MonoConfig, MonoEstimate, MonoEstimator};
 pub use super::render::{CROP_MARGIN, DETECTOR_VIEWPORT, crop_viewport};
 use super::render::{Image, Scene, Viewport, trolley_box};
 use nets::{
-    DetectorNet, KeypointNet, RefineNet, decode_candidates, decode_detections, decode_refinements,
-    predict_keypoints, refine_priors, refine_size_for_inputs,
+    DetectorNet, FrozenDetector, FrozenKeypoints, FrozenRefiner, KeypointNet, RefineNet,
+    decode_candidates, decode_detections, decode_refinements, predict_keypoints, refine_priors,
+    refine_size_for_inputs,
 };
 
 /// Errors of the learned chain.
@@ -336,7 +341,20 @@ pub struct LearnedChain {
     pub keypoints: KeypointNet,
     /// Settings.
     pub config: ChainConfig,
+    /// The inference forms of the three networks, which the chain runs.
+    frozen: FrozenNets,
     device: Device,
+}
+
+/// The inference forms ([`infer`]) of a chain's networks, made when it is loaded.
+#[derive(Clone, Debug)]
+pub struct FrozenNets {
+    /// The detector's.
+    pub detector: FrozenDetector,
+    /// The refiner's, `None` without a refiner.
+    pub refiner: Option<FrozenRefiner>,
+    /// The keypoint network's.
+    pub keypoints: FrozenKeypoints,
 }
 
 impl LearnedChain {
@@ -353,11 +371,19 @@ impl LearnedChain {
         } else {
             None
         };
+        let detector = load_detector(&dir.join(DETECTOR_FILE), &device)?;
+        let keypoints = load_keypoint_net(&dir.join(KEYPOINTS_FILE), &device)?;
+        let frozen = FrozenNets {
+            detector: FrozenDetector::new(&detector)?,
+            refiner: refiner.as_ref().map(FrozenRefiner::new).transpose()?,
+            keypoints: FrozenKeypoints::new(&keypoints)?,
+        };
         Ok(Self {
-            detector: load_detector(&dir.join(DETECTOR_FILE), &device)?,
+            detector,
             refiner,
-            keypoints: load_keypoint_net(&dir.join(KEYPOINTS_FILE), &device)?,
+            keypoints,
             config,
+            frozen,
             device,
         })
     }
@@ -368,6 +394,13 @@ impl LearnedChain {
     /// As [`LearnedChain::load`].
     pub fn shipped() -> Result<Self, LearnedError> {
         Self::load(&shipped_weights_dir(), ChainConfig::default())
+    }
+
+    /// The inference forms of the networks, which the chain runs (candle's networks are its
+    /// public fields).
+    #[must_use]
+    pub fn frozen(&self) -> &FrozenNets {
+        &self.frozen
     }
 
     /// The pose estimator's settings for a frame of this chain: the learned keypoints' error is
@@ -422,7 +455,7 @@ impl LearnedChain {
             )));
         }
         let x = nets::batch(&[image], &self.device)?;
-        let out = self.detector.forward(&x)?;
+        let out = self.frozen.detector.forward(&x)?;
         decode_detections(&out)?
             .into_iter()
             .next()
@@ -464,7 +497,7 @@ impl LearnedChain {
         images: &[&Image],
         cands: &[BoundingBox],
     ) -> Result<Vec<nets::Detection>, LearnedError> {
-        let Some(refiner) = &self.refiner else {
+        let Some(refiner) = &self.frozen.refiner else {
             return Err(LearnedError::Input("no refiner loaded".into()));
         };
         let size = refiner.size();
@@ -515,6 +548,7 @@ impl LearnedChain {
             )));
         }
         let out = self
+            .frozen
             .detector
             .forward(&nets::batch(&[image], &self.device)?)?;
         let cands = decode_candidates(&out, self.config.candidates, self.config.min_candidate)?
@@ -532,7 +566,7 @@ impl LearnedChain {
             });
         }
         let boxes: Vec<BoundingBox> = cands.iter().map(|c| c.bbox).collect();
-        let Some(refiner) = &self.refiner else {
+        let Some(refiner) = &self.frozen.refiner else {
             return Err(LearnedError::Input("no refiner loaded".into()));
         };
         let images: Vec<Image> = boxes.iter().map(|b| render(&refiner.viewport(b))).collect();
@@ -563,7 +597,7 @@ impl LearnedChain {
             )));
         }
         let x = nets::batch(&[image], &self.device)?;
-        let kps = predict_keypoints(&self.keypoints, &x, self.config.flip_test)?
+        let kps = predict_keypoints(&self.frozen.keypoints, &x, self.config.flip_test)?
             .into_iter()
             .next()
             .ok_or_else(|| LearnedError::Input("no output".into()))?;

@@ -1,4 +1,7 @@
-//! The two networks (candle, CPU, f32) and their decoders.
+//! The three networks (candle, CPU, f32), their frozen forms and their decoders. Each network's
+//! frozen form ([`FrozenDetector`], [`FrozenRefiner`], [`FrozenKeypoints`]) repeats its forward
+//! pass on [`super::infer`]'s kernels; [`DetectorPass`], [`RefinerPass`] and [`KeypointPass`]
+//! let the evaluations run either.
 //!
 //! - [`DetectorNet`]: a small single-class YOLO-style grid detector on the 160 x 96 downsampled
 //!   image. Stride-8 grid of 20 x 12 cells fed by stride-8 and stride-16 features and a global
@@ -15,6 +18,7 @@ use candle_core::{D, DType, Device, Module, Tensor};
 use candle_nn::{Conv2d, Conv2dConfig, Linear, VarBuilder, conv2d, linear};
 
 use super::LearnedError;
+use super::infer::{Conv, Dense, Map, Then};
 use crate::perception::camera::BoundingBox;
 use crate::perception::model::KEYPOINT_COUNT;
 use crate::perception::render::{CROP_SIZE, DETECTOR_VIEWPORT, Image, Viewport, square_viewport};
@@ -69,6 +73,78 @@ pub fn batch(images: &[&Image], device: &Device) -> Result<Tensor, LearnedError>
         data.extend(im.data.iter().map(|v| v - 0.5));
     }
     Ok(Tensor::from_vec(data, (images.len(), 3, h, w), device)?)
+}
+
+/// A detector's forward pass: the candle network (trained, and the oracle) or its
+/// [`FrozenDetector`] (what the chain runs).
+pub trait DetectorPass {
+    /// Images `[B, 3, 96, 160]` → `[B, 5, 12, 20]` (see [`DetectorNet::forward`]).
+    ///
+    /// # Errors
+    /// A tensor of the wrong shape.
+    fn detector_pass(&self, x: &Tensor) -> candle_core::Result<Tensor>;
+}
+
+/// A refiner's forward pass: the candle network or its [`FrozenRefiner`].
+pub trait RefinerPass {
+    /// The crop side (px).
+    fn crop_size(&self) -> usize;
+    /// See [`RefineNet::forward_flip`].
+    ///
+    /// # Errors
+    /// Crops of another size than the network's, priors that do not fit them.
+    fn refiner_pass(&self, x: &Tensor, prior: &Tensor, flip: bool) -> candle_core::Result<Tensor>;
+}
+
+/// A keypoint network's forward pass: the candle network or its [`FrozenKeypoints`].
+pub trait KeypointPass {
+    /// Crops `[B, 3, 64, 64]` → heatmap logits `[B, 6, 32, 32]` (see [`KeypointNet::forward`]).
+    ///
+    /// # Errors
+    /// A tensor of the wrong shape.
+    fn keypoint_pass(&self, x: &Tensor) -> candle_core::Result<Tensor>;
+}
+
+impl KeypointPass for KeypointNet {
+    fn keypoint_pass(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        self.forward(x)
+    }
+}
+
+impl KeypointPass for FrozenKeypoints {
+    fn keypoint_pass(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        self.forward(x)
+    }
+}
+
+impl DetectorPass for DetectorNet {
+    fn detector_pass(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        self.forward(x)
+    }
+}
+
+impl DetectorPass for FrozenDetector {
+    fn detector_pass(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        self.forward(x)
+    }
+}
+
+impl RefinerPass for RefineNet {
+    fn crop_size(&self) -> usize {
+        self.size
+    }
+    fn refiner_pass(&self, x: &Tensor, prior: &Tensor, flip: bool) -> candle_core::Result<Tensor> {
+        self.forward_flip(x, prior, flip)
+    }
+}
+
+impl RefinerPass for FrozenRefiner {
+    fn crop_size(&self) -> usize {
+        self.size
+    }
+    fn refiner_pass(&self, x: &Tensor, prior: &Tensor, flip: bool) -> candle_core::Result<Tensor> {
+        self.forward_flip(x, prior, flip)
+    }
 }
 
 /// Detector width at strides 8 and 16 (channels).
@@ -131,6 +207,81 @@ impl DetectorNet {
         let y = (self.lat.forward(&f8)? + up)?.broadcast_add(&g)?;
         let y = self.c8.forward(&y.relu()?)?.relu()?;
         self.head.forward(&y)
+    }
+}
+
+/// The inference form of a [`DetectorNet`] ([`super::infer`]): the same forward pass, several
+/// times faster than candle's on the CPU, without gradients.
+#[derive(Clone, Debug)]
+pub struct FrozenDetector {
+    stem: [Conv; 7],
+    ctx: Conv,
+    lat: Conv,
+    c8: Conv,
+    head: Conv,
+}
+
+impl FrozenDetector {
+    /// The frozen copy of `net`'s current weights.
+    ///
+    /// # Errors
+    /// A tensor error.
+    pub fn new(net: &DetectorNet) -> candle_core::Result<Self> {
+        Ok(Self {
+            stem: [
+                Conv::from_candle(&net.c1)?,
+                Conv::from_candle(&net.c2)?,
+                Conv::from_candle(&net.c3)?,
+                Conv::from_candle(&net.c4)?,
+                Conv::from_candle(&net.c5)?,
+                Conv::from_candle(&net.c6)?,
+                Conv::from_candle(&net.c7)?,
+            ],
+            ctx: Conv::from_candle(&net.ctx)?,
+            lat: Conv::from_candle(&net.lat)?,
+            c8: Conv::from_candle(&net.c8)?,
+            head: Conv::from_candle(&net.head)?,
+        })
+    }
+
+    /// [`DetectorNet::forward`], on images of any size that is a multiple of 16 px (candle's
+    /// only on the 160 x 96 image).
+    ///
+    /// # Errors
+    /// A tensor that is not `[B, 3, H, W]`, a size that is not a multiple of 16 px.
+    pub fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        let (_, c, h, w) = x.dims4()?;
+        if c != 3 || h % 16 != 0 || w % 16 != 0 || h == 0 || w == 0 {
+            return Err(candle_core::Error::Msg(format!(
+                "detector images must be 3 x H x W with H and W multiples of 16, got {c}x{h}x{w}"
+            )));
+        }
+        let outs = Map::from_nchw(x)?
+            .iter()
+            .map(|m| self.forward_map(m))
+            .collect::<candle_core::Result<Vec<_>>>()?;
+        Map::to_nchw(&outs, x.device())
+    }
+
+    fn forward_map(&self, x: &Map) -> candle_core::Result<Map> {
+        let [c1, c2, c3, c4, c5, c6, c7] = &self.stem;
+        let x = c3.run(&c2.run(&c1.run(x, Then::Relu)?, Then::Relu)?, Then::Relu)?;
+        let f8 = c5.run(&c4.run(&x, Then::Relu)?, Then::Relu)?;
+        let f16 = c7.run(&c6.run(&f8, Then::Relu)?, Then::Relu)?;
+        let means = Map {
+            h: 1,
+            w: 1,
+            c: f16.c,
+            data: f16.channel_means(),
+        };
+        let g = self.ctx.run(&means, Then::Relu)?;
+        let y = self
+            .lat
+            .run(&f8, Then::Linear)?
+            .plus(&f16.upsample(2))?
+            .add_per_channel(&g.data)
+            .relu();
+        self.head.run(&self.c8.run(&y, Then::Relu)?, Then::Linear)
     }
 }
 
@@ -366,6 +517,104 @@ impl RefineNet {
     }
 }
 
+/// The inference form of a [`RefineNet`] ([`super::infer`]).
+#[derive(Clone, Debug)]
+pub struct FrozenRefiner {
+    convs: [Conv; 4],
+    fc: Dense,
+    out: Dense,
+    size: usize,
+}
+
+impl FrozenRefiner {
+    /// The frozen copy of `net`'s current weights.
+    ///
+    /// # Errors
+    /// A tensor error.
+    pub fn new(net: &RefineNet) -> candle_core::Result<Self> {
+        Ok(Self {
+            convs: [
+                Conv::from_candle(&net.c1)?,
+                Conv::from_candle(&net.c2)?,
+                Conv::from_candle(&net.c3)?,
+                Conv::from_candle(&net.c4)?,
+            ],
+            fc: Dense::from_candle(&net.fc)?,
+            out: Dense::from_candle(&net.out)?,
+            size: net.size,
+        })
+    }
+
+    /// The crop side (px), as [`RefineNet::size`].
+    #[must_use]
+    pub fn size(&self) -> usize {
+        self.size
+    }
+
+    /// The crop around a candidate box, as [`RefineNet::viewport`].
+    #[must_use]
+    pub fn viewport(&self, bbox: &BoundingBox) -> Viewport {
+        refine_viewport(bbox, self.size)
+    }
+
+    /// [`RefineNet::forward_flip`].
+    ///
+    /// # Errors
+    /// Crops of another size than the network's, a prior that is not `[B, 2]`.
+    pub fn forward_flip(
+        &self,
+        x: &Tensor,
+        prior: &Tensor,
+        flip: bool,
+    ) -> candle_core::Result<Tensor> {
+        let (_, _, h, w) = x.dims4()?;
+        if (h, w) != (self.size, self.size) {
+            return Err(candle_core::Error::Msg(format!(
+                "refiner crops must be {0}x{0}, got {w}x{h}",
+                self.size
+            )));
+        }
+        let priors: Vec<Vec<f32>> = prior.to_vec2()?;
+        let maps = Map::from_nchw(x)?;
+        if priors.len() != maps.len() || priors.iter().any(|p| p.len() != 2) {
+            return Err(candle_core::Error::Msg(format!(
+                "{} refiner crops with priors of shape {:?}",
+                maps.len(),
+                prior.dims()
+            )));
+        }
+        let mut out = Vec::with_capacity(5 * maps.len());
+        for (m, p) in maps.iter().zip(&priors) {
+            let mut o = self.forward_map(m, p)?;
+            if flip {
+                let mirrored = self.forward_map(&m.mirrored(), p)?;
+                let sign = [1.0, -1.0, 1.0, 1.0, 1.0];
+                for ((a, b), s) in o.iter_mut().zip(mirrored).zip(sign) {
+                    *a = 0.5 * (*a + s * b);
+                }
+            }
+            out.extend(o);
+        }
+        Tensor::from_vec(out, (maps.len(), 5), x.device())
+    }
+
+    fn forward_map(&self, x: &Map, prior: &[f32]) -> candle_core::Result<Vec<f32>> {
+        let mut y = x.space_to_depth(4);
+        for c in &self.convs {
+            y = c.run(&y, Then::Relu)?;
+        }
+        let mut flat = y.flatten_chw();
+        flat.extend_from_slice(prior);
+        let hidden: Vec<f32> = self
+            .fc
+            .run(&flat)?
+            .into_iter()
+            .map(|v| v.max(0.0))
+            .collect();
+        self.out.run(&hidden)
+    }
+}
+
 /// The crop side of a refiner whose hidden layer takes `inputs` values (the flattened last
 /// feature map and the two prior values), `None` when no crop side of [`REFINE_SIZES`] fits.
 #[must_use]
@@ -565,6 +814,80 @@ impl KeypointNet {
     }
 }
 
+/// The inference form of a [`KeypointNet`] ([`super::infer`]).
+#[derive(Clone, Debug)]
+pub struct FrozenKeypoints {
+    stem: Conv,
+    down8: Conv,
+    res: [[Conv; 2]; 6],
+    lat16: Conv,
+    h1: Conv,
+    h2: Conv,
+}
+
+impl FrozenKeypoints {
+    /// The frozen copy of `net`'s current weights.
+    ///
+    /// # Errors
+    /// A tensor error.
+    pub fn new(net: &KeypointNet) -> candle_core::Result<Self> {
+        let res = |r: &Res| -> candle_core::Result<[Conv; 2]> {
+            Ok([Conv::from_candle(&r.a)?, Conv::from_candle(&r.b)?])
+        };
+        Ok(Self {
+            stem: Conv::from_candle(&net.stem)?,
+            down8: Conv::from_candle(&net.down8)?,
+            res: [
+                res(&net.res8)?,
+                res(&net.res4)?,
+                res(&net.res2)?,
+                res(&net.up4)?,
+                res(&net.up8)?,
+                res(&net.up16)?,
+            ],
+            lat16: Conv::from_candle(&net.lat16)?,
+            h1: Conv::from_candle(&net.h1)?,
+            h2: Conv::from_candle(&net.h2)?,
+        })
+    }
+
+    /// [`KeypointNet::forward`].
+    ///
+    /// # Errors
+    /// A tensor of another shape than `[B, 3, 64, 64]`.
+    pub fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        let (_, c, h, w) = x.dims4()?;
+        if (c, h, w) != (3, CROP_SIZE, CROP_SIZE) {
+            return Err(candle_core::Error::Msg(format!(
+                "keypoint crops must be 3x{0}x{0}, got {c}x{h}x{w}",
+                CROP_SIZE
+            )));
+        }
+        let outs = Map::from_nchw(x)?
+            .iter()
+            .map(|m| self.forward_map(m))
+            .collect::<candle_core::Result<Vec<_>>>()?;
+        Map::to_nchw(&outs, x.device())
+    }
+
+    fn forward_map(&self, x: &Map) -> candle_core::Result<Map> {
+        let residual =
+            |[a, b]: &[Conv; 2], x: &Map| b.run(&a.run(x, Then::Relu)?, Then::AddRelu(x));
+        let [res8, res4, res2, up4, up8, up16] = &self.res;
+        let f16 = self.stem.run(&x.space_to_depth(4), Then::Relu)?;
+        let f8 = residual(res8, &self.down8.run(&f16, Then::Relu)?)?;
+        let f4 = residual(res4, &f8.max_pool2())?;
+        let f2 = residual(res2, &f4.max_pool2())?;
+        let u4 = residual(up4, &f4.plus(&f2.upsample(2))?)?;
+        let u8 = residual(up8, &f8.plus(&u4.upsample(2))?)?;
+        // a 1 x 1 convolution commutes with the upsampling: run it on the smaller map
+        let l16 = self.lat16.run(&u8, Then::Linear)?.upsample(2);
+        let u16 = residual(up16, &f16.plus(&l16)?)?;
+        let y = self.h1.run(&u16, Then::Relu)?;
+        Ok(self.h2.run(&y, Then::Linear)?.depth_to_space(2))
+    }
+}
+
 /// One decoded keypoint in crop pixels (continuous, pixel edges at integers).
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct CropKeypoint {
@@ -605,16 +928,16 @@ pub fn decode_keypoints(
 /// # Errors
 /// A candle error (wrong input shape).
 pub fn keypoint_probabilities(
-    net: &KeypointNet,
+    net: &impl KeypointPass,
     x: &Tensor,
     flip_test: bool,
 ) -> candle_core::Result<Tensor> {
     if !flip_test {
-        return candle_nn::ops::softmax_last_dim(&net.forward(x)?.flatten_from(2)?);
+        return candle_nn::ops::softmax_last_dim(&net.keypoint_pass(x)?.flatten_from(2)?);
     }
     let b = x.dim(0)?;
     let both = Tensor::cat(&[x, &x.flip(&[3])?], 0)?;
-    let logits = net.forward(&both)?;
+    let logits = net.keypoint_pass(&both)?;
     let (_, k, h, w) = logits.dims4()?;
     let probs =
         candle_nn::ops::softmax_last_dim(&logits.flatten_from(2)?)?.reshape((2 * b, k, h, w))?;
@@ -633,7 +956,7 @@ pub fn keypoint_probabilities(
 /// # Errors
 /// A candle error (wrong input shape).
 pub fn predict_keypoints(
-    net: &KeypointNet,
+    net: &impl KeypointPass,
     x: &Tensor,
     flip_test: bool,
 ) -> Result<Vec<[CropKeypoint; KEYPOINT_COUNT]>, LearnedError> {

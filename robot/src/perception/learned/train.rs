@@ -9,10 +9,10 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use super::nets::{
-    self, BOX_REF, CropKeypoint, Detection, DetectorNet, GRID_H, GRID_STRIDE, GRID_W, HEATMAP,
-    KeypointNet, REFINE_SIZE, REFINE_SIZES, RefineNet, crop_to_heatmap, decode_candidates,
-    decode_detections, decode_refinements, predict_keypoints, refine_priors, refine_target,
-    refine_viewport, spatial_softmax_loss,
+    self, BOX_REF, CropKeypoint, Detection, DetectorNet, DetectorPass, GRID_H, GRID_STRIDE, GRID_W,
+    HEATMAP, KeypointNet, KeypointPass, REFINE_SIZE, REFINE_SIZES, RefineNet, RefinerPass,
+    crop_to_heatmap, decode_candidates, decode_detections, decode_refinements, predict_keypoints,
+    refine_priors, refine_target, refine_viewport, spatial_softmax_loss,
 };
 use super::{LearnedError, iou};
 use crate::noise::{standard_normal, uniform};
@@ -593,7 +593,7 @@ pub fn detector_breakdown(
 /// # Errors
 /// A tensor error.
 pub fn coarse_detections(
-    net: &DetectorNet,
+    net: &impl DetectorPass,
     samples: &[DetectorSample],
 ) -> Result<Vec<Detection>, LearnedError> {
     let device = Device::Cpu;
@@ -601,7 +601,7 @@ pub fn coarse_detections(
     for chunk in samples.chunks(32) {
         let imgs: Vec<&Image> = chunk.iter().map(|s| &s.image).collect();
         out.extend(decode_detections(
-            &net.forward(&nets::batch(&imgs, &device)?)?,
+            &net.detector_pass(&nets::batch(&imgs, &device)?)?,
         )?);
     }
     Ok(out)
@@ -616,8 +616,8 @@ pub fn coarse_detections(
 /// # Errors
 /// A tensor error.
 pub fn stage_detections(
-    detector: &DetectorNet,
-    refiner: &RefineNet,
+    detector: &impl DetectorPass,
+    refiner: &impl RefinerPass,
     samples: &[DetectorSample],
     config: &super::ChainConfig,
 ) -> Result<Vec<Detection>, LearnedError> {
@@ -626,7 +626,7 @@ pub fn stage_detections(
     let mut out = Vec::with_capacity(samples.len());
     for chunk in samples.chunks(32) {
         let imgs: Vec<&Image> = chunk.iter().map(|s| &s.image).collect();
-        let raw = detector.forward(&nets::batch(&imgs, &device)?)?;
+        let raw = detector.detector_pass(&nets::batch(&imgs, &device)?)?;
         let coarse = decode_detections(&raw)?;
         let cands = decode_candidates(&raw, candidates, min_candidate)?;
         let jobs: Vec<(usize, BoundingBox, f64)> = cands
@@ -634,9 +634,10 @@ pub fn stage_detections(
             .enumerate()
             .flat_map(|(i, c)| c.iter().map(move |d| (i, d.bbox, d.confidence)))
             .collect();
+        let side = refiner.crop_size();
         let crops = par_map(jobs.len(), |j| {
             let (i, b, _) = jobs[j as usize];
-            let vp = refiner.viewport(&b);
+            let vp = refine_viewport(&b, side);
             chunk[i].scene.render(&vp, vp.samples(2))
         });
         let mut best: Vec<Detection> = coarse
@@ -652,7 +653,7 @@ pub fn stage_detections(
             let x = nets::batch(&refs, &device)?;
             let prior = refine_priors(&boxes, &device)?;
             let refined = decode_refinements(
-                &refiner.forward_flip(&x, &prior, config.refine_flip)?,
+                &refiner.refiner_pass(&x, &prior, config.refine_flip)?,
                 &boxes,
             )?;
             let mut seen = vec![false; chunk.len()];
@@ -680,11 +681,12 @@ pub fn chain_detections(
     chain: &super::LearnedChain,
     samples: &[DetectorSample],
 ) -> Result<Vec<Detection>, LearnedError> {
-    let mut dets = match &chain.refiner {
+    let frozen = chain.frozen();
+    let mut dets = match &frozen.refiner {
         Some(r) if chain.refining() => {
-            stage_detections(&chain.detector, r, samples, &chain.config)?
+            stage_detections(&frozen.detector, r, samples, &chain.config)?
         }
-        _ => return coarse_detections(&chain.detector, samples),
+        _ => return coarse_detections(&frozen.detector, samples),
     };
     if chain.verifying() {
         // the keypoint verification (as LearnedChain::run_on, without its shortcut): every
@@ -754,7 +756,7 @@ pub struct KeypointMetrics {
 /// Runs `net` on `samples` in batches and calls `f(sample, j, prediction, error)` for every
 /// keypoint `j` inside its crop, with the error in crop pixels.
 fn for_each_keypoint_error(
-    net: &KeypointNet,
+    net: &impl KeypointPass,
     samples: &[KeypointSample],
     flip_test: bool,
     mut f: impl FnMut(&KeypointSample, usize, &CropKeypoint, f64),
@@ -782,7 +784,7 @@ fn for_each_keypoint_error(
 /// # Errors
 /// A tensor error.
 pub fn evaluate_keypoints(
-    net: &KeypointNet,
+    net: &impl KeypointPass,
     samples: &[KeypointSample],
     min_confidence: f64,
     flip_test: bool,
@@ -932,7 +934,7 @@ fn classify_gross(
 /// # Errors
 /// A tensor error.
 pub fn keypoint_breakdown(
-    net: &KeypointNet,
+    net: &impl KeypointPass,
     samples: &[KeypointSample],
     flip_test: bool,
 ) -> Result<KeypointBreakdown, LearnedError> {

@@ -1,8 +1,11 @@
 //! Inference time of the learned chain per frame: detector on the 160 x 96 image, the refiner
 //! on the crops of its best candidates, the keypoint network on the 64 x 64 crop (rendering
-//! excluded): `cargo bench -p robot --bench learned_inference`.
+//! excluded), as the chain runs them (their frozen forms), and each network through candle for
+//! comparison: `cargo bench -p robot --bench learned_inference`.
 
 use criterion::{Criterion, criterion_group, criterion_main};
+use robot::perception::learned::candle_core::Device;
+use robot::perception::learned::nets::{batch, predict_keypoints, refine_priors};
 use robot::perception::learned::{LearnedChain, crop_viewport};
 use robot::perception::render::{DETECTOR_VIEWPORT, Image, SceneSampler, Viewport};
 
@@ -115,6 +118,45 @@ fn bench(c: &mut Criterion) {
                 .is_ok()
         })
     });
+    // the same passes through candle's networks, which the chain ran before its frozen forms
+    let device = Device::Cpu;
+    let (Ok(x_small), Ok(x_crop)) = (batch(&[&small], &device), batch(&[&image], &device)) else {
+        eprintln!("learned_inference: the input tensors could not be made");
+        return;
+    };
+    c.bench_function("detector, candle", |b| {
+        b.iter(|| {
+            chain
+                .detector
+                .forward(std::hint::black_box(&x_small))
+                .is_ok()
+        })
+    });
+    c.bench_function("keypoints, candle", |b| {
+        b.iter(|| {
+            predict_keypoints(
+                &chain.keypoints,
+                std::hint::black_box(&x_crop),
+                chain.config.flip_test,
+            )
+            .is_ok()
+        })
+    });
+    if let (Some(refiner), Some((_, first))) = (&chain.refiner, rendered.first()) {
+        let (Ok(x), Ok(prior)) = (
+            batch(&[first], &device),
+            refine_priors(&boxes[..1], &device),
+        ) else {
+            return;
+        };
+        c.bench_function("refiner, candle", |b| {
+            b.iter(|| {
+                refiner
+                    .forward_flip(std::hint::black_box(&x), &prior, chain.config.refine_flip)
+                    .is_ok()
+            })
+        });
+    }
 }
 
 criterion_group!(benches, bench);

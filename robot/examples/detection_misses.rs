@@ -17,9 +17,9 @@ use robot::perception::learned::nets::{
 };
 use robot::perception::learned::train::{CALIBRATION_SEED, HELD_OUT_SEED, detector_samples};
 use robot::perception::learned::{
-    COARSE_WEIGHT, CROP_MARGIN, DETECTOR_FILE, FLIP_TEST, KEYPOINT_WEIGHT, KEYPOINTS_FILE,
-    REFINED_THRESHOLD, REFINER_FILE, candle_core::Device, crop_viewport, iou, load_detector,
-    load_keypoint_net, load_refiner, shipped_weights_dir, stage_score, verified_score,
+    COARSE_WEIGHT, CROP_MARGIN, ChainConfig, FLIP_TEST, KEYPOINT_WEIGHT, LearnedChain,
+    REFINED_THRESHOLD, REFINER_FILE, candle_core::Device, crop_viewport, iou, shipped_weights_dir,
+    stage_score, verified_score,
 };
 use robot::perception::render::{Image, SceneSampler};
 
@@ -40,16 +40,19 @@ fn main() -> Result<(), String> {
     };
     let dev = Device::Cpu;
     let e = |e: robot::perception::learned::LearnedError| e.to_string();
-    let det = load_detector(&dir.join(DETECTOR_FILE), &dev).map_err(e)?;
-    let refiner = load_refiner(&dir.join(REFINER_FILE), &dev).map_err(e)?;
-    let keypoints = load_keypoint_net(&dir.join(KEYPOINTS_FILE), &dev).map_err(e)?;
+    // the networks' frozen forms, as the chain runs them
+    let chain = LearnedChain::load(&dir, ChainConfig::default()).map_err(e)?;
+    let (det, keypoints) = (&chain.frozen().detector, &chain.frozen().keypoints);
+    let Some(refiner) = &chain.frozen().refiner else {
+        return Err(format!("no {REFINER_FILE} in {}", dir.display()));
+    };
     // the keypoint network's mean confidence on the crop around a refined box (the shipped
     // chain's third verifier)
     let kp_mean = |s: &robot::perception::render::Scene, b: &Detection| -> Result<f64, String> {
         let crop = crop_viewport(&b.bbox, CROP_MARGIN);
         let image = s.render(&crop, crop.samples(2));
         let kps = nets::predict_keypoints(
-            &keypoints,
+            keypoints,
             &nets::batch(&[&image], &dev).map_err(e)?,
             FLIP_TEST,
         )
@@ -71,7 +74,7 @@ fn main() -> Result<(), String> {
         let refs: Vec<&Image> = crops.iter().collect();
         let x = nets::batch(&refs, &dev).map_err(e)?;
         let out = refiner
-            .forward(&x, &refine_priors(&b, &dev).map_err(e)?)
+            .forward_flip(&x, &refine_priors(&b, &dev).map_err(e)?, false)
             .map_err(|e| e.to_string())?;
         decode_refinements(&out, &b).map_err(e)
     };

@@ -215,11 +215,10 @@ pub fn verified_score(stage: f64, confidences: &[f64], k: f64) -> f64 {
 pub const REFINE_FLIP: bool = false;
 
 /// Coarse candidates (best grid cells after non-maximum suppression) the refiner sees per frame:
-/// on the calibration set, with the keypoint verification of the best one, 2 and 3 give
-/// recall 0.965 / 0.967 against 0.959 (`calibrate_stage`, round six's refiner), at twice and
-/// three times the refiner's cost, which the inference budget does not allow (also as one
-/// batch: the `learned_inference` bench, round seven, times a batch of 2 or 3 crops at 1.9-2.0
-/// or 2.7-3.3 single calls).
+/// on the calibration set, with the keypoint verification of the best one, 2 and 3 gave recall
+/// 0.965 / 0.967 against 0.959 through candle (`calibrate_stage`, round six's refiner), and
+/// 0.959-0.963 against 0.957-0.959 with the frozen forms (2026-12-22), which leave the budget
+/// for them: too little for one or two more refiner runs per frame.
 pub const REFINE_CANDIDATES: usize = 1;
 
 /// Coarse candidates of a lower detector confidence are not refined (far below

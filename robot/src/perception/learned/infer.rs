@@ -468,6 +468,142 @@ mod tests {
         assert_eq!(folded.depth_to_space(4), m);
     }
 
+    /// A deterministic tensor of values in [-1, 1] (a sine of the index, phase-shifted by
+    /// `seed`).
+    fn pseudo_random(shape: &[usize], seed: u64) -> Tensor {
+        let n: usize = shape.iter().product();
+        let v: Vec<f32> = (0..n)
+            .map(|i| {
+                ((i as f64 * 12.9898 + seed as f64 * 78.233).sin() * 43758.5453).fract() as f32
+            })
+            .collect();
+        Tensor::from_vec(v, shape, &candle_core::Device::Cpu).unwrap()
+    }
+
+    /// A candle convolution with deterministic weights: `c_in -> c_out`, kernel `k`, stride `s`.
+    fn test_conv(c_in: usize, c_out: usize, k: usize, s: usize, seed: u64) -> Conv2d {
+        let w = (pseudo_random(&[c_out, c_in, k, k], seed) * 0.3).unwrap();
+        let b = pseudo_random(&[c_out], seed + 1);
+        let cfg = candle_nn::Conv2dConfig {
+            padding: k / 2,
+            stride: s,
+            ..candle_nn::Conv2dConfig::default()
+        };
+        Conv2d::new(w, Some(b), cfg)
+    }
+
+    fn max_difference(a: &Tensor, b: &Tensor) -> f32 {
+        assert_eq!(a.dims(), b.dims());
+        let d: f32 = (a - b)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar()
+            .unwrap();
+        d
+    }
+
+    #[test]
+    fn convolutions_match_candle_for_every_shape_the_kernels_handle() {
+        // odd and even sizes, both strides, both kernel sides, channel counts with and without
+        // their own const-generic instance, a batch of two
+        use candle_core::Module;
+        let dev = candle_core::Device::Cpu;
+        let cases = [
+            (3, 8, 3, 2, 15, 22),
+            (8, 16, 3, 1, 7, 9),
+            (16, 32, 3, 2, 12, 20),
+            (32, 64, 3, 1, 4, 4),
+            (64, 24, 1, 1, 5, 3),
+            (7, 13, 3, 2, 9, 6),
+            (5, 5, 1, 2, 6, 7),
+        ];
+        for (i, &(c_in, c_out, k, s, h, w)) in cases.iter().enumerate() {
+            let conv = test_conv(c_in, c_out, k, s, 2 * i as u64);
+            let x = pseudo_random(&[2, c_in, h, w], 100 + i as u64);
+            let frozen = Conv::from_candle(&conv).unwrap();
+            let maps = Map::from_nchw(&x).unwrap();
+            let ours: Vec<Map> = maps
+                .iter()
+                .map(|m| frozen.run(m, Then::Linear).unwrap())
+                .collect();
+            let ours = Map::to_nchw(&ours, &dev).unwrap();
+            let theirs = conv.forward(&x).unwrap();
+            let d = max_difference(&theirs, &ours);
+            assert!(d < 1e-4, "case {i}: {d}");
+            // the fused endings: ReLU, and a residual's sum before it
+            let relu = Map::to_nchw(&[frozen.run(&maps[0], Then::Relu).unwrap()], &dev).unwrap();
+            let d = max_difference(&theirs.narrow(0, 0, 1).unwrap().relu().unwrap(), &relu);
+            assert!(d < 1e-4, "case {i}, ReLU: {d}");
+            let out0 = frozen.run(&maps[0], Then::Linear).unwrap();
+            let summed = frozen.run(&maps[0], Then::AddRelu(&out0)).unwrap();
+            let expected = out0.clone().plus(&out0).unwrap().relu();
+            assert_eq!(summed, expected, "case {i}, residual");
+            // a map of other channels is refused, as a residual of another shape
+            assert!(
+                frozen
+                    .run(&Map::zeros(h, w, c_in + 1), Then::Linear)
+                    .is_err()
+            );
+            assert!(
+                frozen
+                    .run(&maps[0], Then::AddRelu(&Map::zeros(1, 1, c_out)))
+                    .is_err()
+            );
+        }
+    }
+
+    #[test]
+    fn pooling_upsampling_and_the_mirror_match_candle() {
+        let dev = candle_core::Device::Cpu;
+        for (h, w) in [(8, 8), (7, 9), (2, 3)] {
+            let x = pseudo_random(&[1, 3, h, w], (h * w) as u64);
+            let m = &Map::from_nchw(&x).unwrap()[0];
+            let pooled = Map::to_nchw(&[m.max_pool2()], &dev).unwrap();
+            assert_eq!(max_difference(&x.max_pool2d(2).unwrap(), &pooled), 0.0);
+            let up = Map::to_nchw(&[m.upsample(2)], &dev).unwrap();
+            let theirs = x.upsample_nearest2d(2 * h, 2 * w).unwrap();
+            assert_eq!(max_difference(&theirs, &up), 0.0);
+            let mirrored = Map::to_nchw(&[m.mirrored()], &dev).unwrap();
+            assert_eq!(max_difference(&x.flip(&[3]).unwrap(), &mirrored), 0.0);
+        }
+        let means = Map {
+            h: 1,
+            w: 2,
+            c: 2,
+            data: vec![1.0, 2.0, 3.0, 6.0],
+        }
+        .channel_means();
+        assert_eq!(means, vec![2.0, 4.0]);
+    }
+
+    #[test]
+    fn dense_layers_match_candle() {
+        use candle_core::Module;
+        let layer = Linear::new(pseudo_random(&[5, 7], 1), Some(pseudo_random(&[5], 2)));
+        let x = pseudo_random(&[1, 7], 3);
+        let theirs: Vec<f32> = layer
+            .forward(&x)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        let input: Vec<f32> = x.flatten_all().unwrap().to_vec1().unwrap();
+        let ours = Dense::from_candle(&layer).unwrap().run(&input).unwrap();
+        for (a, b) in theirs.iter().zip(&ours) {
+            assert!((a - b).abs() < 1e-5, "{a} {b}");
+        }
+        assert!(
+            Dense::from_candle(&layer)
+                .unwrap()
+                .run(&input[..6])
+                .is_err()
+        );
+    }
+
     #[test]
     fn nchw_round_trip() {
         let t = Tensor::arange(0f32, 2.0 * 3.0 * 4.0 * 5.0, &candle_core::Device::Cpu)

@@ -329,7 +329,11 @@ impl Conv {
             16 => self.run_rows::<16>(x, &mut out),
             24 => self.run_rows::<24>(x, &mut out),
             32 => self.run_rows::<32>(x, &mut out),
-            64 => self.run_rows::<64>(x, &mut out),
+            // in two halves: 64 sums do not fit the registers
+            64 => {
+                self.run_block::<32>(x, &mut out, 0);
+                self.run_block::<32>(x, &mut out, 32);
+            }
             _ => self.run_rows_any(x, &mut out),
         }
         match then {
@@ -366,21 +370,26 @@ impl Conv {
     /// The sums for `C` output channels, accumulated in an array the compiler keeps in
     /// registers.
     fn run_rows<const C: usize>(&self, x: &Map, out: &mut Map) {
-        let ci = self.c_in;
+        self.run_block::<C>(x, out, 0);
+    }
+
+    /// The sums for the `C` output channels from `c0` on (of [`Conv::c_out`]).
+    fn run_block<const C: usize>(&self, x: &Map, out: &mut Map, c0: usize) {
+        let (ci, co) = (self.c_in, self.c_out);
         for oy in 0..out.h {
             for ox in 0..out.w {
                 let mut acc = [0.0f32; C];
-                acc.copy_from_slice(&self.bias);
+                acc.copy_from_slice(&self.bias[c0..c0 + C]);
                 self.for_taps(x, oy, ox, |t, px| {
                     let input = &x.data[px * ci..(px + 1) * ci];
-                    let rows = &self.kernel[t * ci * C..(t + 1) * ci * C];
-                    for (&v, row) in input.iter().zip(rows.chunks_exact(C)) {
-                        for (a, &w) in acc.iter_mut().zip(row) {
+                    let rows = &self.kernel[t * ci * co..(t + 1) * ci * co];
+                    for (&v, row) in input.iter().zip(rows.chunks_exact(co)) {
+                        for (a, &w) in acc.iter_mut().zip(&row[c0..c0 + C]) {
                             *a += v * w;
                         }
                     }
                 });
-                out.data[(oy * out.w + ox) * C..][..C].copy_from_slice(&acc);
+                out.data[(oy * out.w + ox) * co + c0..][..C].copy_from_slice(&acc);
             }
         }
     }

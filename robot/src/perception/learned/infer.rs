@@ -263,15 +263,20 @@ impl Conv {
     /// The packed copy of a candle convolution.
     ///
     /// # Errors
-    /// A kernel that is not square or a padding that is not half its size, a dilation or
-    /// groups, a tensor error.
+    /// A kernel that is not square, a padding that is not half its size, a stride of 0, a
+    /// dilation or groups, a tensor error.
     pub fn from_candle(conv: &Conv2d) -> candle_core::Result<Self> {
         let (c_out, c_in, kh, kw) = conv.weight().dims4()?;
         let cfg = conv.config();
-        if kh != kw || cfg.padding != kh / 2 || cfg.dilation != 1 || cfg.groups != 1 {
+        if kh != kw
+            || cfg.padding != kh / 2
+            || cfg.stride == 0
+            || cfg.dilation != 1
+            || cfg.groups != 1
+        {
             return Err(candle_core::Error::Msg(format!(
-                "convolution {kh}x{kw}, padding {}, dilation {}, groups {}: not supported",
-                cfg.padding, cfg.dilation, cfg.groups
+                "convolution {kh}x{kw}, padding {}, stride {}, dilation {}, groups {}: not supported",
+                cfg.padding, cfg.stride, cfg.dilation, cfg.groups
             )));
         }
         let w: Vec<f32> = conv.weight().flatten_all()?.to_vec1()?;
@@ -301,18 +306,18 @@ impl Conv {
         })
     }
 
-    /// Output channels.
-    #[must_use]
-    pub fn c_out(&self) -> usize {
-        self.c_out
-    }
-
     /// The convolution of `x` (which must have [`Conv`]'s input channels), then `then`.
     ///
     /// # Errors
-    /// Input channels that differ from the kernel's, a residual of another shape than the
-    /// output.
+    /// An empty map, input channels that differ from the kernel's, a residual of another shape
+    /// than the output.
     pub fn run(&self, x: &Map, then: Then<'_>) -> candle_core::Result<Map> {
+        if x.h == 0 || x.w == 0 {
+            return Err(candle_core::Error::Msg(format!(
+                "convolution of an empty {}x{} map",
+                x.h, x.w
+            )));
+        }
         if x.c != self.c_in {
             return Err(candle_core::Error::Msg(format!(
                 "convolution of {} channels given {}",
@@ -324,11 +329,11 @@ impl Conv {
         let out_w = (x.w + 2 * pad - self.k) / self.stride + 1;
         let mut out = Map::zeros(out_h, out_w, self.c_out);
         match self.c_out {
-            5 => self.run_rows::<5>(x, &mut out),
-            8 => self.run_rows::<8>(x, &mut out),
-            16 => self.run_rows::<16>(x, &mut out),
-            24 => self.run_rows::<24>(x, &mut out),
-            32 => self.run_rows::<32>(x, &mut out),
+            5 => self.run_block::<5>(x, &mut out, 0),
+            8 => self.run_block::<8>(x, &mut out, 0),
+            16 => self.run_block::<16>(x, &mut out, 0),
+            24 => self.run_block::<24>(x, &mut out, 0),
+            32 => self.run_block::<32>(x, &mut out, 0),
             // in two halves: 64 sums do not fit the registers
             64 => {
                 self.run_block::<32>(x, &mut out, 0);
@@ -367,13 +372,8 @@ impl Conv {
         }
     }
 
-    /// The sums for `C` output channels, accumulated in an array the compiler keeps in
-    /// registers.
-    fn run_rows<const C: usize>(&self, x: &Map, out: &mut Map) {
-        self.run_block::<C>(x, out, 0);
-    }
-
-    /// The sums for the `C` output channels from `c0` on (of [`Conv::c_out`]).
+    /// The sums for the `C` output channels from `c0` on, accumulated in an array the compiler
+    /// keeps in registers.
     fn run_block<const C: usize>(&self, x: &Map, out: &mut Map, c0: usize) {
         let (ci, co) = (self.c_in, self.c_out);
         for oy in 0..out.h {
@@ -394,7 +394,7 @@ impl Conv {
         }
     }
 
-    /// [`Conv::run_rows`] for a channel count without its own instance.
+    /// [`Conv::run_block`] over all output channels, for a count without its own instance.
     fn run_rows_any(&self, x: &Map, out: &mut Map) {
         let (ci, co) = (self.c_in, self.c_out);
         let mut acc = vec![0.0f32; co];
@@ -550,7 +550,9 @@ mod tests {
             let summed = frozen.run(&maps[0], Then::AddRelu(&out0)).unwrap();
             let expected = out0.clone().plus(&out0).unwrap().relu();
             assert_eq!(summed, expected, "case {i}, residual");
-            // a map of other channels is refused, as a residual of another shape
+            // a map of other channels is refused, as an empty map and a residual of another
+            // shape
+            assert!(frozen.run(&Map::zeros(0, w, c_in), Then::Linear).is_err());
             assert!(
                 frozen
                     .run(&Map::zeros(h, w, c_in + 1), Then::Linear)
@@ -562,6 +564,31 @@ mod tests {
                     .is_err()
             );
         }
+    }
+
+    #[test]
+    fn convolutions_the_kernels_do_not_handle_are_refused() {
+        assert!(Conv::from_candle(&test_conv(3, 8, 3, 1, 0)).is_ok());
+        assert!(
+            Conv::from_candle(&test_conv(3, 8, 3, 0, 0)).is_err(),
+            "stride 0"
+        );
+        let (w, b) = (pseudo_random(&[8, 3, 3, 3], 0), pseudo_random(&[8], 1));
+        let unpadded = Conv2d::new(
+            w.clone(),
+            Some(b.clone()),
+            candle_nn::Conv2dConfig::default(),
+        );
+        assert!(Conv::from_candle(&unpadded).is_err(), "no padding");
+        let dilated = candle_nn::Conv2dConfig {
+            padding: 1,
+            dilation: 2,
+            ..candle_nn::Conv2dConfig::default()
+        };
+        assert!(
+            Conv::from_candle(&Conv2d::new(w, Some(b), dilated)).is_err(),
+            "dilation"
+        );
     }
 
     #[test]

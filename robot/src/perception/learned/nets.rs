@@ -511,7 +511,7 @@ impl RefineNet {
             &Tensor::cat(&[x, &x.flip(&[3])?], 0)?,
             &Tensor::cat(&[prior, prior], 0)?,
         )?;
-        let sign = Tensor::new(&[1f32, -1.0, 1.0, 1.0, 1.0], x.device())?.unsqueeze(0)?;
+        let sign = Tensor::new(&MIRROR_SIGN, x.device())?.unsqueeze(0)?;
         let mirrored = both.narrow(0, b, b)?.broadcast_mul(&sign)?;
         (both.narrow(0, 0, b)? + mirrored)? * 0.5
     }
@@ -588,8 +588,7 @@ impl FrozenRefiner {
             let mut o = self.forward_map(m, p)?;
             if flip {
                 let mirrored = self.forward_map(&m.mirrored(), p)?;
-                let sign = [1.0, -1.0, 1.0, 1.0, 1.0];
-                for ((a, b), s) in o.iter_mut().zip(mirrored).zip(sign) {
+                for ((a, b), s) in o.iter_mut().zip(mirrored).zip(MIRROR_SIGN) {
                     *a = 0.5 * (*a + s * b);
                 }
             }
@@ -614,6 +613,10 @@ impl FrozenRefiner {
         self.out.run(&hidden)
     }
 }
+
+/// What mirroring a crop does to the refiner's outputs (verification, centre shifts, log size
+/// ratios): only the horizontal centre shift changes sign.
+const MIRROR_SIGN: [f32; 5] = [1.0, -1.0, 1.0, 1.0, 1.0];
 
 /// The crop side of a refiner whose hidden layer takes `inputs` values (the flattened last
 /// feature map and the two prior values), `None` when no crop side of [`REFINE_SIZES`] fits.

@@ -1,4 +1,4 @@
-//! Inference time of the learned chain per frame: detector on the 160 x 96 image, the refiner
+//! Inference time of the learned chain per frame: detector on the 320 x 192 image, the refiner
 //! on the crops of its best candidates, the keypoint network on the 64 x 64 crop (rendering
 //! excluded), as the chain runs them (their frozen forms), and each network through candle for
 //! comparison: `cargo bench -p robot --bench learned_inference`.
@@ -7,7 +7,7 @@ use criterion::{Criterion, criterion_group, criterion_main};
 use robot::perception::learned::candle_core::Device;
 use robot::perception::learned::nets::{batch, predict_keypoints, refine_priors};
 use robot::perception::learned::{LearnedChain, crop_viewport};
-use robot::perception::render::{DETECTOR_VIEWPORT, Image, SceneSampler, Viewport};
+use robot::perception::render::{DETECTOR_RAYS, DETECTOR_VIEWPORT, Image, SceneSampler, Viewport};
 
 fn bench(c: &mut Criterion) {
     let Ok(chain) = LearnedChain::shipped() else {
@@ -20,7 +20,7 @@ fn bench(c: &mut Criterion) {
         ..SceneSampler::default()
     };
     let scene = sampler.sample(5);
-    let small = scene.render(&DETECTOR_VIEWPORT, 2);
+    let small = scene.render(&DETECTOR_VIEWPORT, DETECTOR_RAYS);
     // the refiner's crops, rendered once: the timed runs look them up
     let mut rendered: Vec<(Viewport, Image)> = Vec::new();
     let Ok(det) = chain.detect_stage(&small, &mut |vp| {

@@ -131,7 +131,7 @@ fn main() -> Result<(), String> {
     let Some(refiner) = &chain.frozen().refiner else {
         return Err(format!("no {REFINER_FILE} in {}", dir.display()));
     };
-    let calib = detector_samples(&SceneSampler::calibration(), CALIBRATION_SEED, n, 2);
+    let calib = detector_samples(&SceneSampler::calibration(), CALIBRATION_SEED, n);
     // per image: the coarse best cell, and the best three candidates with their refinements
     // and keypoint confidences (none without a candidate)
     let mut coarse = Vec::with_capacity(n);

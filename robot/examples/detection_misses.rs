@@ -59,7 +59,7 @@ fn main() -> Result<(), String> {
         .map_err(e)?;
         Ok(kps[0].iter().map(|k| k.confidence).sum::<f64>() / kps[0].len() as f64)
     };
-    let samples = detector_samples(&sampler, seed, n, 2);
+    let samples = detector_samples(&sampler, seed, n);
     let refine = |s: &robot::perception::render::Scene,
                   boxes: &[Detection]|
      -> Result<Vec<Detection>, String> {

@@ -26,7 +26,7 @@ fn main() -> Result<(), String> {
     for i in 0..8u64 {
         let scene = sampler.sample(i);
         let ann = scene.annotate();
-        let small = scene.render(&DETECTOR_VIEWPORT, 3);
+        let small = scene.render(&DETECTOR_VIEWPORT, 2);
         std::fs::write(format!("{dir}/det_{i}.png"), small.to_png()?).map_err(|e| e.to_string())?;
         if let Some(b) = ann.bbox {
             let vp = crop_viewport(&b, CROP_MARGIN);

@@ -14,7 +14,7 @@ use robot::perception::learned::{
 };
 use robot::perception::model::{PlanarPose, SensorMount};
 use robot::perception::render::{
-    CROP_MARGIN, DETECTOR_VIEWPORT, Image, Scene, SceneSampler, crop_viewport,
+    CROP_MARGIN, DETECTOR_RAYS, DETECTOR_VIEWPORT, Image, Scene, SceneSampler, crop_viewport,
 };
 use robot::perception::{MonoConfig, MonoEstimator, PinholeCamera};
 
@@ -112,7 +112,7 @@ fn side_views_are_not_mistaken_for_their_mirror_image() {
 #[test]
 fn shipped_detector_holds_its_held_out_recall() {
     let chain = LearnedChain::shipped().unwrap();
-    let set = detector_samples(&SceneSampler::default(), HELD_OUT_SEED, 32, 2);
+    let set = detector_samples(&SceneSampler::default(), HELD_OUT_SEED, 32);
     let m = evaluate_detector(
         &chain.detector,
         &set,
@@ -128,7 +128,7 @@ fn shipped_detector_holds_its_held_out_recall() {
 fn shipped_detection_stage_holds_its_held_out_recall() {
     let chain = LearnedChain::shipped().unwrap();
     assert!(chain.refining(), "the shipped chain refines its boxes");
-    let set = detector_samples(&SceneSampler::default(), HELD_OUT_SEED, STAGE_IMAGES, 2);
+    let set = detector_samples(&SceneSampler::default(), HELD_OUT_SEED, STAGE_IMAGES);
     let stage = evaluate_detections(
         &set,
         &chain_detections(&chain, &set).unwrap(),
@@ -156,7 +156,7 @@ fn shipped_detection_stage_mostly_answers_no_trolley_on_empty_images() {
         empty_rate: 1.0,
         ..SceneSampler::default()
     };
-    let set = detector_samples(&sampler, HELD_OUT_SEED, 24, 2);
+    let set = detector_samples(&sampler, HELD_OUT_SEED, 24);
     let m = evaluate_detections(
         &set,
         &chain_detections(&chain, &set).unwrap(),
@@ -178,7 +178,7 @@ fn the_refined_box_fits_better_than_the_coarse_one() {
     }
     .sample(HELD_OUT_SEED + 2);
     let truth = scene.annotate().bbox.unwrap();
-    let small = scene.render(&DETECTOR_VIEWPORT, 2);
+    let small = scene.render(&DETECTOR_VIEWPORT, DETECTOR_RAYS);
     let coarse = chain.detect(&small).unwrap();
     let mut crops = 0;
     let refined = chain
@@ -202,9 +202,12 @@ fn the_refined_box_fits_better_than_the_coarse_one() {
         robot::perception::learned::iou(&coarse.bbox, &truth),
         robot::perception::learned::iou(&refined.bbox, &truth),
     );
-    // measured: the coarse box misses (IoU 0.485), the refined one does not (round six's
-    // 64 x 64 refiner 0.744, round five's 48 x 48 one 0.641)
-    assert!(qc < 0.5 && qr >= 0.7, "coarse IoU {qc:.3}, refined {qr:.3}");
+    // measured: the coarse box 0.637 (the 1/4-scale detector of round ten; the 1/8-scale one
+    // missed, 0.485), the refined one 0.826 (0.744 on round six's coarse box)
+    assert!(
+        qr >= 0.7 && qr > qc + 0.1,
+        "coarse IoU {qc:.3}, refined {qr:.3}"
+    );
     // without the refiner the stage is the coarse detector
     let mut plain = LearnedChain::shipped().unwrap();
     plain.config.refine = false;
@@ -282,7 +285,7 @@ fn the_keypoints_verify_the_chains_detection() {
         ..SceneSampler::default()
     }
     .sample(HELD_OUT_SEED + 3);
-    let small = scene.render(&DETECTOR_VIEWPORT, 2);
+    let small = scene.render(&DETECTOR_VIEWPORT, DETECTOR_RAYS);
     let mut render = |vp: &robot::perception::render::Viewport| scene.render(vp, vp.samples(2));
     let stage = chain.detect_stage(&small, &mut render).unwrap();
     let out = chain.run_on(&small, &mut render).unwrap().unwrap();
@@ -374,7 +377,7 @@ fn shipped_detector_mostly_answers_no_trolley_on_empty_images() {
         empty_rate: 1.0,
         ..SceneSampler::default()
     };
-    let set = detector_samples(&sampler, HELD_OUT_SEED, 24, 2);
+    let set = detector_samples(&sampler, HELD_OUT_SEED, 24);
     let m = evaluate_detector(
         &chain.detector,
         &set,
@@ -411,12 +414,12 @@ fn images_without_a_trolley_score_lower_than_images_with_one() {
             seed,
         );
         empty += chain
-            .detect(&scene.render(&DETECTOR_VIEWPORT, 2))
+            .detect(&scene.render(&DETECTOR_VIEWPORT, DETECTOR_RAYS))
             .unwrap()
             .confidence;
         let with = sampler.sample(HELD_OUT_SEED + seed);
         full += chain
-            .detect(&with.render(&DETECTOR_VIEWPORT, 2))
+            .detect(&with.render(&DETECTOR_VIEWPORT, DETECTOR_RAYS))
             .unwrap()
             .confidence;
     }
@@ -477,7 +480,10 @@ fn images_of_the_wrong_size_are_an_error() {
     let err = chain.detect(&Image::new(64, 64)).unwrap_err();
     assert!(matches!(err, LearnedError::Input(_)), "{err}");
     let err = chain
-        .keypoints_in(&Image::new(160, 96), &DETECTOR_VIEWPORT)
+        .keypoints_in(
+            &Image::new(DETECTOR_VIEWPORT.width, DETECTOR_VIEWPORT.height),
+            &DETECTOR_VIEWPORT,
+        )
         .unwrap_err();
     assert!(matches!(err, LearnedError::Input(_)), "{err}");
 }
@@ -688,7 +694,7 @@ fn the_frozen_networks_compute_what_candle_computes() {
         Tensor::cat(&[&x, &noise((1, c, h, w))], 0).unwrap()
     };
 
-    let small = scene.render(&DETECTOR_VIEWPORT, 2);
+    let small = scene.render(&DETECTOR_VIEWPORT, DETECTOR_RAYS);
     let x = pair(&small);
     let frozen = FrozenDetector::new(&chain.detector).unwrap();
     let d = relative_difference(
@@ -724,8 +730,8 @@ fn the_frozen_networks_compute_what_candle_computes() {
     assert!(frozen.forward(&noise((1, 3, 32, 32))).is_err());
     assert!(frozen.forward(&noise((1, 4, 64, 64))).is_err());
     let detector = FrozenDetector::new(&chain.detector).unwrap();
-    assert!(detector.forward(&noise((1, 3, 96, 150))).is_err());
-    assert!(detector.forward(&noise((1, 1, 96, 160))).is_err());
+    assert!(detector.forward(&noise((1, 3, 192, 300))).is_err());
+    assert!(detector.forward(&noise((1, 1, 192, 320))).is_err());
     let refiner = FrozenRefiner::new(refiner).unwrap();
     assert!(
         refiner

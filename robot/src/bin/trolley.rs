@@ -729,8 +729,7 @@ fn print_learned(
     if let Some(k) = min_keypoint {
         chain.config.min_keypoint = k;
     }
-    let det_set =
-        train::detector_samples(&SceneSampler::default(), train::HELD_OUT_SEED, trials, 2);
+    let det_set = train::detector_samples(&SceneSampler::default(), train::HELD_OUT_SEED, trials);
     let coarse_dets =
         train::coarse_detections(&chain.frozen().detector, &det_set).map_err(|e| e.to_string())?;
     let coarse = train::evaluate_detections(

@@ -1132,15 +1132,19 @@ fn segment_point_distance(p: &Vector3<f64>, a: &Vector3<f64>, b: &Vector3<f64>) 
     (p - (a + ba * h)).norm()
 }
 
-/// The detector's viewport of the reference camera: the full image at 1/8 scale, 160 x 96 (the
-/// bottom 6 rows lie below the image and stay black).
+/// The detector's viewport of the reference camera: the full image at 1/4 scale, 320 x 192 (the
+/// bottom 12 rows lie below the image and stay black).
 pub const DETECTOR_VIEWPORT: Viewport = Viewport {
     u0: 0.0,
     v0: 0.0,
-    scale: 8.0,
-    width: 160,
-    height: 96,
+    scale: 4.0,
+    width: 320,
+    height: 192,
 };
+
+/// Rays per axis and pixel of the detector's image: one per 4 x 4 full-image px, the rays the
+/// 1/8-scale image of the first detectors took at 2 x 2 per pixel.
+pub const DETECTOR_RAYS: usize = 1;
 
 /// Side of the keypoint network's square crop (px).
 pub const CROP_SIZE: usize = 64;
@@ -1224,7 +1228,10 @@ mod tests {
             );
         }
         let vp = DETECTOR_VIEWPORT;
-        let (a, b) = (with.render(&vp, 2), without.render(&vp, 2));
+        let (a, b) = (
+            with.render(&vp, DETECTOR_RAYS),
+            without.render(&vp, DETECTOR_RAYS),
+        );
         let mut inside = 0;
         let mut outside = 0;
         for y in 0..vp.height {

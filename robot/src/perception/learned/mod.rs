@@ -29,7 +29,7 @@ use thiserror::Error;
 use super::camera::{BoundingBox, Keypoint, KeypointFrame, KeypointSource};
 use super::model::KEYPOINT_COUNT;
 use super::mono::{MonoConfig, MonoEstimate, MonoEstimator};
-pub use super::render::{CROP_MARGIN, DETECTOR_VIEWPORT, crop_viewport};
+pub use super::render::{CROP_MARGIN, DETECTOR_RAYS, DETECTOR_VIEWPORT, crop_viewport};
 use super::render::{Image, Scene, Viewport, trolley_box};
 use nets::{
     DetectorNet, FrozenDetector, FrozenKeypoints, FrozenRefiner, KeypointNet, RefineNet,
@@ -154,7 +154,7 @@ pub fn load_keypoint_net(path: &Path, device: &Device) -> Result<KeypointNet, Le
 
 /// The shipped detector's confidence threshold, calibrated by `trolley train detector` on its
 /// calibration set (the candidate maximising recall minus false-positive rate).
-pub const DETECTION_THRESHOLD: f64 = 0.39;
+pub const DETECTION_THRESHOLD: f64 = 0.57;
 
 /// The shipped chain's threshold on the keypoint-verified score ([`verified_score`] of the
 /// [`stage_score`]): below it the chain answers "no trolley". Chosen with [`COARSE_WEIGHT`]
@@ -164,7 +164,7 @@ pub const DETECTION_THRESHOLD: f64 = 0.39;
 /// more false positives (0.022) than the stage without the keypoints had at its own
 /// calibrated threshold ([`UNVERIFIED_THRESHOLD`]: recall 0.949, 0.022). Round five's (48 x 48
 /// refiner): 0.48 with a coarse weight of 0.7 and a keypoint weight of 0.6.
-pub const REFINED_THRESHOLD: f64 = 0.47;
+pub const REFINED_THRESHOLD: f64 = 0.39;
 
 /// The shipped chain's [`ChainConfig::coarse_weight`], chosen with [`REFINED_THRESHOLD`] (of
 /// 0.3 / 0.5 / 0.7 with the keypoints; 0.7 for round five's refiner; the refiner's
@@ -181,7 +181,7 @@ pub const UNVERIFIED_COARSE_WEIGHT: f64 = 0.5;
 /// The threshold on the stage's score without the keypoint verification (with
 /// [`UNVERIFIED_COARSE_WEIGHT`]; calibrated for round six's refiner, 0.51 for round four's);
 /// the shipped chain's is [`REFINED_THRESHOLD`].
-pub const UNVERIFIED_THRESHOLD: f64 = 0.45;
+pub const UNVERIFIED_THRESHOLD: f64 = 0.46;
 
 /// The score of a refined candidate: `coarse^w * refined^(1 - w)` (a weighted geometric mean of
 /// the coarse detector's confidence and the refiner's verification score), `w` clamped to
@@ -219,11 +219,11 @@ pub const REFINE_FLIP: bool = false;
 /// 0.965 / 0.967 against 0.959 through candle (`calibrate_stage`, round six's refiner), and
 /// 0.959-0.963 against 0.957-0.959 with the frozen forms (2026-12-22), which leave the budget
 /// for them: too little for one or two more refiner runs per frame.
-pub const REFINE_CANDIDATES: usize = 1;
+pub const REFINE_CANDIDATES: usize = 2;
 
 /// Coarse candidates of a lower detector confidence are not refined (far below
 /// [`DETECTION_THRESHOLD`]: the refiner's score decides).
-pub const CANDIDATE_FLOOR: f64 = 0.05;
+pub const CANDIDATE_FLOOR: f64 = 0.02;
 
 /// Keypoints of a lower confidence (probability mass near the heatmap peak) are dropped before
 /// PnP. Chosen of 0.35, 0.5 and 0.65 on the mono chain's rendered scenes (`trolley
@@ -297,7 +297,7 @@ impl Default for ChainConfig {
             min_keypoint: KEYPOINT_THRESHOLD,
             crop_margin: CROP_MARGIN,
             crop_samples: 2,
-            detector_samples: 2,
+            detector_samples: DETECTOR_RAYS,
             flip_test: FLIP_TEST,
             crop_sigma: CROP_SIGMA,
             min_box_iou: MIN_BOX_IOU,
@@ -442,7 +442,7 @@ impl LearnedChain {
         Some(est)
     }
 
-    /// Runs the detector on a 160 x 96 downsampled image.
+    /// Runs the detector on the 320 x 192 downsampled image.
     ///
     /// # Errors
     /// An image of the wrong size.
@@ -523,7 +523,7 @@ impl LearnedChain {
         )
     }
 
-    /// The detection stage on a 160 x 96 downsampled image: the coarse detector, then (when
+    /// The detection stage on the 320 x 192 downsampled image: the coarse detector, then (when
     /// refining) the refiner on crops of the best [`ChainConfig::candidates`] candidates,
     /// rendered from the full-resolution image by `render`; the answer is the candidate with
     /// the best verification score, its box refined. Compare its confidence with
@@ -621,7 +621,7 @@ impl LearnedChain {
         self.run_on(&small, &mut |vp| scene.render(vp, vp.samples(samples)))
     }
 
-    /// The chain on a 160 x 96 downsampled image, with `render` giving the full-resolution
+    /// The chain on the 320 x 192 downsampled image, with `render` giving the full-resolution
     /// crops (the refiner's and the keypoints'): the detection stage, the crop around its box,
     /// the keypoints; when [`LearnedChain::verifying`] the detection's confidence becomes
     /// the [`verified_score`] with the keypoints' confidences (the keypoints are not run when

@@ -3,8 +3,8 @@
 //! pass on [`super::infer`]'s kernels; [`DetectorPass`], [`RefinerPass`] and [`KeypointPass`]
 //! let the evaluations run either.
 //!
-//! - [`DetectorNet`]: a small single-class YOLO-style grid detector on the 160 x 96 downsampled
-//!   image. Stride-8 grid of 20 x 12 cells fed by stride-8 and stride-16 features and a global
+//! - [`DetectorNet`]: a small single-class YOLO-style grid detector on the 320 x 192 downsampled
+//!   image, folded 2 x 2 into channels. Stride-16 grid of 20 x 12 cells fed by stride-16 and stride-32 features and a global
 //!   context vector; per cell an objectness logit, the centre offset in the cell and the log box
 //!   size. The answer is the most confident cell, or "no trolley" below a threshold.
 //! - [`RefineNet`]: the detection stage's second step on a 48 x 48 or 64 x 64 crop of the full-resolution
@@ -23,14 +23,16 @@ use crate::perception::camera::BoundingBox;
 use crate::perception::model::KEYPOINT_COUNT;
 use crate::perception::render::{CROP_SIZE, DETECTOR_VIEWPORT, Image, Viewport, square_viewport};
 
+/// The detector's fold of its image into channels (space to depth) before its first convolution.
+pub const DETECTOR_FOLD: usize = 2;
 /// Detector grid stride (detector-image px).
-pub const GRID_STRIDE: usize = 8;
+pub const GRID_STRIDE: usize = 16;
 /// Detector grid width (cells).
 pub const GRID_W: usize = DETECTOR_VIEWPORT.width / GRID_STRIDE;
 /// Detector grid height (cells).
 pub const GRID_H: usize = DETECTOR_VIEWPORT.height / GRID_STRIDE;
-/// Reference box size of the log-size encoding (detector-image px).
-pub const BOX_REF: f64 = 32.0;
+/// Reference box size of the log-size encoding (detector-image px; 256 full-image px).
+pub const BOX_REF: f64 = 64.0;
 /// Heatmap side (px); one heatmap pixel is two crop pixels.
 pub const HEATMAP: usize = CROP_SIZE / 2;
 
@@ -78,7 +80,7 @@ pub fn batch(images: &[&Image], device: &Device) -> Result<Tensor, LearnedError>
 /// A detector's forward pass: the candle network (trained, and the oracle) or its
 /// [`FrozenDetector`] (what the chain runs).
 pub trait DetectorPass {
-    /// Images `[B, 3, 96, 160]` → `[B, 5, 12, 20]` (see [`DetectorNet::forward`]).
+    /// Images `[B, 3, 192, 320]` → `[B, 5, 12, 20]` (see [`DetectorNet::forward`]).
     ///
     /// # Errors
     /// A tensor of the wrong shape.
@@ -147,8 +149,10 @@ impl RefinerPass for FrozenRefiner {
     }
 }
 
-/// Detector width at strides 8 and 16 (channels).
+/// Detector width at strides 16 and 32 (channels).
 const DET_CH: usize = 32;
+/// Detector width after its first convolution (channels).
+pub const DET_CH1: usize = 16;
 
 /// The single-class grid detector.
 #[derive(Debug)]
@@ -173,8 +177,14 @@ impl DetectorNet {
     /// A missing or mis-shaped parameter.
     pub fn new(vb: &VarBuilder<'_>) -> candle_core::Result<Self> {
         Ok(Self {
-            c1: conv(vb.pp("c1"), 3, 8, 3, 2)?,
-            c2: conv(vb.pp("c2"), 8, 16, 3, 2)?,
+            c1: conv(
+                vb.pp("c1"),
+                3 * DETECTOR_FOLD * DETECTOR_FOLD,
+                DET_CH1,
+                3,
+                2,
+            )?,
+            c2: conv(vb.pp("c2"), DET_CH1, 16, 3, 2)?,
             c3: conv(vb.pp("c3"), 16, 16, 3, 1)?,
             c4: conv(vb.pp("c4"), 16, DET_CH, 3, 2)?,
             c5: conv(vb.pp("c5"), DET_CH, DET_CH, 3, 1)?,
@@ -187,12 +197,15 @@ impl DetectorNet {
         })
     }
 
-    /// `[B, 3, 96, 160]` → `[B, 5, 12, 20]`: objectness logit, centre offsets (logits), log sizes.
+    /// `[B, 3, 192, 320]` → `[B, 5, 12, 20]`: objectness logit, centre offsets (logits), log sizes.
     ///
     /// # Errors
     /// A candle error (wrong input shape).
     pub fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
-        let x = self.c1.forward(x)?.relu()?;
+        let x = self
+            .c1
+            .forward(&space_to_depth(x, DETECTOR_FOLD)?)?
+            .relu()?;
         let x = self.c2.forward(&x)?.relu()?;
         let x = self.c3.forward(&x)?.relu()?;
         let f8 = self.c4.forward(&x)?.relu()?;
@@ -244,16 +257,17 @@ impl FrozenDetector {
         })
     }
 
-    /// [`DetectorNet::forward`], on images of any size that is a multiple of 16 px (candle's
-    /// only on the 160 x 96 image).
+    /// [`DetectorNet::forward`], on images of any size that is a multiple of 32 px (candle's
+    /// only on the 320 x 192 image).
     ///
     /// # Errors
-    /// A tensor that is not `[B, 3, H, W]`, a size that is not a multiple of 16 px.
+    /// A tensor that is not `[B, 3, H, W]`, a size that is not a multiple of 32 px.
     pub fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
         let (_, c, h, w) = x.dims4()?;
-        if c != 3 || h % 16 != 0 || w % 16 != 0 || h == 0 || w == 0 {
+        let m = 2 * GRID_STRIDE;
+        if c != 3 || h % m != 0 || w % m != 0 || h == 0 || w == 0 {
             return Err(candle_core::Error::Msg(format!(
-                "detector images must be 3 x H x W with H and W multiples of 16, got {c}x{h}x{w}"
+                "detector images must be 3 x H x W with H and W multiples of {m}, got {c}x{h}x{w}"
             )));
         }
         let outs = Map::from_nchw(x)?
@@ -265,7 +279,8 @@ impl FrozenDetector {
 
     fn forward_map(&self, x: &Map) -> candle_core::Result<Map> {
         let [c1, c2, c3, c4, c5, c6, c7] = &self.stem;
-        let x = c3.run(&c2.run(&c1.run(x, Then::Relu)?, Then::Relu)?, Then::Relu)?;
+        let x = c1.run(&x.space_to_depth(DETECTOR_FOLD), Then::Relu)?;
+        let x = c3.run(&c2.run(&x, Then::Relu)?, Then::Relu)?;
         let f8 = c5.run(&c4.run(&x, Then::Relu)?, Then::Relu)?;
         let f16 = c7.run(&c6.run(&f8, Then::Relu)?, Then::Relu)?;
         let means = Map {
@@ -735,7 +750,7 @@ const HG_CH8: usize = 64;
 const HG_TOP: usize = CROP_SIZE / 4;
 
 /// Space to depth: `[B, C, H, W]` → `[B, C * f * f, H / f, W / f]`.
-fn space_to_depth(x: &Tensor, f: usize) -> candle_core::Result<Tensor> {
+pub(super) fn space_to_depth(x: &Tensor, f: usize) -> candle_core::Result<Tensor> {
     let (b, c, h, w) = x.dims4()?;
     x.reshape(vec![b, c, h / f, f, w / f, f])?
         .permute(vec![0, 1, 3, 5, 2, 4])?

@@ -16,10 +16,11 @@ use super::nets::{
 };
 use super::{LearnedError, iou};
 use crate::noise::{standard_normal, uniform};
-use crate::perception::camera::BoundingBox;
+use crate::perception::camera::{BoundingBox, PinholeCamera};
 use crate::perception::model::KEYPOINT_COUNT;
 use crate::perception::render::{
-    CROP_MARGIN, CROP_SIZE, DETECTOR_VIEWPORT, Image, Scene, SceneSampler, Viewport, crop_viewport,
+    CROP_MARGIN, CROP_SIZE, DETECTOR_RAYS, DETECTOR_VIEWPORT, Image, Scene, SceneSampler, Viewport,
+    crop_viewport,
 };
 
 /// Base seed of the held-out sets.
@@ -137,19 +138,15 @@ fn range_of(scene: &crate::perception::render::Scene) -> f64 {
         .map_or(0.0, |t| (t.x - scene.mount.x).hypot(t.y - scene.mount.y))
 }
 
-/// `n` detector samples from the scenes of `sampler` seeded by `base`.
+/// `n` detector samples from the scenes of `sampler` seeded by `base`, rendered with
+/// [`DETECTOR_RAYS`].
 #[must_use]
-pub fn detector_samples(
-    sampler: &SceneSampler,
-    base: u64,
-    n: usize,
-    samples: usize,
-) -> Vec<DetectorSample> {
+pub fn detector_samples(sampler: &SceneSampler, base: u64, n: usize) -> Vec<DetectorSample> {
     par_map(n, |i| {
         let scene = sampler.sample(scene_seed(base, i));
         let ann = scene.annotate();
         DetectorSample {
-            image: scene.render(&DETECTOR_VIEWPORT, samples),
+            image: scene.render(&DETECTOR_VIEWPORT, DETECTOR_RAYS),
             bbox: ann.bbox,
             range: if ann.bbox.is_some() {
                 range_of(&scene)
@@ -483,6 +480,113 @@ fn load_init(
         })?;
         monitor.message(&format!("continuing from {}", path.display()));
     }
+    Ok(())
+}
+
+/// Starts a detector from `init`'s weights. A detector of the first rounds (on the 1/8-scale
+/// image: `c1` takes 3 channels, 8 out) is lifted to the folded 1/4-scale input
+/// ([`lift_first_detector`]), so that it computes what it computed on the 2 x 2 block means.
+fn load_detector_init(
+    varmap: &mut VarMap,
+    init: Option<&std::path::Path>,
+    seed: u64,
+    monitor: &mut dyn TrainMonitor,
+) -> Result<(), LearnedError> {
+    let Some(path) = init else {
+        return Ok(());
+    };
+    let bad = |message: String| LearnedError::Weights {
+        path: path.to_owned(),
+        message,
+    };
+    let bytes = std::fs::read(path).map_err(|source| LearnedError::Io {
+        path: path.to_owned(),
+        source,
+    })?;
+    let mut tensors = candle_core::safetensors::load_buffer(&bytes, &Device::Cpu)
+        .map_err(|e| bad(e.to_string()))?;
+    let first_round = tensors
+        .get("c1.weight")
+        .is_some_and(|w| w.dims().get(1) == Some(&3));
+    if first_round {
+        lift_first_detector(&mut tensors, seed).map_err(|e| bad(e.to_string()))?;
+        monitor.message(&format!(
+            "lifting the 1/8-scale detector {} to the folded 1/4-scale input",
+            path.display()
+        ));
+    }
+    for (name, t) in &tensors {
+        varmap.set_one(name, t).map_err(|e| bad(e.to_string()))?;
+    }
+    monitor.message(&format!("continuing from {}", path.display()));
+    Ok(())
+}
+
+/// Lifts a first-round detector's `c1` (3 → 8 channels on the 1/8-scale image) and `c2` to
+/// the folded input of [`DetectorNet`]: each input channel's weights spread over its
+/// [`nets::DETECTOR_FOLD`]² sub-pixels divided by their count (the 2 x 2 mean), the added
+/// output channels of `c1` small and random (seeded) with zero weights into `c2`, so the
+/// lifted network computes the first one's function of the block means.
+///
+/// # Errors
+/// Tensors missing or of other shapes than a first-round detector's.
+pub fn lift_first_detector(
+    tensors: &mut std::collections::HashMap<String, Tensor>,
+    seed: u64,
+) -> candle_core::Result<()> {
+    let get = |name: &str| {
+        tensors
+            .get(name)
+            .cloned()
+            .ok_or_else(|| candle_core::Error::Msg(format!("no tensor {name}")))
+    };
+    let (w1, b1, w2) = (get("c1.weight")?, get("c1.bias")?, get("c2.weight")?);
+    let (old_out, old_in, kh, kw) = w1.dims4()?;
+    let (c2_out, c2_in, _, _) = w2.dims4()?;
+    let f = nets::DETECTOR_FOLD;
+    let new_in = old_in * f * f;
+    let new_out = nets::DET_CH1;
+    if old_in != 3 || c2_in != old_out || old_out > new_out {
+        return Err(candle_core::Error::Msg(format!(
+            "not a first-round detector: c1 {old_out}x{old_in}, c2 {c2_out}x{c2_in}"
+        )));
+    }
+    let old = w1.flatten_all()?.to_vec1::<f32>()?;
+    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x11f7);
+    let spread = (2.0 / (new_in * kh * kw) as f64).sqrt() * 0.5;
+    let mut lifted = vec![0f32; new_out * new_in * kh * kw];
+    for o in 0..new_out {
+        for i in 0..new_in {
+            for t in 0..kh * kw {
+                lifted[(o * new_in + i) * kh * kw + t] = if o < old_out {
+                    old[(o * old_in + i / (f * f)) * kh * kw + t] / (f * f) as f32
+                } else {
+                    (spread * standard_normal(&mut rng)) as f32
+                };
+            }
+        }
+    }
+    let mut bias = b1.to_vec1::<f32>()?;
+    bias.resize(new_out, 0.0);
+    let w2v = w2.flatten_all()?.to_vec1::<f32>()?;
+    let mut w2_lifted = vec![0f32; c2_out * new_out * kh * kw];
+    for o in 0..c2_out {
+        for i in 0..old_out {
+            for t in 0..kh * kw {
+                w2_lifted[(o * new_out + i) * kh * kw + t] = w2v[(o * old_out + i) * kh * kw + t];
+            }
+        }
+    }
+    let device = w1.device();
+    tensors.insert(
+        "c1.weight".into(),
+        Tensor::from_vec(lifted, (new_out, new_in, kh, kw), device)?,
+    );
+    tensors.insert("c1.bias".into(), Tensor::from_vec(bias, new_out, device)?);
+    tensors.insert(
+        "c2.weight".into(),
+        Tensor::from_vec(w2_lifted, (c2_out, new_out, kh, kw), device)?,
+    );
     Ok(())
 }
 
@@ -1057,6 +1161,7 @@ fn detector_batch(
     device: &Device,
 ) -> Result<[Tensor; 5], LearnedError> {
     let (w, h) = (DETECTOR_VIEWPORT.width, DETECTOR_VIEWPORT.height);
+    let image_rows = (PinholeCamera::REFERENCE.height / DETECTOR_VIEWPORT.scale) as usize;
     let plane = w * h;
     let cells = GRID_W * GRID_H;
     let mut x = Vec::with_capacity(batch * 3 * plane);
@@ -1092,7 +1197,7 @@ fn detector_batch(
         colour_jitter(&mut data, plane, rng);
         // the rows below the image stay black
         for c in 0..3 {
-            for y in 90..h {
+            for y in image_rows..h {
                 for xx in 0..w {
                     data[c * plane + y * w + xx] = 0.0;
                 }
@@ -1310,7 +1415,7 @@ pub fn train_detector(
         cfg.validation
     ));
     let t_render = std::time::Instant::now();
-    let mut train = detector_samples(&SceneSampler::detector_training(), cfg.seed, cfg.samples, 2);
+    let mut train = detector_samples(&SceneSampler::detector_training(), cfg.seed, cfg.samples);
     // close up the trolley is cut by the image's edges and the detector misses most of it:
     // a third more images at 1-2.5 m
     let close = SceneSampler {
@@ -1322,29 +1427,26 @@ pub fn train_detector(
         &close,
         cfg.seed.wrapping_add(CLOSE_RANGE_SEED),
         cfg.samples / 3,
-        2,
     ));
     train.extend(detector_samples(
         &far_sampler(),
         cfg.seed.wrapping_add(FAR_RANGE_SEED),
         cfg.far,
-        2,
     ));
-    let val = detector_samples(&sampler, HELD_OUT_SEED, cfg.validation, 2);
+    let val = detector_samples(&sampler, HELD_OUT_SEED, cfg.validation);
     let calib = detector_samples(
         &SceneSampler::calibration(),
         CALIBRATION_SEED,
         cfg.validation,
-        2,
     );
     monitor.message(&format!(
         "rendered in {:.1} s",
         t_render.elapsed().as_secs_f64()
     ));
-    let varmap = VarMap::new();
+    let mut varmap = VarMap::new();
     let vb = VarBuilder::from_varmap(&varmap, DType::F32, &device);
     let net = DetectorNet::new(&vb)?;
-    load_init(&varmap, init, monitor)?;
+    load_detector_init(&mut varmap, init, cfg.seed, monitor)?;
     let mut opt = adamw(&varmap, cfg.learning_rate)?;
     let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ 0xde7);
     let mut metrics = DetectorMetrics::default();
@@ -1595,7 +1697,7 @@ pub fn refine_samples(
     candidates: usize,
     size: usize,
 ) -> Result<Vec<RefineSample>, LearnedError> {
-    let scenes = detector_samples(sampler, base, n, 2);
+    let scenes = detector_samples(sampler, base, n);
     let device = Device::Cpu;
     let mut jobs: Vec<(usize, BoundingBox)> = Vec::new();
     for (c, chunk) in scenes.chunks(32).enumerate() {
@@ -1804,12 +1906,11 @@ pub fn train_refiner(
         3,
         size,
     )?);
-    let val = detector_samples(&SceneSampler::default(), HELD_OUT_SEED, cfg.validation, 2);
+    let val = detector_samples(&SceneSampler::default(), HELD_OUT_SEED, cfg.validation);
     let calib = detector_samples(
         &SceneSampler::calibration(),
         CALIBRATION_SEED,
         cfg.validation,
-        2,
     );
     let positives = train.iter().filter(|s| s.target.is_some()).count();
     monitor.message(&format!(
@@ -2139,8 +2240,8 @@ mod tests {
             empty_rate,
             ..SceneSampler::default()
         };
-        let mut set = detector_samples(&with(0.0), base, trolleys, 1);
-        set.extend(detector_samples(&with(1.0), base, empty, 1));
+        let mut set = detector_samples(&with(0.0), base, trolleys);
+        set.extend(detector_samples(&with(1.0), base, empty));
         set
     }
 
@@ -2526,6 +2627,79 @@ mod tests {
         assert_eq!(m.recall, 1.0);
         assert_eq!(m.false_positive_rate, 0.0);
         assert_eq!((m.positives, m.empties), (10, 10));
+    }
+
+    #[test]
+    fn a_lifted_first_round_detector_computes_its_function_of_the_block_means() {
+        use candle_core::Module;
+        use candle_nn::{Conv2d, Conv2dConfig};
+        let dev = Device::Cpu;
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let mut randn = |shape: &[usize]| {
+            let n = shape.iter().product();
+            let v: Vec<f32> = (0..n)
+                .map(|_| 0.3 * standard_normal(&mut rng) as f32)
+                .collect();
+            Tensor::from_vec(v, shape, &dev).unwrap()
+        };
+        let mut tensors = std::collections::HashMap::new();
+        tensors.insert("c1.weight".to_string(), randn(&[8, 3, 3, 3]));
+        tensors.insert("c1.bias".to_string(), randn(&[8]));
+        tensors.insert("c2.weight".to_string(), randn(&[16, 8, 3, 3]));
+        tensors.insert("c2.bias".to_string(), randn(&[16]));
+        let x = randn(&[2, 3, 64, 96]);
+        let cfg = Conv2dConfig {
+            padding: 1,
+            stride: 2,
+            ..Conv2dConfig::default()
+        };
+        let first_two = |t: &std::collections::HashMap<String, Tensor>, x: &Tensor| {
+            let conv = |n: &str| {
+                Conv2d::new(
+                    t[&format!("{n}.weight")].clone(),
+                    Some(t[&format!("{n}.bias")].clone()),
+                    cfg,
+                )
+            };
+            conv("c2")
+                .forward(&conv("c1").forward(x).unwrap().relu().unwrap())
+                .unwrap()
+        };
+        let old = first_two(&tensors, &x.avg_pool2d(2).unwrap());
+        let mut lifted = tensors.clone();
+        lift_first_detector(&mut lifted, 5).unwrap();
+        assert_eq!(lifted["c1.weight"].dims(), &[nets::DET_CH1, 12, 3, 3]);
+        assert_eq!(lifted["c2.weight"].dims(), &[16, nets::DET_CH1, 3, 3]);
+        let new = first_two(
+            &lifted,
+            &nets::space_to_depth(&x, nets::DETECTOR_FOLD).unwrap(),
+        );
+        let diff = (old - new)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .max(0)
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        assert!(diff < 1e-5, "{diff}");
+        // the added channels are not all zero: they have something to learn from
+        let added = lifted["c1.weight"].narrow(0, 8, nets::DET_CH1 - 8).unwrap();
+        let norm = added
+            .sqr()
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        assert!(norm > 0.0);
+        // a lifted detector (or any other) is not lifted again
+        assert!(lift_first_detector(&mut lifted, 5).is_err());
+        let mut missing = tensors.clone();
+        missing.remove("c2.weight");
+        assert!(lift_first_detector(&mut missing, 5).is_err());
     }
 
     #[test]

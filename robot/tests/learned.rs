@@ -20,29 +20,29 @@ use robot::perception::{MonoConfig, MonoEstimator, PinholeCamera};
 
 // Regression floors a little below the shipped networks' level on these small fixed sets
 // (measured with the test-time flip: 0.98 px mean (0.75 px visible) and 93.8 % within 3 px over
-// 144 keypoints, recall 0.875 over 24 trolleys, no false positive in 24 empty images; on the
+// 144 keypoints; the coarse detector of round ten 22 of 24 trolleys (0.917; round nine's 21),
+// 1 false positive in 24 empty images; on the
 // README's 500-sample held-out sets the figures there). The recall is below the target
 // (98 %), which the detector trained in the time box does not reach; the keypoints' share within
 // 3 px meets its 95 % only on the larger sets. The previous keypoint network (round four:
 // 1.14 px, 0.80 px visible, 93.1 % here) fails the mean floor, round three's (1.37 px, 0.82 px
 // visible, 92.4 %) the mean floor, the one before it (2.35 px, 87.5 % here without the flip)
 // the mean and the share floors, a chance-level one (about 25 px, 1-2 % within 3 px,
-// recall 0) far off. The previous detector also found 21 of these 24 trolleys (its misses were
-// at 1-2 m), so the recall floor stays.
+// recall 0) far off.
 const KP_MEAN_PX: f64 = 1.1;
 const KP_VISIBLE_MEAN_PX: f64 = 0.8;
 const KP_WITHIN_3PX: f64 = 0.92;
-const DET_RECALL: f64 = 0.8;
+const DET_RECALL: f64 = 0.85;
 const DET_FALSE_POSITIVES: f64 = 0.05;
-// The whole detection stage (coarse detector, refiner on its best candidate, the keypoints'
-// verification since round five) on the first 64 held-out images: with round six's 64 x 64
-// refiner 45 of the 48 trolleys (0.938), mean IoU 0.784; round five's chain (48 x 48 refiner)
-// 44 (0.917), mean IoU 0.756, so it fails both floors (on the first 32 images, the set of
-// round five's floor, the two were 22 and 23 of 24: too few trolleys to tell them apart). On
-// the README's 500-image set recall 0.966 (round five's 0.937).
+// The whole detection stage (coarse detector, refiner on its best candidates) on the first 64
+// held-out images: round ten's chain (the 1/4-scale detector, two candidates) 46 of the 48
+// trolleys (0.958), mean IoU 0.822; round nine's (round six's 64 x 64 refiner, one candidate,
+// the keypoints' verification) 45 (0.938), mean IoU 0.784, so it fails both floors; round
+// five's (48 x 48 refiner) 44 (0.917), mean IoU 0.756. On the README's 500-image set recall
+// 0.977 (round nine's 0.963).
 const STAGE_IMAGES: usize = 64;
-const STAGE_RECALL: f64 = 0.93;
-const STAGE_MEAN_IOU: f64 = 0.77;
+const STAGE_RECALL: f64 = 0.95;
+const STAGE_MEAN_IOU: f64 = 0.80;
 const STAGE_FALSE_POSITIVES: f64 = 0.05;
 
 fn tmp(name: &str) -> std::path::PathBuf {
@@ -272,13 +272,12 @@ fn the_verified_score_weighs_the_stage_and_the_mean_keypoint_confidence() {
 #[test]
 fn the_keypoints_verify_the_chains_detection() {
     // LearnedChain::run_on: the detection's confidence is the stage's score verified by the
-    // mean keypoint confidence; with keypoint weight 0 it is the stage's score itself
+    // mean keypoint confidence; with keypoint weight 0 (the shipped chain's since round ten)
+    // it is the stage's score itself
     use robot::perception::learned::verified_score;
     let mut chain = LearnedChain::shipped().unwrap();
-    assert!(
-        chain.verifying(),
-        "the shipped chain verifies with the keypoints"
-    );
+    chain.config.keypoint_weight = 0.4;
+    assert!(chain.verifying());
     let scene = SceneSampler {
         range: [3.0, 6.0],
         empty_rate: 0.0,

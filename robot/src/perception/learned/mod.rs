@@ -153,22 +153,26 @@ pub fn load_keypoint_net(path: &Path, device: &Device) -> Result<KeypointNet, Le
 }
 
 /// The shipped detector's confidence threshold, calibrated by `trolley train detector` on its
-/// calibration set (the candidate maximising recall minus false-positive rate).
+/// calibration set (the candidate maximising recall minus false-positive rate; 0.39 for the
+/// 1/8-scale detector of rounds one to nine).
 pub const DETECTION_THRESHOLD: f64 = 0.57;
 
-/// The shipped chain's threshold on the keypoint-verified score ([`verified_score`] of the
-/// [`stage_score`]): below it the chain answers "no trolley". Chosen with [`COARSE_WEIGHT`]
-/// and [`KEYPOINT_WEIGHT`] on 1200 calibration images (never the held-out set) by `cargo run
-/// -p robot --release --example calibrate_stage -- robot/weights 1200 0.036`: the setting
-/// with the most recall for one candidate (0.959, with round six's 64 x 64 refiner) at no
-/// more false positives (0.022) than the stage without the keypoints had at its own
-/// calibrated threshold ([`UNVERIFIED_THRESHOLD`]: recall 0.949, 0.022). Round five's (48 x 48
-/// refiner): 0.48 with a coarse weight of 0.7 and a keypoint weight of 0.6.
-pub const REFINED_THRESHOLD: f64 = 0.39;
+/// The shipped chain's threshold on its score ([`verified_score`] of the [`stage_score`]):
+/// below it the chain answers "no trolley". Chosen with [`COARSE_WEIGHT`], [`KEYPOINT_WEIGHT`],
+/// [`REFINE_CANDIDATES`] and [`CANDIDATE_FLOOR`] on 1200 calibration images (never the
+/// held-out set) by `cargo run -p robot --release --example calibrate_stage -- robot/weights
+/// 1200 0.036`: for round ten's networks the setting with the most recall (0.990) at no more
+/// than 0.036 false positives (0.035), two candidates without the keypoints' verification.
+/// Rounds five to nine took the most recall at no more false positives than the stage without
+/// the keypoints (round nine: 0.47 with a coarse weight of 0.5 and a keypoint weight of 0.4,
+/// one candidate, recall 0.959 at 0.022; round ten's networks under that cap, 0.014: 0.984
+/// with the keypoints' verification, measured on the held-out set and not taken, see
+/// `docs/learned.md`).
+pub const REFINED_THRESHOLD: f64 = 0.33;
 
 /// The shipped chain's [`ChainConfig::coarse_weight`], chosen with [`REFINED_THRESHOLD`] (of
-/// 0.3 / 0.5 / 0.7 with the keypoints; 0.7 for round five's refiner; the refiner's
-/// verification alone, 0, lets in more false positives than the coarse detector).
+/// 0-0.7; 0.7 for round five's refiner; the refiner's verification alone, 0, lets in more
+/// false positives than the coarse detector).
 pub const COARSE_WEIGHT: f64 = 0.5;
 
 /// The coarse weight of the detection stage without the keypoint verification (calibrated
@@ -178,10 +182,10 @@ pub const COARSE_WEIGHT: f64 = 0.5;
 /// [`COARSE_WEIGHT`] and [`KEYPOINT_WEIGHT`].
 pub const UNVERIFIED_COARSE_WEIGHT: f64 = 0.5;
 
-/// The threshold on the stage's score without the keypoint verification (with
-/// [`UNVERIFIED_COARSE_WEIGHT`]; calibrated for round six's refiner, 0.51 for round four's);
-/// the shipped chain's is [`REFINED_THRESHOLD`].
-pub const UNVERIFIED_THRESHOLD: f64 = 0.46;
+/// The threshold on the stage's score without the keypoint verification for one candidate
+/// (with [`UNVERIFIED_COARSE_WEIGHT`]; calibrated for round ten's networks, 0.45 for round
+/// six's refiner, 0.51 for round four's); the shipped chain's is [`REFINED_THRESHOLD`].
+pub const UNVERIFIED_THRESHOLD: f64 = 0.41;
 
 /// The score of a refined candidate: `coarse^w * refined^(1 - w)` (a weighted geometric mean of
 /// the coarse detector's confidence and the refiner's verification score), `w` clamped to
@@ -192,14 +196,14 @@ pub fn stage_score(coarse: f64, refined: f64, w: f64) -> f64 {
     coarse.max(0.0).powf(w) * refined.max(0.0).powf(1.0 - w)
 }
 
-/// The shipped chain's [`ChainConfig::keypoint_weight`]: the keypoint network's mean
-/// confidence on the crop around the refined box verifies the detection (see
-/// [`verified_score`]). Chosen of 0.25-0.75 with [`COARSE_WEIGHT`] and [`REFINED_THRESHOLD`]
-/// on the calibration set by `calibrate_stage` (the most recall at no more false positives
-/// than the stage without it; 0.6 with round five's refiner). Calibrated for the shipped
-/// keypoint network and refiner: new weights of either change the confidences and call for a
-/// new calibration.
-pub const KEYPOINT_WEIGHT: f64 = 0.4;
+/// The shipped chain's [`ChainConfig::keypoint_weight`]: with a weight above 0 the keypoint
+/// network's mean confidence on the crop around the refined box verifies the detection (see
+/// [`verified_score`]). Chosen of 0 and 0.25-0.75 with [`COARSE_WEIGHT`] and
+/// [`REFINED_THRESHOLD`] on the calibration set by `calibrate_stage`: 0 for round ten's
+/// networks (the verification adds no recall under the 0.036 cap), 0.4 for round six's
+/// refiner, 0.6 for round five's. Calibrated for the shipped networks: new weights of any of
+/// them change the confidences and call for a new calibration.
+pub const KEYPOINT_WEIGHT: f64 = 0.0;
 
 /// The detection's final score with the keypoint verification: `stage^(1 - k) * mean^k`, the
 /// detection stage's [`stage_score`] and the mean of the keypoint confidences, `k` clamped to
@@ -214,15 +218,15 @@ pub fn verified_score(stage: f64, confidences: &[f64], k: f64) -> f64 {
 /// ([`ChainConfig::refine_flip`]).
 pub const REFINE_FLIP: bool = false;
 
-/// Coarse candidates (best grid cells after non-maximum suppression) the refiner sees per frame:
-/// on the calibration set, with the keypoint verification of the best one, 2 and 3 gave recall
-/// 0.965 / 0.967 against 0.959 through candle (`calibrate_stage`, round six's refiner), and
-/// 0.959-0.963 against 0.957-0.959 with the frozen forms (2026-12-22), which leave the budget
-/// for them: too little for one or two more refiner runs per frame.
+/// Coarse candidates (best grid cells after non-maximum suppression) the refiner sees per frame,
+/// chosen with [`REFINED_THRESHOLD`]: for round ten's networks two gave recall 0.990 on the
+/// calibration set against 0.982 for one (three no more); a second refiner run costs about
+/// 0.6 ms of the frame with the frozen forms.
 pub const REFINE_CANDIDATES: usize = 2;
 
 /// Coarse candidates of a lower detector confidence are not refined (far below
-/// [`DETECTION_THRESHOLD`]: the refiner's score decides).
+/// [`DETECTION_THRESHOLD`]: the refiner's score decides; chosen of 0.02-0.2 with
+/// [`REFINED_THRESHOLD`], 0.05 before round ten).
 pub const CANDIDATE_FLOOR: f64 = 0.02;
 
 /// Keypoints of a lower confidence (probability mass near the heatmap peak) are dropped before

@@ -486,6 +486,10 @@ fn load_init(
 /// Starts a detector from `init`'s weights. A detector of the first rounds (on the 1/8-scale
 /// image: `c1` takes 3 channels, 8 out) is lifted to the folded 1/4-scale input
 /// ([`lift_first_detector`]), so that it computes what it computed on the 2 x 2 block means.
+///
+/// # Errors
+/// As [`super::load_detector`]: a file that cannot be read, is corrupt, or lacks one of the
+/// network's tensors (or has it in another shape).
 fn load_detector_init(
     varmap: &mut VarMap,
     init: Option<&std::path::Path>,
@@ -499,12 +503,7 @@ fn load_detector_init(
         path: path.to_owned(),
         message,
     };
-    let bytes = std::fs::read(path).map_err(|source| LearnedError::Io {
-        path: path.to_owned(),
-        source,
-    })?;
-    let mut tensors = candle_core::safetensors::load_buffer(&bytes, &Device::Cpu)
-        .map_err(|e| bad(e.to_string()))?;
+    let mut tensors = super::load_tensors(path, &Device::Cpu)?;
     let first_round = tensors
         .get("c1.weight")
         .is_some_and(|w| w.dims().get(1) == Some(&3));
@@ -515,8 +514,18 @@ fn load_detector_init(
             path.display()
         ));
     }
-    for (name, t) in &tensors {
-        varmap.set_one(name, t).map_err(|e| bad(e.to_string()))?;
+    let names: Vec<String> = varmap
+        .data()
+        .lock()
+        .map_err(|_| bad("the network's variables are poisoned".into()))?
+        .keys()
+        .cloned()
+        .collect();
+    for name in names {
+        let t = tensors
+            .get(&name)
+            .ok_or_else(|| bad(format!("no tensor {name}")))?;
+        varmap.set_one(&name, t).map_err(|e| bad(e.to_string()))?;
     }
     monitor.message(&format!("continuing from {}", path.display()));
     Ok(())
@@ -2700,6 +2709,50 @@ mod tests {
         let mut missing = tensors.clone();
         missing.remove("c2.weight");
         assert!(lift_first_detector(&mut missing, 5).is_err());
+    }
+
+    #[test]
+    fn a_detector_init_lacking_a_tensor_is_an_error() {
+        let dir = std::env::temp_dir().join(format!("robot-detector-init-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let full = dir.join("full.safetensors");
+        let partial = dir.join("partial.safetensors");
+        let source = VarMap::new();
+        DetectorNet::new(&VarBuilder::from_varmap(&source, DType::F32, &Device::Cpu)).unwrap();
+        source.save(&full).unwrap();
+        let mut tensors = super::super::load_tensors(&full, &Device::Cpu).unwrap();
+        tensors.remove("head.weight");
+        candle_core::safetensors::save(&tensors, &partial).unwrap();
+        let fresh = || {
+            let vm = VarMap::new();
+            DetectorNet::new(&VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu)).unwrap();
+            vm
+        };
+        struct Silent;
+        impl TrainMonitor for Silent {
+            fn message(&mut self, _: &str) {}
+            fn step(&mut self, _: usize, _: f64) {}
+        }
+        let mut monitor = Silent;
+        let mut vm = fresh();
+        load_detector_init(&mut vm, Some(&full), 1, &mut monitor).unwrap();
+        let loaded = vm.data().lock().unwrap()["c1.bias"]
+            .as_tensor()
+            .to_vec1::<f32>()
+            .unwrap();
+        let saved = source.data().lock().unwrap()["c1.bias"]
+            .as_tensor()
+            .to_vec1::<f32>()
+            .unwrap();
+        assert_eq!(loaded, saved);
+        let err = load_detector_init(&mut fresh(), Some(&partial), 1, &mut monitor).unwrap_err();
+        assert!(err.to_string().contains("head.weight"), "{err}");
+        let missing = dir.join("missing.safetensors");
+        assert!(matches!(
+            load_detector_init(&mut fresh(), Some(&missing), 1, &mut monitor),
+            Err(LearnedError::Io { .. })
+        ));
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 
     #[test]

@@ -208,16 +208,16 @@ impl DetectorNet {
             .relu()?;
         let x = self.c2.forward(&x)?.relu()?;
         let x = self.c3.forward(&x)?.relu()?;
-        let f8 = self.c4.forward(&x)?.relu()?;
-        let f8 = self.c5.forward(&f8)?.relu()?;
-        let f16 = self.c6.forward(&f8)?.relu()?;
-        let f16 = self.c7.forward(&f16)?.relu()?;
+        let stride16 = self.c4.forward(&x)?.relu()?;
+        let stride16 = self.c5.forward(&stride16)?.relu()?;
+        let stride32 = self.c6.forward(&stride16)?.relu()?;
+        let stride32 = self.c7.forward(&stride32)?.relu()?;
         let g = self
             .ctx
-            .forward(&f16.mean_keepdim(3)?.mean_keepdim(2)?)?
+            .forward(&stride32.mean_keepdim(3)?.mean_keepdim(2)?)?
             .relu()?;
-        let up = f16.upsample_nearest2d(GRID_H, GRID_W)?;
-        let y = (self.lat.forward(&f8)? + up)?.broadcast_add(&g)?;
+        let up = stride32.upsample_nearest2d(GRID_H, GRID_W)?;
+        let y = (self.lat.forward(&stride16)? + up)?.broadcast_add(&g)?;
         let y = self.c8.forward(&y.relu()?)?.relu()?;
         self.head.forward(&y)
     }
@@ -281,19 +281,19 @@ impl FrozenDetector {
         let [c1, c2, c3, c4, c5, c6, c7] = &self.stem;
         let x = c1.run(&x.space_to_depth(DETECTOR_FOLD), Then::Relu)?;
         let x = c3.run(&c2.run(&x, Then::Relu)?, Then::Relu)?;
-        let f8 = c5.run(&c4.run(&x, Then::Relu)?, Then::Relu)?;
-        let f16 = c7.run(&c6.run(&f8, Then::Relu)?, Then::Relu)?;
+        let stride16 = c5.run(&c4.run(&x, Then::Relu)?, Then::Relu)?;
+        let stride32 = c7.run(&c6.run(&stride16, Then::Relu)?, Then::Relu)?;
         let means = Map {
             h: 1,
             w: 1,
-            c: f16.c,
-            data: f16.channel_means(),
+            c: stride32.c,
+            data: stride32.channel_means(),
         };
         let g = self.ctx.run(&means, Then::Relu)?;
         let y = self
             .lat
-            .run(&f8, Then::Linear)?
-            .plus(&f16.upsample(2))?
+            .run(&stride16, Then::Linear)?
+            .plus(&stride32.upsample(2))?
             .add_per_channel(&g.data)
             .relu();
         self.head.run(&self.c8.run(&y, Then::Relu)?, Then::Linear)

@@ -6,9 +6,12 @@
 //! for the refiner alone, with its test-time flip, and as a cascade (a second pass on the
 //! first pass's box, its box and verification score; or its box and the geometric mean of both
 //! passes' verifications):
-//! `cargo run -p robot --release --example calibrate_stage -- [WEIGHTS_DIR] [IMAGES] [FP_CAP]`
-//! (default the shipped weights, 300 images; `IMAGES` more images of the same seeds extend the
-//! set; `FP_CAP` a second false-positive cap for the choice below).
+//! `cargo run -p robot --release --example calibrate_stage -- [WEIGHTS_DIR] [IMAGES] [FP_CAP]
+//! [SECOND_SET]` (default the shipped weights, 300 images; `IMAGES` more images of the same
+//! seeds extend the set; `FP_CAP` a second false-positive cap for the choice below;
+//! `SECOND_SET` a number above 0 takes the images of another calibration set instead, drawn
+//! alike from the base seed `CALIBRATION_SEED + SECOND_SET` and disjoint from the first, to
+//! confirm there a choice made on the first).
 //!
 //! Then the keypoint network as a third verifier ([`verified_score`] with the mean keypoint
 //! confidence on the crop around the refined box of the candidate with the best stage score,
@@ -119,6 +122,10 @@ fn main() -> Result<(), String> {
         .map(|s| s.parse::<f64>())
         .transpose()
         .map_err(|e| format!("FP_CAP: {e}"))?;
+    let second_set: u64 = args
+        .next()
+        .map_or(Ok(0), |s| s.parse())
+        .map_err(|e| format!("SECOND_SET: {e}"))?;
     if let Some(c) = extra_cap
         && !(0.0..=1.0).contains(&c)
     {
@@ -131,7 +138,11 @@ fn main() -> Result<(), String> {
     let Some(refiner) = &chain.frozen().refiner else {
         return Err(format!("no {REFINER_FILE} in {}", dir.display()));
     };
-    let calib = detector_samples(&SceneSampler::calibration(), CALIBRATION_SEED, n);
+    let calib = detector_samples(
+        &SceneSampler::calibration(),
+        CALIBRATION_SEED + second_set,
+        n,
+    );
     // per image: the coarse best cell, and the best three candidates with their refinements
     // and keypoint confidences (none without a candidate)
     let mut coarse = Vec::with_capacity(n);

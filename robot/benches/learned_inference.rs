@@ -142,7 +142,7 @@ fn bench(c: &mut Criterion) {
             .is_ok()
         })
     });
-    if let (Some(refiner), Some((_, first))) = (chain.refiners.first(), rendered.first()) {
+    if let (Some(refiner), Some((_, first))) = (&chain.refiner, rendered.first()) {
         let (Ok(x), Ok(prior)) = (
             batch(&[first], &device),
             refine_priors(&boxes[..1], &device),

@@ -227,7 +227,7 @@ fn a_chain_without_refiner_weights_uses_the_coarse_box() {
         std::fs::copy(shipped_weights_dir().join(f), dir.join(f)).unwrap();
     }
     let chain = LearnedChain::load(&dir, Default::default()).unwrap();
-    assert!(chain.refiners.is_empty() && !chain.refining());
+    assert!(chain.refiner.is_none() && !chain.refining());
     assert_eq!(chain.threshold(), chain.config.min_detection);
     let image = Image::new(REFINE_SIZE, REFINE_SIZE);
     let err = chain.refine(&[&image], &[CANDIDATE_BOX]).unwrap_err();
@@ -350,48 +350,10 @@ fn a_refiner_of_either_crop_side_loads_with_its_side() {
 }
 
 #[test]
-fn the_refiner_ensemble_is_the_numbered_files_without_a_gap_of_one_crop_side() {
-    use robot::perception::learned::candle_core::DType;
-    use robot::perception::learned::nets::{FrozenRefiner, RefineNet};
-    use robot::perception::learned::{ChainConfig, refiner_files};
-    let dir = tmp("refiner-ensemble");
-    std::fs::create_dir_all(&dir).unwrap();
-    for file in [DETECTOR_FILE, KEYPOINTS_FILE] {
-        std::fs::copy(shipped_weights_dir().join(file), dir.join(file)).unwrap();
-    }
-    let save = |size: usize, name: &str| {
-        let varmap = candle_nn::VarMap::new();
-        let vb = candle_nn::VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu);
-        let net = RefineNet::with_size(&vb, size).unwrap();
-        varmap.save(dir.join(name)).unwrap();
-        net
-    };
-    // members without the first file are no refiner
-    save(64, "refiner-2.safetensors");
-    assert!(refiner_files(&dir).is_empty());
-    let chain = LearnedChain::load(&dir, ChainConfig::default()).unwrap();
-    assert!(chain.refiners.is_empty() && !chain.refining());
-    // the first file and the members numbered on from 2; a gap ends the ensemble
-    let first = save(64, REFINER_FILE);
-    save(64, "refiner-4.safetensors");
-    assert_eq!(refiner_files(&dir).len(), 2);
-    let chain = LearnedChain::load(&dir, ChainConfig::default()).unwrap();
-    assert_eq!(chain.refiners.len(), 2);
-    assert_eq!(chain.frozen().refiner.as_ref().unwrap().members(), 2);
-    // members of another crop side are refused, by the loader and by the ensemble
-    let small = save(48, "refiner-3.safetensors");
-    let err = LearnedChain::load(&dir, ChainConfig::default()).unwrap_err();
-    assert!(matches!(err, LearnedError::Weights { .. }), "{err}");
-    assert!(FrozenRefiner::ensemble(&[first, small]).is_err());
-    assert!(FrozenRefiner::ensemble(&[]).is_err());
-    std::fs::remove_dir_all(&dir).ok();
-}
-
-#[test]
 fn refiner_crops_of_the_wrong_size_are_an_error() {
     let chain = LearnedChain::shipped().unwrap();
     let vp = CANDIDATE_BOX;
-    let size = chain.refiners.first().unwrap().size();
+    let size = chain.refiner.as_ref().unwrap().size();
     let wrong = if size == 64 { 48 } else { 64 };
     let err = chain
         .refine(&[&Image::new(wrong, wrong)], &[vp])
@@ -571,7 +533,7 @@ fn the_refiners_test_time_flip_is_mirror_symmetric() {
     // size corrections and opposite horizontal shifts (the candidate is the crop's centre)
     use robot::perception::learned::nets::{batch, refine_priors, refine_viewport};
     let chain = LearnedChain::shipped().unwrap();
-    let refiner = chain.refiners.first().unwrap();
+    let refiner = chain.refiner.as_ref().unwrap();
     let scene = SceneSampler {
         range: [4.0, 7.0],
         empty_rate: 0.0,
@@ -740,7 +702,7 @@ fn the_frozen_networks_compute_what_candle_computes() {
     );
     assert!(d < 1e-5, "detector {d}");
 
-    let refiner = chain.refiners.first().unwrap();
+    let refiner = chain.refiner.as_ref().unwrap();
     let frozen = FrozenRefiner::new(refiner).unwrap();
     let cand = scene.annotate().bbox.unwrap();
     let vp = refine_viewport(&cand, refiner.size());
@@ -752,18 +714,6 @@ fn the_frozen_networks_compute_what_candle_computes() {
             &frozen.forward_flip(&x, &prior, flip).unwrap(),
         );
         assert!(d < 1e-5, "refiner (flip {flip}) {d}");
-    }
-    // the shipped ensemble: the mean of its members' outputs
-    let ensemble = chain.frozen().refiner.as_ref().unwrap();
-    assert_eq!(ensemble.members(), chain.refiners.len());
-    for flip in [false, true] {
-        let mut sum = chain.refiners[0].forward_flip(&x, &prior, flip).unwrap();
-        for member in &chain.refiners[1..] {
-            sum = (sum + member.forward_flip(&x, &prior, flip).unwrap()).unwrap();
-        }
-        let mean = (sum / chain.refiners.len() as f64).unwrap();
-        let d = relative_difference(&mean, &ensemble.forward_flip(&x, &prior, flip).unwrap());
-        assert!(d < 1e-5, "refiner ensemble (flip {flip}) {d}");
     }
 
     let frozen = FrozenKeypoints::new(&chain.keypoints).unwrap();

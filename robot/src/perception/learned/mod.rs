@@ -76,24 +76,6 @@ pub enum LearnedError {
 pub const DETECTOR_FILE: &str = "detector.safetensors";
 /// File name of the box refiner weights (optional: without it the chain uses the coarse box).
 pub const REFINER_FILE: &str = "refiner.safetensors";
-
-/// The refiner files of a weights directory: [`REFINER_FILE`] and, when present, further
-/// members of an ensemble numbered from 2 without a gap (`refiner-2.safetensors`, ...); none
-/// without [`REFINER_FILE`].
-#[must_use]
-pub fn refiner_files(dir: &Path) -> Vec<PathBuf> {
-    let first = dir.join(REFINER_FILE);
-    if !first.exists() {
-        return Vec::new();
-    }
-    std::iter::once(first)
-        .chain(
-            (2..)
-                .map(|i| dir.join(format!("refiner-{i}.safetensors")))
-                .take_while(|p| p.exists()),
-        )
-        .collect()
-}
 /// File name of the keypoint network weights.
 pub const KEYPOINTS_FILE: &str = "keypoints.safetensors";
 
@@ -356,9 +338,8 @@ impl ChainOutput {
 pub struct LearnedChain {
     /// The detector.
     pub detector: DetectorNet,
-    /// The box refiners (the members of the ensemble the chain averages, see
-    /// [`refiner_files`]), none when the weights have no refiner.
-    pub refiners: Vec<RefineNet>,
+    /// The box refiner, `None` when its weights file is absent.
+    pub refiner: Option<RefineNet>,
     /// The keypoint network.
     pub keypoints: KeypointNet,
     /// Settings.
@@ -373,46 +354,36 @@ pub struct LearnedChain {
 pub struct FrozenNets {
     /// The detector's.
     pub detector: FrozenDetector,
-    /// The refiners' ensemble, `None` without a refiner.
+    /// The refiner's, `None` without a refiner.
     pub refiner: Option<FrozenRefiner>,
     /// The keypoint network's.
     pub keypoints: FrozenKeypoints,
 }
 
 impl LearnedChain {
-    /// Loads `detector.safetensors`, `keypoints.safetensors` and, when present, the refiners
-    /// ([`refiner_files`]) from `dir`.
+    /// Loads `detector.safetensors`, `keypoints.safetensors` and, when present,
+    /// `refiner.safetensors` from `dir`.
     ///
     /// # Errors
-    /// A missing or invalid detector or keypoint weights file, an invalid refiner file,
-    /// refiners of different crop sides.
+    /// A missing or invalid detector or keypoint weights file, an invalid refiner file.
     pub fn load(dir: &Path, config: ChainConfig) -> Result<Self, LearnedError> {
         let device = Device::Cpu;
-        let refiner_paths = refiner_files(dir);
-        let refiners = refiner_paths
-            .iter()
-            .map(|p| load_refiner(p, &device))
-            .collect::<Result<Vec<_>, _>>()?;
+        let refiner_path = dir.join(REFINER_FILE);
+        let refiner = if refiner_path.exists() {
+            Some(load_refiner(&refiner_path, &device)?)
+        } else {
+            None
+        };
         let detector = load_detector(&dir.join(DETECTOR_FILE), &device)?;
         let keypoints = load_keypoint_net(&dir.join(KEYPOINTS_FILE), &device)?;
-        let refiner = if refiners.is_empty() {
-            None
-        } else {
-            Some(
-                FrozenRefiner::ensemble(&refiners).map_err(|e| LearnedError::Weights {
-                    path: dir.to_owned(),
-                    message: e.to_string(),
-                })?,
-            )
-        };
         let frozen = FrozenNets {
             detector: FrozenDetector::new(&detector)?,
-            refiner,
+            refiner: refiner.as_ref().map(FrozenRefiner::new).transpose()?,
             keypoints: FrozenKeypoints::new(&keypoints)?,
         };
         Ok(Self {
             detector,
-            refiners,
+            refiner,
             keypoints,
             config,
             frozen,
@@ -497,7 +468,7 @@ impl LearnedChain {
     /// Whether the detection stage refines the coarse candidates (refiner loaded and enabled).
     #[must_use]
     pub fn refining(&self) -> bool {
-        self.config.refine && !self.refiners.is_empty()
+        self.config.refine && self.refiner.is_some()
     }
 
     /// Whether the keypoint network verifies the refined detection

@@ -532,24 +532,21 @@ impl RefineNet {
     }
 }
 
-/// The inference form ([`super::infer`]) of a [`RefineNet`] or of an ensemble of them: the
-/// mean of the members' outputs (verification logit, centre shifts, log size ratios).
+/// The inference form of a [`RefineNet`] ([`super::infer`]).
 #[derive(Clone, Debug)]
 pub struct FrozenRefiner {
-    members: Vec<FrozenRefinerMember>,
-    size: usize,
-}
-
-/// The frozen weights of one refiner.
-#[derive(Clone, Debug)]
-struct FrozenRefinerMember {
     convs: [Conv; 4],
     fc: Dense,
     out: Dense,
+    size: usize,
 }
 
-impl FrozenRefinerMember {
-    fn new(net: &RefineNet) -> candle_core::Result<Self> {
+impl FrozenRefiner {
+    /// The frozen copy of `net`'s current weights.
+    ///
+    /// # Errors
+    /// A tensor error.
+    pub fn new(net: &RefineNet) -> candle_core::Result<Self> {
         Ok(Self {
             convs: [
                 Conv::from_candle(&net.c1)?,
@@ -559,64 +556,8 @@ impl FrozenRefinerMember {
             ],
             fc: Dense::from_candle(&net.fc)?,
             out: Dense::from_candle(&net.out)?,
+            size: net.size,
         })
-    }
-
-    fn forward_map(&self, x: &Map, prior: &[f32]) -> candle_core::Result<Vec<f32>> {
-        let mut y = x.space_to_depth(4);
-        for c in &self.convs {
-            y = c.run(&y, Then::Relu)?;
-        }
-        let mut flat = y.flatten_chw();
-        flat.extend_from_slice(prior);
-        let hidden: Vec<f32> = self
-            .fc
-            .run(&flat)?
-            .into_iter()
-            .map(|v| v.max(0.0))
-            .collect();
-        self.out.run(&hidden)
-    }
-}
-
-impl FrozenRefiner {
-    /// The frozen copy of `net`'s current weights.
-    ///
-    /// # Errors
-    /// A tensor error.
-    pub fn new(net: &RefineNet) -> candle_core::Result<Self> {
-        Self::ensemble(std::slice::from_ref(net))
-    }
-
-    /// The ensemble of `nets`: their frozen copies, whose outputs it averages.
-    ///
-    /// # Errors
-    /// No network, networks of different crop sides, a tensor error.
-    pub fn ensemble(nets: &[RefineNet]) -> candle_core::Result<Self> {
-        let Some(first) = nets.first() else {
-            return Err(candle_core::Error::Msg(
-                "a refiner ensemble of no network".into(),
-            ));
-        };
-        if let Some(other) = nets.iter().find(|n| n.size != first.size) {
-            return Err(candle_core::Error::Msg(format!(
-                "refiners of crop sides {} and {} in one ensemble",
-                first.size, other.size
-            )));
-        }
-        Ok(Self {
-            members: nets
-                .iter()
-                .map(FrozenRefinerMember::new)
-                .collect::<candle_core::Result<_>>()?,
-            size: first.size,
-        })
-    }
-
-    /// The networks averaged (1 for a single refiner).
-    #[must_use]
-    pub fn members(&self) -> usize {
-        self.members.len()
     }
 
     /// The crop side (px), as [`RefineNet::size`].
@@ -657,26 +598,34 @@ impl FrozenRefiner {
                 prior.dims()
             )));
         }
-        let weight = 1.0 / self.members.len() as f32;
         let mut out = Vec::with_capacity(5 * maps.len());
         for (m, p) in maps.iter().zip(&priors) {
-            let mirror = flip.then(|| m.mirrored());
-            let mut mean = [0.0_f32; 5];
-            for member in &self.members {
-                let mut o = member.forward_map(m, p)?;
-                if let Some(mirror) = &mirror {
-                    let mirrored = member.forward_map(mirror, p)?;
-                    for ((a, b), s) in o.iter_mut().zip(mirrored).zip(MIRROR_SIGN) {
-                        *a = 0.5 * (*a + s * b);
-                    }
-                }
-                for (acc, v) in mean.iter_mut().zip(o) {
-                    *acc += weight * v;
+            let mut o = self.forward_map(m, p)?;
+            if flip {
+                let mirrored = self.forward_map(&m.mirrored(), p)?;
+                for ((a, b), s) in o.iter_mut().zip(mirrored).zip(MIRROR_SIGN) {
+                    *a = 0.5 * (*a + s * b);
                 }
             }
-            out.extend(mean);
+            out.extend(o);
         }
         Tensor::from_vec(out, (maps.len(), 5), x.device())
+    }
+
+    fn forward_map(&self, x: &Map, prior: &[f32]) -> candle_core::Result<Vec<f32>> {
+        let mut y = x.space_to_depth(4);
+        for c in &self.convs {
+            y = c.run(&y, Then::Relu)?;
+        }
+        let mut flat = y.flatten_chw();
+        flat.extend_from_slice(prior);
+        let hidden: Vec<f32> = self
+            .fc
+            .run(&flat)?
+            .into_iter()
+            .map(|v| v.max(0.0))
+            .collect();
+        self.out.run(&hidden)
     }
 }
 

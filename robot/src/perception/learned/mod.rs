@@ -159,10 +159,12 @@ pub const DETECTION_THRESHOLD: f64 = 0.57;
 
 /// The shipped chain's threshold on its score ([`verified_score`] of the [`stage_score`]):
 /// below it the chain answers "no trolley". Chosen with [`COARSE_WEIGHT`], [`KEYPOINT_WEIGHT`],
-/// [`REFINE_CANDIDATES`] and [`CANDIDATE_FLOOR`] on 1200 calibration images (never the
-/// held-out set) by `cargo run -p robot --release --example calibrate_stage -- robot/weights
-/// 1200 0.036`: for round ten's networks the setting with the most recall (0.990) at no more
-/// than 0.036 false positives (0.035), two candidates without the keypoints' verification.
+/// [`REFINE_CANDIDATES`], [`CANDIDATE_FLOOR`] and [`REFINE_FLIP`] on 4800 calibration images
+/// (never the held-out set) by `cargo run -p robot --release --example calibrate_stage --
+/// robot/weights 4800 0.036`: for round ten's networks the setting with the most recall
+/// (0.982) at no more than 0.036 false positives (0.035), two candidates without the keypoints'
+/// verification, the refiner with its test-time flip (round ten chose on the first 1200 of
+/// these images: 0.990 there, without the flip, a figure the choice itself had inflated).
 /// Rounds five to nine took the most recall at no more false positives than the stage without
 /// the keypoints (round nine: 0.47 with a coarse weight of 0.5 and a keypoint weight of 0.4,
 /// one candidate, recall 0.959 at 0.022; round ten's networks under that cap, 0.014: 0.984
@@ -215,13 +217,14 @@ pub fn verified_score(stage: f64, confidences: &[f64], k: f64) -> f64 {
 }
 
 /// Whether the shipped chain runs the refiner with the test-time flip
-/// ([`ChainConfig::refine_flip`]).
-pub const REFINE_FLIP: bool = false;
+/// ([`ChainConfig::refine_flip`]): chosen with [`REFINED_THRESHOLD`] (since round eleven; the
+/// flip runs the refiner twice per candidate, about 0.7 ms more per candidate).
+pub const REFINE_FLIP: bool = true;
 
 /// Coarse candidates (best grid cells after non-maximum suppression) the refiner sees per frame,
-/// chosen with [`REFINED_THRESHOLD`]: for round ten's networks two gave recall 0.990 on the
-/// calibration set against 0.982 for one (three no more); a second refiner run costs about
-/// 0.6 ms of the frame with the frozen forms.
+/// chosen with [`REFINED_THRESHOLD`]: for round ten's networks two gave recall 0.982 on 4800
+/// calibration images against 0.978 for one (three no more); a second candidate costs about
+/// 0.6 ms of the frame with the frozen forms (twice that with the flip).
 pub const REFINE_CANDIDATES: usize = 2;
 
 /// Coarse candidates of a lower detector confidence are not refined (far below

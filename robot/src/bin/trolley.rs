@@ -757,8 +757,14 @@ fn print_learned(
         "LEARNED, held-out synthetic sets of {trials} | detection stage ({}, threshold {:.2}) recall@IoU0.5 (1-8 m) {:.3} over {} images, mean IoU {:.3}, false positives {:.3} over {} empty images",
         if chain.refining() {
             format!(
-                "coarse detector, refiner on its best {} candidates >= {}",
-                chain.config.candidates, chain.config.min_candidate
+                "coarse detector, refiner{} on its best {} candidates >= {}",
+                if chain.config.refine_flip {
+                    " with its test-time flip"
+                } else {
+                    ""
+                },
+                chain.config.candidates,
+                chain.config.min_candidate
             )
         } else {
             "coarse detector alone".to_owned()

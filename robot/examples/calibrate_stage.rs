@@ -138,11 +138,10 @@ fn main() -> Result<(), String> {
     let Some(refiner) = &chain.frozen().refiner else {
         return Err(format!("no {REFINER_FILE} in {}", dir.display()));
     };
-    let calib = detector_samples(
-        &SceneSampler::calibration(),
-        CALIBRATION_SEED + second_set,
-        n,
-    );
+    let base = CALIBRATION_SEED
+        .checked_add(second_set)
+        .ok_or_else(|| format!("SECOND_SET {second_set} is too large"))?;
+    let calib = detector_samples(&SceneSampler::calibration(), base, n);
     // per image: the coarse best cell, and the best three candidates with their refinements
     // and keypoint confidences (none without a candidate)
     let mut coarse = Vec::with_capacity(n);

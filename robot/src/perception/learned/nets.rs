@@ -4,9 +4,10 @@
 //! let the evaluations run either.
 //!
 //! - [`DetectorNet`]: a small single-class YOLO-style grid detector on the 320 x 192 downsampled
-//!   image, folded 2 x 2 into channels. Stride-16 grid of 20 x 12 cells fed by stride-16 and stride-32 features and a global
-//!   context vector; per cell an objectness logit, the centre offset in the cell and the log box
-//!   size. The answer is the most confident cell, or "no trolley" below a threshold.
+//!   image, folded 2 x 2 into channels. Stride-16 grid of 20 x 12 cells fed by stride-16 and
+//!   stride-32 features and a global context vector; per cell an objectness logit, the centre
+//!   offset in the cell and the log box size. The answer is the most confident cell, or "no
+//!   trolley" below a threshold.
 //! - [`RefineNet`]: the detection stage's second step on a 48 x 48 or 64 x 64 crop of the full-resolution
 //!   image around a coarse candidate box: the box in crop coordinates and a verification score
 //!   (two-stage detectors' refinement head).

@@ -466,35 +466,20 @@ fn adamw(varmap: &VarMap, lr: f64) -> Result<AdamW, LearnedError> {
     )?)
 }
 
-/// Overwrites the freshly initialised variables with the weights in `init`, if given.
+/// Overwrites the freshly initialised variables with the weights in `init`, if given, after
+/// `prepare` has adapted the file's tensors to the network (it returns what it did, to report);
+/// every variable must be in the file, in its shape.
+///
+/// # Errors
+/// As [`super::load_detector`]: a file that cannot be read, is corrupt, or lacks one of the
+/// network's tensors (or has it in another shape); an error of `prepare`.
 fn load_init(
     varmap: &VarMap,
     init: Option<&std::path::Path>,
     monitor: &mut dyn TrainMonitor,
-) -> Result<(), LearnedError> {
-    if let Some(path) = init {
-        let mut vm = varmap.clone();
-        vm.load(path).map_err(|e| LearnedError::Weights {
-            path: path.to_owned(),
-            message: e.to_string(),
-        })?;
-        monitor.message(&format!("continuing from {}", path.display()));
-    }
-    Ok(())
-}
-
-/// Starts a detector from `init`'s weights. A detector of the first rounds (on the 1/8-scale
-/// image: `c1` takes 3 channels, 8 out) is lifted to the folded 1/4-scale input
-/// ([`lift_first_detector`]), so that it computes what it computed on the 2 x 2 block means.
-///
-/// # Errors
-/// As [`super::load_detector`]: a file that cannot be read, is corrupt, or lacks one of the
-/// network's tensors (or has it in another shape).
-fn load_detector_init(
-    varmap: &mut VarMap,
-    init: Option<&std::path::Path>,
-    seed: u64,
-    monitor: &mut dyn TrainMonitor,
+    prepare: impl FnOnce(
+        &mut std::collections::HashMap<String, Tensor>,
+    ) -> candle_core::Result<Option<String>>,
 ) -> Result<(), LearnedError> {
     let Some(path) = init else {
         return Ok(());
@@ -504,16 +489,10 @@ fn load_detector_init(
         message,
     };
     let mut tensors = super::load_tensors(path, &Device::Cpu)?;
-    let first_round = tensors
-        .get("c1.weight")
-        .is_some_and(|w| w.dims().get(1) == Some(&3));
-    if first_round {
-        lift_first_detector(&mut tensors, seed).map_err(|e| bad(e.to_string()))?;
-        monitor.message(&format!(
-            "lifting the 1/8-scale detector {} to the folded 1/4-scale input",
-            path.display()
-        ));
+    if let Some(done) = prepare(&mut tensors).map_err(|e| bad(e.to_string()))? {
+        monitor.message(&done);
     }
+    let mut varmap = varmap.clone();
     let names: Vec<String> = varmap
         .data()
         .lock()
@@ -529,6 +508,32 @@ fn load_detector_init(
     }
     monitor.message(&format!("continuing from {}", path.display()));
     Ok(())
+}
+
+/// Starts a detector from `init`'s weights ([`load_init`]). A detector of the first rounds (on
+/// the 1/8-scale image: `c1` takes 3 channels, 8 out) is lifted to the folded 1/4-scale input
+/// ([`lift_first_detector`]), so that it computes what it computed on the 2 x 2 block means.
+///
+/// # Errors
+/// As [`load_init`].
+fn load_detector_init(
+    varmap: &VarMap,
+    init: Option<&std::path::Path>,
+    seed: u64,
+    monitor: &mut dyn TrainMonitor,
+) -> Result<(), LearnedError> {
+    load_init(varmap, init, monitor, |tensors| {
+        let first_round = tensors
+            .get("c1.weight")
+            .is_some_and(|w| w.dims().get(1) == Some(&3));
+        if !first_round {
+            return Ok(None);
+        }
+        lift_first_detector(tensors, seed)?;
+        Ok(Some(
+            "lifted the 1/8-scale detector to the folded 1/4-scale input".into(),
+        ))
+    })
 }
 
 /// Lifts a first-round detector's `c1` (3 → 8 channels on the 1/8-scale image) and `c2` to
@@ -1452,10 +1457,10 @@ pub fn train_detector(
         "rendered in {:.1} s",
         t_render.elapsed().as_secs_f64()
     ));
-    let mut varmap = VarMap::new();
+    let varmap = VarMap::new();
     let vb = VarBuilder::from_varmap(&varmap, DType::F32, &device);
     let net = DetectorNet::new(&vb)?;
-    load_detector_init(&mut varmap, init, cfg.seed, monitor)?;
+    load_detector_init(&varmap, init, cfg.seed, monitor)?;
     let mut opt = adamw(&varmap, cfg.learning_rate)?;
     let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ 0xde7);
     let mut metrics = DetectorMetrics::default();
@@ -1940,7 +1945,7 @@ pub fn train_refiner(
     let varmap = VarMap::new();
     let vb = VarBuilder::from_varmap(&varmap, DType::F32, &device);
     let net = RefineNet::with_size(&vb, size)?;
-    load_init(&varmap, init, monitor)?;
+    load_init(&varmap, init, monitor, |_| Ok(None))?;
     let mut opt = adamw(&varmap, cfg.learning_rate)?;
     let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ 0x4ef);
     let mut metrics = DetectorMetrics::default();
@@ -2163,7 +2168,7 @@ pub fn train_keypoints(
     let varmap = VarMap::new();
     let vb = VarBuilder::from_varmap(&varmap, DType::F32, &device);
     let net = KeypointNet::new(&vb)?;
-    load_init(&varmap, init, monitor)?;
+    load_init(&varmap, init, monitor, |_| Ok(None))?;
     let mut opt = adamw(&varmap, cfg.learning_rate)?;
     let mut ema = (emphasis.ema_decay > 0.0)
         .then(|| WeightAverage::new(&varmap, emphasis.ema_decay))
@@ -2734,8 +2739,8 @@ mod tests {
             fn step(&mut self, _: usize, _: f64) {}
         }
         let mut monitor = Silent;
-        let mut vm = fresh();
-        load_detector_init(&mut vm, Some(&full), 1, &mut monitor).unwrap();
+        let vm = fresh();
+        load_detector_init(&vm, Some(&full), 1, &mut monitor).unwrap();
         let loaded = vm.data().lock().unwrap()["c1.bias"]
             .as_tensor()
             .to_vec1::<f32>()
@@ -2745,11 +2750,11 @@ mod tests {
             .to_vec1::<f32>()
             .unwrap();
         assert_eq!(loaded, saved);
-        let err = load_detector_init(&mut fresh(), Some(&partial), 1, &mut monitor).unwrap_err();
+        let err = load_detector_init(&fresh(), Some(&partial), 1, &mut monitor).unwrap_err();
         assert!(err.to_string().contains("head.weight"), "{err}");
         let missing = dir.join("missing.safetensors");
         assert!(matches!(
-            load_detector_init(&mut fresh(), Some(&missing), 1, &mut monitor),
+            load_detector_init(&fresh(), Some(&missing), 1, &mut monitor),
             Err(LearnedError::Io { .. })
         ));
         std::fs::remove_dir_all(&dir).unwrap();

@@ -16,7 +16,7 @@ use generated::{Approach, ApproachN20, Dock, DockN20};
 use robot::instances::{Instance, InstanceSet, Stage};
 use robot::solve::{median, quantile};
 use runtime::OcpProblem;
-use runtime::sqp::{Sqp, SqpSettings, SqpStart};
+use runtime::sqp::{Sqp, SqpSettings, SqpStart, SqpStatus};
 use serde::{Deserialize, Serialize};
 
 use crate::eval::step;
@@ -113,8 +113,11 @@ pub fn applied(stage: Stage, u0: &[f64]) -> ([f64; 2], bool) {
     (out, changed)
 }
 
-/// Runs this project's SQP (`settings`, shifted warm start every period) for `periods` periods
-/// on every instance of `set`.
+/// Runs this project's SQP (`settings`) for `periods` periods on every instance of `set`, twice:
+/// as a full solve every period (shifted warm start, [`Solver::Ours`]) and as real-time
+/// iterations ([`Solver::OursRti`]: each period one preparation, which shifts the last iterate
+/// and linearises at it, and one feedback, which embeds the state and solves that one QP). Both
+/// loops start with the same cold solve at `x0` (period 0).
 pub fn run_ours(
     set: &InstanceSet,
     settings: SqpSettings,
@@ -134,18 +137,47 @@ fn run_horizon<A: OcpProblem, D: OcpProblem, const N: usize>(
 ) -> Result<Vec<LoopStep>, CompareError> {
     let mut a = Box::new(Sqp::<A, N, 3, 2, 8, 0>::new(settings).map_err(CompareError::Sqp)?);
     let mut d = Box::new(Sqp::<D, N, 3, 3, 9, 0>::new(settings).map_err(CompareError::Sqp)?);
-    let mut out = Vec::with_capacity(set.instances.len() * periods);
-    for inst in &set.instances {
-        match inst.stage {
-            Stage::Approach => run_instance(&mut a, inst, periods, &mut out),
-            Stage::Dock => run_instance(&mut d, inst, periods, &mut out),
+    let mut out = Vec::with_capacity(2 * set.instances.len() * (periods + 1));
+    for solver in [Solver::Ours, Solver::OursRti] {
+        for inst in &set.instances {
+            match inst.stage {
+                Stage::Approach => run_instance(&mut a, solver, inst, periods, &mut out),
+                Stage::Dock => run_instance(&mut d, solver, inst, periods, &mut out),
+            }
         }
     }
     Ok(out)
 }
 
+/// One period's solve of `solver`'s loop at the state `x` (period `t`); whether it succeeded
+/// (converged; for a real-time iteration: took its step).
+fn solve_period<P: OcpProblem, const N: usize, const NU: usize, const NG: usize>(
+    sqp: &mut Sqp<P, N, 3, NU, NG, 0>,
+    solver: Solver,
+    t: usize,
+    x: &[f64; 3],
+    p: &[f64],
+) -> (SqpStatus, bool) {
+    if t == 0 {
+        let status = sqp.solve(x, p, SqpStart::Cold);
+        return (status, status.is_converged());
+    }
+    if solver == Solver::OursRti {
+        let prepared = sqp.rti_preparation(p, true);
+        let status = if prepared == SqpStatus::Unsolved {
+            sqp.rti_feedback(x)
+        } else {
+            prepared
+        };
+        return (status, status == SqpStatus::RealTimeStep);
+    }
+    let status = sqp.solve(x, p, SqpStart::Shifted);
+    (status, status.is_converged())
+}
+
 fn run_instance<P: OcpProblem, const N: usize, const NU: usize, const NG: usize>(
     sqp: &mut Sqp<P, N, 3, NU, NG, 0>,
+    solver: Solver,
     inst: &Instance,
     periods: usize,
     out: &mut Vec<LoopStep>,
@@ -154,21 +186,17 @@ fn run_instance<P: OcpProblem, const N: usize, const NU: usize, const NG: usize>
     let mut x = inst.x0;
     for t in 0..=periods {
         let start = Instant::now();
-        let status = if t == 0 {
-            sqp.solve(&x, &p, SqpStart::Cold)
-        } else {
-            sqp.solve(&x, &p, SqpStart::Shifted)
-        };
+        let (status, success) = solve_period(sqp, solver, t, &x, &p);
         let seconds = start.elapsed().as_secs_f64();
         let mut u0 = sqp.iterate().u[0];
         let (control, _) = applied(inst.stage, &u0);
         out.push(LoopStep {
-            solver: Solver::Ours,
+            solver,
             name: inst.name.clone(),
             stage: stage_name(inst.stage).to_owned(),
             t: u32::try_from(t).unwrap_or(u32::MAX),
             status: format!("{status:?}"),
-            success: status.is_converged(),
+            success,
             iterations: sqp.info().iterations,
             solve_time_us: seconds * 1e6,
             u0: u0[..2].to_vec(),
@@ -321,8 +349,30 @@ pub fn markdown(summaries: &[LoopSummary], periods: usize) -> String {
     }
     let _ = writeln!(
         s,
-        "\nEach solver runs its own loop (its first control drives the model, so the states differ between solvers); the harness re-simulates every loop from the reported first controls (the generated RK4 model, dt 0.1), each saturated to the input bounds (a non-finite one: 0) as every loop applies it (\"saturated\" counts the periods where that moved it by more than 1e-6), for the clearance (distance of the robot centre to the nearest obstacle disc, whose radius includes the robot and margin; \"in obstacle\" = more than 1e-6 m inside) and the final distance to the goal. Warm starts as in the warm step above."
+        "\nEach solver runs its own loop (its first control drives the model, so the states differ between solvers); the harness re-simulates every loop from the reported first controls (the generated RK4 model, dt 0.1), each saturated to the input bounds (a non-finite one: 0) as every loop applies it (\"saturated\" counts the periods where that moved it by more than 1e-6), for the clearance (distance of the robot centre to the nearest obstacle disc, whose radius includes the robot and margin; \"in obstacle\" = more than 1e-6 m inside) and the final distance to the goal. Warm starts as in the warm step above. The real-time iteration takes one SQP iteration per period (its preparation and its feedback both timed) and counts a period as converged when it took its step: it does not solve each period's problem to the tolerance. Ratio: the solver's median over the full solve's (ours)."
     );
+    let rti_ratios: Vec<String> = summaries
+        .iter()
+        .filter(|x| !matches!(x.solver, Solver::Ours | Solver::OursRti))
+        .filter_map(|x| {
+            let rti = summaries
+                .iter()
+                .find(|r| r.solver == Solver::OursRti && r.stage == x.stage)?;
+            Some(format!(
+                "{} {} {:.1}x",
+                x.solver.label(),
+                x.stage,
+                x.median_ms / rti.median_ms
+            ))
+        })
+        .collect();
+    if !rti_ratios.is_empty() {
+        let _ = writeln!(
+            s,
+            "\nPer period, the peers' median over the real-time iteration's: {}.",
+            rti_ratios.join(", ")
+        );
+    }
     s
 }
 
@@ -333,6 +383,47 @@ mod tests {
     fn instance() -> Instance {
         let set = robot::instances::load(&robot::instances::reference_path()).expect("instances");
         set.instances[0].clone()
+    }
+
+    #[test]
+    fn the_real_time_loop_takes_one_step_per_period_beside_the_full_solves() {
+        let mut set =
+            robot::instances::load(&robot::instances::reference_path()).expect("instances");
+        set.instances.truncate(2);
+        let periods = 4;
+        let steps = run_ours(&set, SqpSettings::default(), periods).expect("loops");
+        assert_eq!(steps.len(), 2 * 2 * (periods + 1));
+        for s in &steps {
+            assert!(
+                s.success,
+                "{} {:?} t = {}: {}",
+                s.name, s.solver, s.t, s.status
+            );
+            if s.solver == Solver::OursRti && s.t > 0 {
+                assert_eq!(s.iterations, 1, "{} t = {}", s.name, s.t);
+                assert_eq!(s.status, "RealTimeStep");
+            }
+        }
+        // Both loops start with the same cold solve.
+        let first = |solver| {
+            steps
+                .iter()
+                .find(|s| s.solver == solver && s.t == 0)
+                .map(|s| s.u0.clone())
+        };
+        assert_eq!(first(Solver::Ours), first(Solver::OursRti));
+        let summaries = summarize(&set, &steps);
+        let rti: Vec<&LoopSummary> = summaries
+            .iter()
+            .filter(|x| x.solver == Solver::OursRti)
+            .collect();
+        assert_eq!(rti.len(), 2, "one row per stage");
+        for x in rti {
+            assert_eq!((x.periods, x.converged), (periods, periods));
+            assert_eq!(x.states_in_obstacle, 0);
+            assert!(x.ratio_to_ours.is_some_and(f64::is_finite));
+        }
+        assert!(markdown(&summaries, periods).contains("ours (real-time iteration)"));
     }
 
     #[test]

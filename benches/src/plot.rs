@@ -12,6 +12,7 @@ fn short(solver: Solver, mode: Mode) -> String {
         Solver::OursClarabel => "ours+Clarabel",
         Solver::Ipopt => "IPOPT",
         Solver::Open => "OpEn",
+        Solver::OursRti => "ours RTI",
     };
     format!("{s} {}", mode.label())
 }

@@ -15,12 +15,17 @@ pub enum Solver {
     Ipopt,
     /// OpEn (single shooting, PANOC + augmented Lagrangian, generated Rust).
     Open,
+    /// This project's SQP as real-time iterations: one linearisation and one QP per period
+    /// (closed loop only).
+    #[serde(rename = "ours-rti")]
+    OursRti,
 }
 
 impl Solver {
     /// All solvers, in table order.
-    pub const ALL: [Solver; 4] = [
+    pub const ALL: [Solver; 5] = [
         Solver::Ours,
+        Solver::OursRti,
         Solver::OursClarabel,
         Solver::Ipopt,
         Solver::Open,
@@ -33,6 +38,7 @@ impl Solver {
             Solver::OursClarabel => "ours (SQP + Clarabel QP)",
             Solver::Ipopt => "CasADi + IPOPT",
             Solver::Open => "OpEn (PANOC + ALM)",
+            Solver::OursRti => "ours (real-time iteration)",
         }
     }
 
@@ -43,6 +49,7 @@ impl Solver {
             Solver::OursClarabel => "clarabel",
             Solver::Ipopt => "ipopt",
             Solver::Open => "open",
+            Solver::OursRti => "rti",
         }
     }
 }

@@ -77,6 +77,7 @@ fn compare_runs_on_two_instances() {
     let periods = doc["closed_loop"].as_array().expect("closed loop");
     let loop_count = |solver: &str| periods.iter().filter(|p| p["solver"] == solver).count();
     assert_eq!(loop_count("ours"), 8);
+    assert_eq!(loop_count("ours-rti"), 8);
     assert_eq!(loop_count("ipopt"), if with_ipopt { 8 } else { 0 });
     assert_eq!(loop_count("open"), if with_open { 8 } else { 0 });
     for s in doc["closed_loop_summaries"]
@@ -91,6 +92,7 @@ fn compare_runs_on_two_instances() {
         );
     }
     assert!(stdout.contains("### closed loop (3 periods per instance"));
+    assert!(stdout.contains("| ours (real-time iteration) | "));
     let svg = std::fs::read_to_string(&svg).expect("svg");
     assert!(svg.starts_with("<svg"));
 }

@@ -8,7 +8,8 @@
 //! On a shared machine the load drifts while the solvers run one after the other; with
 //! `--rounds M` the solvers take turns M times and every solve time is the median over the
 //! rounds, so each solver is timed across the whole run. In the first round every solver also
-//! runs the closed loop of the reference protocol, `S` MPC periods per instance (default 80).
+//! runs the closed loop of the reference protocol, `S` MPC periods per instance (default 80);
+//! this project's SQP runs it twice, as a full solve every period and as real-time iterations.
 
 use std::collections::HashMap;
 use std::path::PathBuf;

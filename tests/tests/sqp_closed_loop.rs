@@ -237,15 +237,16 @@ fn real_time_feedback_needs_a_preparation_with_the_current_settings() {
     assert_eq!(sqp.rti_feedback(&inst.x0), SqpStatus::RealTimeStep);
 }
 
-/// `SqpSettings::rti_qp_tol_max` loosens only the real-time iterations' QPs: at `1e-2` the
-/// dock's loops need about one interior-point iteration per period instead of two (measured:
-/// 4540 -> 3507 over the 10 x 80 steps, dock 166-195 -> 87-110 per loop), every period still a
-/// real-time step outside the obstacles (`closed_loop` checks both).
+/// `SqpSettings::rti_qp_tol_max` loosens only the real-time iterations' QPs: at `1e-2` they
+/// take fewer interior-point iterations (measured: 2756 -> 2328 over the 10 x 80 steps since a
+/// real-time QP's complementarity tolerance is loosened with its residuals' on 2026-12-22;
+/// 4540 -> 3507 when the dock's loops needed two iterations per period at the default cap),
+/// every period still a real-time step outside the obstacles (`closed_loop` checks both).
 #[test]
 fn looser_real_time_qps_take_fewer_interior_point_iterations() {
     let settings = SqpSettings::default().with_max_iter(50);
     let (tight, _) = closed_loop(true, settings);
     let (loose, _) = closed_loop(true, settings.with_rti_qp_tol_max(1e-2));
     println!("interior-point iterations: {tight} at the default cap, {loose} at 1e-2");
-    assert!(5 * loose <= 4 * tight, "{loose} vs {tight}");
+    assert!(10 * loose <= 9 * tight, "{loose} vs {tight}");
 }

@@ -222,6 +222,24 @@ pub struct SqpInfo {
     pub solve_time: f64,
 }
 
+/// Which kind of step a QP's solution becomes; it sets how far the QP's tolerances are
+/// loosened at an iterate with KKT error `e` (see [`SqpSettings::qp_tol_factor`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum QpUse {
+    /// An iteration of a full solve: the residual tolerances capped at
+    /// [`SqpSettings::qp_tol_max`], the mean complementarity tolerance kept in the proportion
+    /// of [`SqpSettings::qp`]'s. Loosened alike, a warm QP could stop on its mean complementarity
+    /// at the zero step while the largest product of the SQP's complementarity residual is not
+    /// met, and the solve would stand still (2026-12-22, `compare --closed-loop 80`: 3 of the
+    /// 1 600 approach periods and 1 warm step at the iteration limit).
+    FullSolve,
+    /// A real-time iteration, whose step is taken in full and corrected at the next period's
+    /// linearisation: capped at [`SqpSettings::rti_qp_tol_max`], the mean complementarity
+    /// tolerance loosened to the same value (an active row's slack is `mu / lam`, an error of
+    /// that size).
+    RealTime,
+}
+
 /// Settings of [`Sqp`]. Build with [`SqpSettings::default`] and the `with_*` setters.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct SqpSettings {
@@ -275,9 +293,10 @@ pub struct SqpSettings {
     /// See [`SqpSettings::qp_tol_factor`]. Default `1e-3`.
     pub qp_tol_max: f64,
     /// The cap that replaces [`SqpSettings::qp_tol_max`] in the QP of a real-time iteration,
-    /// whose step is taken in full and corrected at the next period's linearisation. Default
-    /// `1e-4`; `1e-2` halves the dock's interior-point iterations per period on the reference
-    /// closed loops (about one instead of two) with the same final distances.
+    /// whose step is taken in full and corrected at the next period's linearisation; there the
+    /// complementarity tolerance is loosened to the same value, not in proportion. Default
+    /// `1e-4`; `1e-2` takes 16 % fewer interior-point iterations on the reference closed loops
+    /// (`tests/tests/sqp_closed_loop.rs`) with the same final distances.
     pub rti_qp_tol_max: f64,
     /// Whether the first QP of a shifted or warm solve, and the QP of every real-time
     /// iteration, start from the last QP solution (its multipliers, shifted with the
@@ -1194,7 +1213,7 @@ impl<
             let exact_first = self.exact_blocks_first();
             self.set_qp_settings(err, exact_first);
             let qp_status = if exact_first {
-                self.solve_qp_exact_first(err, self.settings.qp_tol_max, qp_start)
+                self.solve_qp_exact_first(err, QpUse::FullSolve, qp_start)
             } else {
                 self.convexify_qp();
                 self.solve_qp(qp_start)
@@ -1277,8 +1296,7 @@ impl<
                 }
                 // Solved as inexactly as a full solve's QP at this KKT error (see
                 // `SqpSettings::qp_tol_factor`), not to the tolerances a previous solve left.
-                let cap = self.settings.rti_qp_tol_max;
-                self.set_qp_settings_capped(self.residuals.max(), exact_first, cap);
+                self.set_qp_settings_for(self.residuals.max(), exact_first, QpUse::RealTime);
                 self.prepared = true;
                 SqpStatus::Unsolved
             }
@@ -1325,7 +1343,7 @@ impl<
         };
         // The preparation convexified the blocks unless they are to be tried exact first.
         let qp_status = if self.exact_blocks_first() {
-            self.solve_qp_exact_first(self.residuals.max(), self.settings.rti_qp_tol_max, start)
+            self.solve_qp_exact_first(self.residuals.max(), QpUse::RealTime, start)
         } else {
             self.solve_qp(start)
         };
@@ -1416,18 +1434,18 @@ impl<
     }
 
     /// Solves the QP with the exact Hessian blocks from `start` (the QP settings already set
-    /// for the KKT error `err` and the cap `cap` of the loosened tolerances); if that fails
+    /// for the KKT error `err` and the use `used`); if that fails
     /// short of a certificate of primal infeasibility (negative curvature on the null space of
     /// the dynamics, or a solve that went wrong on the way), convexifies the blocks and solves
     /// again.
-    fn solve_qp_exact_first(&mut self, err: f64, cap: f64, start: WarmStart) -> QpStatus {
+    fn solve_qp_exact_first(&mut self, err: f64, used: QpUse, start: WarmStart) -> QpStatus {
         let status = self.solve_qp_once(start);
         if status.is_solved() || status == QpStatus::PrimalInfeasible {
             return status;
         }
         self.info.qp_resolves += 1;
         self.convexify_qp();
-        self.set_qp_settings_capped(err, false, cap);
+        self.set_qp_settings_for(err, false, used);
         self.solve_qp(start)
     }
 
@@ -1757,18 +1775,24 @@ impl<
         self.regularized = changed;
     }
 
-    /// The QP settings for an iterate with KKT error `err`: those of [`SqpSettings::qp`], with
-    /// the tolerances loosened to `min(qp_tol_factor * err, qp_tol_max)` (complementarity in
-    /// proportion). A QP with the exact blocks (`exact_blocks`) gets no regularisation beyond
-    /// the first retry: a pivot that needs more means negative curvature, which the
-    /// convexification handles better than a regularised Newton step.
+    /// The settings for a full solve's QP at an iterate with KKT error `err` (see
+    /// [`Sqp::set_qp_settings_for`]).
     fn set_qp_settings(&mut self, err: f64, exact_blocks: bool) {
-        self.set_qp_settings_capped(err, exact_blocks, self.settings.qp_tol_max);
+        self.set_qp_settings_for(err, exact_blocks, QpUse::FullSolve);
     }
 
-    /// [`Sqp::set_qp_settings`] with the cap `cap` in place of [`SqpSettings::qp_tol_max`].
-    fn set_qp_settings_capped(&mut self, err: f64, exact_blocks: bool, cap: f64) {
+    /// The QP settings for an iterate with KKT error `err`: those of [`SqpSettings::qp`], with
+    /// the tolerances loosened to `min(qp_tol_factor * err, cap)`, the cap that of `used` (see
+    /// [`QpUse`], which also says how far the complementarity tolerance follows). A QP with the
+    /// exact blocks (`exact_blocks`) gets no regularisation beyond the first retry: a pivot that
+    /// needs more means negative curvature, which the convexification handles better than a
+    /// regularised Newton step.
+    fn set_qp_settings_for(&mut self, err: f64, exact_blocks: bool, used: QpUse) {
         let base = self.settings.qp;
+        let cap = match used {
+            QpUse::FullSolve => self.settings.qp_tol_max,
+            QpUse::RealTime => self.settings.rti_qp_tol_max,
+        };
         let loose = (self.settings.qp_tol_factor * err).min(cap);
         // The QP's stationarity tolerance is relative to the size of its gradient (among other
         // terms); the KKT error `err` is absolute. Divided by that size, the loosened tolerance
@@ -1784,7 +1808,10 @@ impl<
             q.tol_stat = loose_stat;
             q.tol_eq = base.tol_eq.max(loose);
             q.tol_ineq = base.tol_ineq.max(loose);
-            q.tol_comp = base.tol_comp.max(loose * base.tol_comp / base.tol_stat);
+            q.tol_comp = base.tol_comp.max(match used {
+                QpUse::FullSolve => loose * base.tol_comp / base.tol_stat,
+                QpUse::RealTime => loose,
+            });
         }
         if exact_blocks {
             q.reg_max = q.reg_min;

@@ -7,9 +7,10 @@
 //!
 //! On a shared machine the load drifts while the solvers run one after the other; with
 //! `--rounds M` the solvers take turns M times and every solve time is the median over the
-//! rounds, so each solver is timed across the whole run. In the first round every solver also
-//! runs the closed loop of the reference protocol, `S` MPC periods per instance (default 80);
-//! this project's SQP runs it twice, as a full solve every period and as real-time iterations.
+//! rounds, so each solver is timed across the whole run. In every round every solver also runs
+//! the closed loop of the reference protocol, `S` MPC periods per instance (default 80), whose
+//! period times are reported as medians over the rounds too; this project's SQP runs it twice,
+//! as a full solve every period and as real-time iterations.
 
 use std::collections::HashMap;
 use std::path::PathBuf;
@@ -55,7 +56,7 @@ struct Args {
     #[arg(long, default_value_t = 1)]
     repeat: usize,
     /// Run all solvers this many times in turn (ours, IPOPT, OpEn, ours, ...) and report each
-    /// solve time as the median over the rounds.
+    /// solve time, and each closed-loop period's, as the median over the rounds.
     #[arg(long, default_value_t = 1)]
     rounds: usize,
     /// MPC periods of the closed loop per instance and solver (0: no closed loop).
@@ -90,19 +91,23 @@ fn machine() -> String {
     format!("{cpu}, {cores} cores available, {}", std::env::consts::ARCH)
 }
 
-/// The records of the first round, each solve time replaced by its median over all rounds.
-fn median_over_rounds(rounds: Vec<Vec<Record>>) -> Vec<Record> {
-    let mut times: HashMap<(Solver, String, Mode), Vec<f64>> = HashMap::new();
-    for r in rounds.iter().flatten() {
-        times
-            .entry((r.solver, r.name.clone(), r.mode))
-            .or_default()
-            .push(r.solve_time_us);
+/// The items of the first round, each time (`time_us`) replaced by the median over all rounds of
+/// the items with the same `key`.
+fn median_over_rounds<T, K: std::hash::Hash + Eq>(
+    rounds: Vec<Vec<T>>,
+    key: impl Fn(&T) -> K,
+    time_us: impl Fn(&mut T) -> &mut f64,
+) -> Vec<T> {
+    let mut times: HashMap<K, Vec<f64>> = HashMap::new();
+    let mut rounds = rounds;
+    for item in rounds.iter_mut().flatten() {
+        let t = *time_us(item);
+        times.entry(key(item)).or_default().push(t);
     }
     let mut first = rounds.into_iter().next().unwrap_or_default();
-    for r in &mut first {
-        if let Some(t) = times.get_mut(&(r.solver, r.name.clone(), r.mode)) {
-            r.solve_time_us = robot::solve::median(t);
+    for item in &mut first {
+        if let Some(t) = times.get_mut(&key(item)) {
+            *time_us(item) = robot::solve::median(t);
         }
     }
     first
@@ -144,19 +149,19 @@ fn run(args: &Args) -> Result<(), CompareError> {
     }
     let mut rounds = Vec::with_capacity(args.rounds.max(1));
     let mut warm_x0 = Vec::new();
-    let mut periods = Vec::new();
+    let mut loop_rounds = Vec::with_capacity(args.rounds.max(1));
     for round in 0..args.rounds.max(1) {
         if args.rounds > 1 {
             eprintln!("round {} of {}", round + 1, args.rounds);
         }
-        let loop_periods = if round == 0 { args.closed_loop } else { 0 };
+        let mut periods = Vec::new();
         let out = ours::run_ours(&set, SqpSettings::default(), args.repeat, clarabel)?;
         let mut records = out.records;
-        if loop_periods > 0 {
+        if args.closed_loop > 0 {
             periods.extend(closed_loop::run_ours(
                 &set,
                 SqpSettings::default(),
-                loop_periods,
+                args.closed_loop,
             )?);
         }
         // The cold solutions, hence the warm-step states, are the same in every round.
@@ -173,7 +178,7 @@ fn run(args: &Args) -> Result<(), CompareError> {
                     &peer_file,
                     &work.join("ipopt.json"),
                     args.repeat,
-                    loop_periods,
+                    args.closed_loop,
                 )?,
                 _ => peers::run_open(
                     &args.python,
@@ -184,7 +189,7 @@ fn run(args: &Args) -> Result<(), CompareError> {
                         horizon: set.n,
                         tol: args.open_tol,
                         repeat: args.repeat,
-                        periods: loop_periods,
+                        periods: args.closed_loop,
                     },
                 )?,
             };
@@ -192,10 +197,20 @@ fn run(args: &Args) -> Result<(), CompareError> {
             periods.extend(steps);
         }
         rounds.push(records);
+        loop_rounds.push(periods);
     }
-    let (mut records, peer_records): (Vec<Record>, Vec<Record>) = median_over_rounds(rounds)
-        .into_iter()
-        .partition(|r| matches!(r.solver, Solver::Ours | Solver::OursClarabel));
+    let periods = median_over_rounds(
+        loop_rounds,
+        |s: &closed_loop::LoopStep| (s.solver, s.name.clone(), s.t),
+        |s| &mut s.solve_time_us,
+    );
+    let (mut records, peer_records): (Vec<Record>, Vec<Record>) = median_over_rounds(
+        rounds,
+        |r: &Record| (r.solver, r.name.clone(), r.mode),
+        |r| &mut r.solve_time_us,
+    )
+    .into_iter()
+    .partition(|r| matches!(r.solver, Solver::Ours | Solver::OursClarabel));
 
     let index: HashMap<&str, usize> = set
         .instances

@@ -1434,10 +1434,9 @@ impl<
     }
 
     /// Solves the QP with the exact Hessian blocks from `start` (the QP settings already set
-    /// for the KKT error `err` and the use `used`); if that fails
-    /// short of a certificate of primal infeasibility (negative curvature on the null space of
-    /// the dynamics, or a solve that went wrong on the way), convexifies the blocks and solves
-    /// again.
+    /// for the KKT error `err` and the use `used`); if that fails short of a certificate of
+    /// primal infeasibility (negative curvature on the null space of the dynamics, or a solve
+    /// that went wrong on the way), convexifies the blocks and solves again.
     fn solve_qp_exact_first(&mut self, err: f64, used: QpUse, start: WarmStart) -> QpStatus {
         let status = self.solve_qp_once(start);
         if status.is_solved() || status == QpStatus::PrimalInfeasible {

@@ -113,19 +113,25 @@ pub fn applied(stage: Stage, u0: &[f64]) -> ([f64; 2], bool) {
     (out, changed)
 }
 
-/// Runs this project's SQP (`settings`) for `periods` periods on every instance of `set`, twice:
-/// as a full solve every period (shifted warm start, [`Solver::Ours`]) and as real-time
-/// iterations ([`Solver::OursRti`]: each period one preparation, which shifts the last iterate
-/// and linearises at it, and one feedback, which embeds the state and solves that one QP). Both
-/// loops start with the same cold solve at `x0` (period 0).
+/// Runs this project's SQP (`settings`) for `periods` periods on every instance of `set` as a
+/// full solve every period (shifted warm start, [`Solver::Ours`]) and, with `real_time`, again
+/// as real-time iterations ([`Solver::OursRti`]: each period one preparation, which shifts the
+/// last iterate and linearises at it, and one feedback, which embeds the state and solves that
+/// one QP). Both loops start with the same cold solve at `x0` (period 0).
 pub fn run_ours(
     set: &InstanceSet,
     settings: SqpSettings,
     periods: usize,
+    real_time: bool,
 ) -> Result<Vec<LoopStep>, CompareError> {
+    let solvers: &[Solver] = if real_time {
+        &[Solver::Ours, Solver::OursRti]
+    } else {
+        &[Solver::Ours]
+    };
     match set.n {
-        40 => run_horizon::<Approach, Dock, 40>(set, settings, periods),
-        20 => run_horizon::<ApproachN20, DockN20, 20>(set, settings, periods),
+        40 => run_horizon::<Approach, Dock, 40>(set, settings, periods, solvers),
+        20 => run_horizon::<ApproachN20, DockN20, 20>(set, settings, periods, solvers),
         n => Err(CompareError::Horizon(n)),
     }
 }
@@ -134,11 +140,12 @@ fn run_horizon<A: OcpProblem, D: OcpProblem, const N: usize>(
     set: &InstanceSet,
     settings: SqpSettings,
     periods: usize,
+    solvers: &[Solver],
 ) -> Result<Vec<LoopStep>, CompareError> {
     let mut a = Box::new(Sqp::<A, N, 3, 2, 8, 0>::new(settings).map_err(CompareError::Sqp)?);
     let mut d = Box::new(Sqp::<D, N, 3, 3, 9, 0>::new(settings).map_err(CompareError::Sqp)?);
-    let mut out = Vec::with_capacity(2 * set.instances.len() * (periods + 1));
-    for solver in [Solver::Ours, Solver::OursRti] {
+    let mut out = Vec::with_capacity(solvers.len() * set.instances.len() * (periods + 1));
+    for &solver in solvers {
         for inst in &set.instances {
             match inst.stage {
                 Stage::Approach => run_instance(&mut a, solver, inst, periods, &mut out),
@@ -391,7 +398,7 @@ mod tests {
             robot::instances::load(&robot::instances::reference_path()).expect("instances");
         set.instances.truncate(2);
         let periods = 4;
-        let steps = run_ours(&set, SqpSettings::default(), periods).expect("loops");
+        let steps = run_ours(&set, SqpSettings::default(), periods, true).expect("loops");
         assert_eq!(steps.len(), 2 * 2 * (periods + 1));
         for s in &steps {
             assert!(
@@ -424,6 +431,10 @@ mod tests {
             assert!(x.ratio_to_ours.is_some_and(f64::is_finite));
         }
         assert!(markdown(&summaries, periods).contains("ours (real-time iteration)"));
+        // Without `real_time` (`compare --skip rti`) only the full solves' loop runs.
+        let full = run_ours(&set, SqpSettings::default(), 1, false).expect("loops");
+        assert_eq!(full.len(), 2 * 2);
+        assert!(full.iter().all(|s| s.solver == Solver::Ours));
     }
 
     #[test]

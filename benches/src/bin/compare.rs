@@ -2,7 +2,7 @@
 //!
 //! ```text
 //! cargo run --release -p benches --bin compare -- --instances FILE [--json OUT] [--plot OUT]
-//!     [--limit K] [--skip ipopt,open,clarabel] [--repeat R] [--rounds M] [--closed-loop S]
+//!     [--limit K] [--skip ipopt,open,clarabel,rti] [--repeat R] [--rounds M] [--closed-loop S]
 //! ```
 //!
 //! On a shared machine the load drifts while the solvers run one after the other; with
@@ -40,8 +40,8 @@ struct Args {
     /// Solve only the first K instances.
     #[arg(long)]
     limit: Option<usize>,
-    /// Peers to leave out (ipopt, open, clarabel: the SQP on Clarabel's QP path); a missing
-    /// peer that is not skipped is an error.
+    /// Peers to leave out (ipopt, open, clarabel: the SQP on Clarabel's QP path, rti: the
+    /// real-time closed loop); a missing peer that is not skipped is an error.
     #[arg(long, value_delimiter = ',')]
     skip: Vec<String>,
     /// Python interpreter of the peers.
@@ -94,12 +94,11 @@ fn machine() -> String {
 /// The items of the first round, each time (`time_us`) replaced by the median over all rounds of
 /// the items with the same `key`.
 fn median_over_rounds<T, K: std::hash::Hash + Eq>(
-    rounds: Vec<Vec<T>>,
+    mut rounds: Vec<Vec<T>>,
     key: impl Fn(&T) -> K,
     time_us: impl Fn(&mut T) -> &mut f64,
 ) -> Vec<T> {
     let mut times: HashMap<K, Vec<f64>> = HashMap::new();
-    let mut rounds = rounds;
     for item in rounds.iter_mut().flatten() {
         let t = *time_us(item);
         times.entry(key(item)).or_default().push(t);
@@ -118,11 +117,17 @@ fn run(args: &Args) -> Result<(), CompareError> {
     if let Some(k) = args.limit {
         set.instances.truncate(k);
     }
+    let skippable = [
+        Solver::Ipopt,
+        Solver::Open,
+        Solver::OursClarabel,
+        Solver::OursRti,
+    ];
     for s in &args.skip {
-        if !["ipopt", "open", "clarabel"].contains(&s.as_str()) {
+        if !skippable.iter().any(|p| p.key() == s) {
             return Err(CompareError::Peer {
                 solver: "--skip",
-                message: format!("unknown peer `{s}` (use ipopt, open, clarabel)"),
+                message: format!("unknown peer `{s}` (use ipopt, open, clarabel, rti)"),
             });
         }
     }
@@ -139,6 +144,7 @@ fn run(args: &Args) -> Result<(), CompareError> {
     );
 
     let clarabel = !args.skip.iter().any(|s| s == Solver::OursClarabel.key());
+    let real_time = !args.skip.iter().any(|s| s == Solver::OursRti.key());
     let peer_file = work.join("peer_instances.json");
     let mut skipped = Vec::new();
     for solver in [Solver::Ipopt, Solver::Open] {
@@ -162,6 +168,7 @@ fn run(args: &Args) -> Result<(), CompareError> {
                 &set,
                 SqpSettings::default(),
                 args.closed_loop,
+                real_time,
             )?);
         }
         // The cold solutions, hence the warm-step states, are the same in every round.

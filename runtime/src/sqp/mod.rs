@@ -49,10 +49,12 @@ pub mod regularize;
 use core::marker::PhantomData;
 
 use crate::linalg::{all_finite_mat, all_finite_slice};
-use crate::qp::{OcpQp, QpBackend, QpSettings, QpSettingsError, QpSolver, QpStatus, WarmStart};
+use crate::qp::{
+    OcpQp, QpBackend, QpSettings, QpSettingsError, QpSolver, QpStage, QpStatus, WarmStart,
+};
 use crate::{OcpProblem, StageLinearization};
 use globalization::{Filter, FilterStep, MeritTerms, merit_terms};
-use regularize::{Block, BlockGroups, EigenFix, MAX_BLOCK, convexify};
+use regularize::{Block, BlockGroups, Blocks, EigenFix, MAX_BLOCK, convexify, convexify_blocks};
 
 /// Capacity (number of `f64`) of the scratch buffers that receive the kernel outputs; every
 /// `*_ROWS` table of the problem, `NG`, `NGN` and the whole output of
@@ -845,6 +847,47 @@ fn scatter_stage_hessian<const NX: usize, const NU: usize>(
     }
     for (i, row) in r.iter_mut().enumerate() {
         row[i] += shift;
+    }
+}
+
+/// The stage blocks `[Q S'; S R]` of a QP as [`Blocks`] for the convexification, with the
+/// stages it changed.
+struct StageBlocks<'a, const N: usize, const NX: usize, const NU: usize, const NG: usize> {
+    stages: &'a mut [QpStage<NX, NU, NG>; N],
+    changed: [bool; N],
+}
+
+impl<const N: usize, const NX: usize, const NU: usize, const NG: usize> Blocks
+    for StageBlocks<'_, N, NX, NU, NG>
+{
+    fn count(&self) -> usize {
+        N
+    }
+
+    fn read(&self, k: usize, h: &mut Block) {
+        let st = &self.stages[k];
+        for i in 0..NX {
+            h[i][..NX].copy_from_slice(&st.Q[i]);
+        }
+        for i in 0..NU {
+            h[NX + i][..NX].copy_from_slice(&st.S[i]);
+            h[NX + i][NX..NX + NU].copy_from_slice(&st.R[i]);
+            for j in 0..NX {
+                h[j][NX + i] = st.S[i][j];
+            }
+        }
+    }
+
+    fn write(&mut self, k: usize, h: &Block) {
+        let st = &mut self.stages[k];
+        for i in 0..NX {
+            st.Q[i].copy_from_slice(&h[i][..NX]);
+        }
+        for i in 0..NU {
+            st.S[i].copy_from_slice(&h[NX + i][..NX]);
+            st.R[i].copy_from_slice(&h[NX + i][NX..NX + NU]);
+        }
+        self.changed[k] = true;
     }
 }
 
@@ -1734,34 +1777,14 @@ impl<
                 EigenFix::Project
             }
         };
-        let mut changed = 0;
-        // Every stage writes the whole leading `NX + NU` block, and nothing else is touched.
-        let mut h: Block = [[0.0; MAX_BLOCK]; MAX_BLOCK];
-        for st in &mut self.qp.stages {
-            for i in 0..NX {
-                h[i][..NX].copy_from_slice(&st.Q[i]);
-            }
-            for i in 0..NU {
-                h[NX + i][..NX].copy_from_slice(&st.S[i]);
-                h[NX + i][NX..NX + NU].copy_from_slice(&st.R[i]);
-                for j in 0..NX {
-                    h[j][NX + i] = st.S[i][j];
-                }
-            }
-            if !convexify(&mut h, &self.stage_groups, eps, fix) {
-                continue;
-            }
-            changed += 1;
-            for i in 0..NX {
-                st.Q[i].copy_from_slice(&h[i][..NX]);
-            }
-            for i in 0..NU {
-                st.S[i].copy_from_slice(&h[NX + i][..NX]);
-                st.R[i].copy_from_slice(&h[NX + i][NX..NX + NU]);
-            }
-        }
+        let mut stages = StageBlocks {
+            stages: &mut self.qp.stages,
+            changed: [false; N],
+        };
+        convexify_blocks(&mut stages, &self.stage_groups, eps, fix);
+        let mut changed = stages.changed.iter().filter(|&&c| c).count() as u32;
         let t = &mut self.qp.terminal;
-        h = [[0.0; MAX_BLOCK]; MAX_BLOCK];
+        let mut h: Block = [[0.0; MAX_BLOCK]; MAX_BLOCK];
         for i in 0..NX {
             h[i][..NX].copy_from_slice(&t.Q[i]);
         }

@@ -13,6 +13,11 @@
 //! is decomposed by cyclic Jacobi rotations `H = V diag(lambda) V'` and rebuilt with the
 //! eigenvalues projected (`max(lambda, eps)`) or mirrored (`max(|lambda|, eps)`). Groups of
 //! up to [`SIZED_MAX`] variables run on arrays of their own size.
+//!
+//! [`convexify_blocks`] convexifies all stage blocks of a QP at once and decomposes the groups
+//! that need it [`LANES`] blocks at a time, interleaved: the rotations of one decomposition
+//! form a chain of divisions and square roots, so four of them side by side take little more
+//! time than one. Every block ends exactly as [`convexify`] alone would leave it.
 
 /// Largest block (`NX + NU`) the regularisation handles.
 pub const MAX_BLOCK: usize = 16;
@@ -160,191 +165,342 @@ fn is_at_least<const M: usize>(h: &[[f64; M]; M], n: usize, eps: f64) -> bool {
     true
 }
 
+/// Blocks whose eigen-decompositions run interleaved, one per lane. A Jacobi rotation is a
+/// chain of three divisions and two square roots, each waiting for the last, and the next
+/// rotation waits for this one: a single decomposition leaves the divider idle most of the
+/// time, four independent ones keep it busy (measured 2026-12-22: the convexification's share
+/// of a cold approach solve's time went from 14 % to 7 %, see docs/solver.md).
+pub const LANES: usize = 4;
+
+/// One value per lane.
+type Lanes = [f64; LANES];
+
+/// The blocks that [`convexify_blocks`] convexifies: the stage blocks of a QP, say.
+pub trait Blocks {
+    /// Number of blocks.
+    fn count(&self) -> usize;
+    /// Writes block `k` into the leading part of `h`.
+    fn read(&self, k: usize, h: &mut Block);
+    /// Stores the leading part of `h` as block `k`. Called for every block that the
+    /// convexification changed (for a block with several changed groups, once per group) and
+    /// for no other.
+    fn write(&mut self, k: usize, h: &Block);
+}
+
+/// A single block.
+struct Single<'a>(&'a mut Block, bool);
+
+impl Blocks for Single<'_> {
+    fn count(&self) -> usize {
+        1
+    }
+    fn read(&self, _: usize, h: &mut Block) {
+        *h = *self.0;
+    }
+    fn write(&mut self, _: usize, h: &Block) {
+        *self.0 = *h;
+        self.1 = true;
+    }
+}
+
 /// Eigen-decomposition of the symmetric leading `n x n` part of `a` by cyclic Jacobi rotations:
 /// on return the diagonal of `a` holds the eigenvalues and the columns of `v` the eigenvectors.
-#[inline(always)]
 pub fn jacobi_eigen<const M: usize>(a: &mut [[f64; M]; M], n: usize, v: &mut [[f64; M]; M]) {
     let n = n.min(M);
-    let mut vt = [[0.0; M]; M];
-    jacobi_rotations(a, n, &mut vt);
-    for (i, row) in v.iter_mut().enumerate().take(n) {
-        for (j, e) in row.iter_mut().enumerate().take(n) {
-            *e = vt[j][i];
+    let mut lanes = [[[0.0; LANES]; M]; M];
+    for i in 0..n {
+        for j in 0..n {
+            lanes[i][j][0] = a[i][j];
+        }
+    }
+    let mut vt = [[[0.0; LANES]; M]; M];
+    let mut live = [false; LANES];
+    live[0] = true;
+    jacobi_rotations(&mut lanes, &mut vt, live);
+    for i in 0..n {
+        for j in 0..n {
+            a[i][j] = lanes[i][j][0];
+            v[i][j] = vt[j][i][0];
         }
     }
 }
 
-/// Rows `p` and `q > p` of `m`.
-#[inline(always)]
-fn rows_mut<const M: usize>(
-    m: &mut [[f64; M]; M],
-    p: usize,
-    q: usize,
-) -> (&mut [f64; M], &mut [f64; M]) {
-    let (head, tail) = m.split_at_mut(q);
-    (&mut head[p], &mut tail[0])
-}
-
-/// `(x, y) <- (c x - s y, s x + c y)` entry by entry over the first `n` entries of two rows.
-#[inline(always)]
-fn rotate<const M: usize>(x: &mut [f64; M], y: &mut [f64; M], n: usize, c: f64, s: f64) {
-    for (xk, yk) in x.iter_mut().zip(y.iter_mut()).take(n) {
-        let (a, b) = (*xk, *yk);
-        *xk = c * a - s * b;
-        *yk = s * a + c * b;
-    }
-}
-
-/// [`jacobi_eigen`] with the eigenvectors in the rows of `vt` (`n <= M`; the leading part of `a`
-/// must be exactly symmetric, and stays so): the rotations of the eigenvectors, like those of
-/// the rows of `a`, are then on whole rows, which the compiler vectorises, and each entry sees
-/// the same operations as in the column form.
-#[inline(always)]
-fn jacobi_rotations<const M: usize>(a: &mut [[f64; M]; M], n: usize, vt: &mut [[f64; M]; M]) {
-    for (i, row) in vt.iter_mut().enumerate().take(n) {
-        for (j, e) in row.iter_mut().enumerate().take(n) {
-            *e = if i == j { 1.0 } else { 0.0 };
+/// Cyclic Jacobi rotations of the symmetric `live` lanes of `a` (each must be exactly
+/// symmetric, and stays so): on return their diagonals hold the eigenvalues and the rows of
+/// `vt` the eigenvectors. A smaller matrix padded with zeros to `M` is rotated exactly as it
+/// would be on its own: the padding's entries are zero, so its rotations are skipped and its
+/// sums add nothing. The loops run over the compile-time `M`, which the compiler unrolls. Each lane sees exactly the operations of
+/// a decomposition of its own, in the same order, and stops when its own off-diagonal part has
+/// converged: a lane's result does not depend on the others.
+///
+/// The eigenvectors are rotated on whole rows, like the rows of `a`; the columns of `a` are
+/// rotated in rows `p` and `q` only and copied elsewhere from its rows, which for the symmetric
+/// `a` are the same operations on the same values.
+#[allow(clippy::too_many_lines)]
+fn jacobi_rotations<const M: usize>(
+    a: &mut [[Lanes; M]; M],
+    vt: &mut [[Lanes; M]; M],
+    live: [bool; LANES],
+) {
+    for (i, row) in vt.iter_mut().enumerate() {
+        for (j, e) in row.iter_mut().enumerate() {
+            *e = [if i == j { 1.0 } else { 0.0 }; LANES];
         }
     }
-    let mut total = 0.0;
-    for row in a.iter().take(n) {
-        for e in row.iter().take(n) {
-            total += e * e;
-        }
-    }
-    for _ in 0..MAX_SWEEPS {
-        let mut off = 0.0;
-        for p in 0..n {
-            for q in (p + 1)..n {
-                off += a[p][q] * a[p][q];
+    let mut total = [0.0; LANES];
+    for row in a.iter() {
+        for e in row.iter() {
+            for l in 0..LANES {
+                total[l] += e[l] * e[l];
             }
         }
-        if off.is_nan() || off <= 1e-24 * total {
+    }
+    let mut active = live;
+    for _ in 0..MAX_SWEEPS {
+        let mut off = [0.0; LANES];
+        for p in 0..M {
+            for q in (p + 1)..M {
+                for l in 0..LANES {
+                    off[l] += a[p][q][l] * a[p][q][l];
+                }
+            }
+        }
+        for l in 0..LANES {
+            if off[l].is_nan() || off[l] <= 1e-24 * total[l] {
+                active[l] = false;
+            }
+        }
+        if !active.contains(&true) {
             return;
         }
-        for p in 0..n {
-            for q in (p + 1)..n {
-                let apq = a[p][q];
-                if apq.abs() <= 1e-300 {
+
+        for p in 0..M {
+            for q in (p + 1)..M {
+                // The rotation of each lane whose entry (p, q) is not negligible.
+                let mut rot = [false; LANES];
+                let (mut c, mut s) = ([1.0; LANES], [0.0; LANES]);
+                let mut theta = [0.0; LANES];
+                for l in 0..LANES {
+                    let apq = a[p][q][l];
+                    // A NaN entry is rotated, so its NaN reaches the rebuilt block.
+                    rot[l] = active[l] && (apq.abs() > 1e-300 || apq.is_nan());
+                    theta[l] = (a[q][q][l] - a[p][p][l]) / (2.0 * apq);
+                }
+                let root = theta.map(|th| libm::sqrt(th * th + 1.0));
+                let mut t = [0.0; LANES];
+                for l in 0..LANES {
+                    // `1 / (theta + root)` for `theta >= 0`, else `-1 / (-theta + root)`: the
+                    // same roundings without a branch on the sign.
+                    let sign = if theta[l] >= 0.0 { 1.0 } else { -1.0 };
+                    t[l] = sign / (theta[l].abs() + root[l]);
+                }
+                let norm = t.map(|t| libm::sqrt(t * t + 1.0));
+                for l in 0..LANES {
+                    c[l] = 1.0 / norm[l];
+                    s[l] = t[l] * c[l];
+                }
+                if !rot.contains(&true) {
                     continue;
                 }
-                let theta = (a[q][q] - a[p][p]) / (2.0 * apq);
-                let t = if theta >= 0.0 {
-                    1.0 / (theta + libm::sqrt(theta * theta + 1.0))
+                if rot.contains(&false) {
+                    rotate::<M, false>(a, vt, (p, q), (&c, &s), &rot);
                 } else {
-                    -1.0 / (-theta + libm::sqrt(theta * theta + 1.0))
-                };
-                let c = 1.0 / libm::sqrt(t * t + 1.0);
-                let s = t * c;
-                // Columns p and q, then rows p and q (which read the new columns' entries).
-                // The columns are rotated in rows p and q only: in any other row k they take
-                // `c a_kp - s a_kq` and `s a_kp + c a_kq`, which for the symmetric `a` are the
-                // same operations on the same values as the rows' new entries `(p, k)` and
-                // `(q, k)`, so they are copied from there.
-                for k in [p, q] {
-                    let (akp, akq) = (a[k][p], a[k][q]);
-                    a[k][p] = c * akp - s * akq;
-                    a[k][q] = s * akp + c * akq;
+                    rotate::<M, true>(a, vt, (p, q), (&c, &s), &rot);
                 }
-                let (ap, aq) = rows_mut(a, p, q);
-                rotate(ap, aq, n, c, s);
-                a[p][q] = 0.0;
-                a[q][p] = 0.0;
-                for k in 0..n {
-                    (a[k][p], a[k][q]) = (a[p][k], a[q][k]);
-                }
-                let (vp, vq) = rows_mut(vt, p, q);
-                rotate(vp, vq, n, c, s);
             }
         }
     }
 }
 
-/// Makes the symmetric leading `n x n` part of `h` satisfy `h >= eps I` (see the module
-/// documentation). Returns `true` if it was changed.
+/// The rotation `(c, s)` of rows and columns `p` and `q` of `a` and of rows `p` and `q` of `vt`
+/// in the lanes `rot`, or with `ALL` in every lane (without the selects).
 #[inline(always)]
-fn convexify_dense<const M: usize>(
-    h: &mut [[f64; M]; M],
-    n: usize,
+fn rotate<const M: usize, const ALL: bool>(
+    a: &mut [[Lanes; M]; M],
+    vt: &mut [[Lanes; M]; M],
+    (p, q): (usize, usize),
+    (c, s): (&Lanes, &Lanes),
+    rot: &[bool; LANES],
+) {
+    // `(x, y) <- (c x - s y, s x + c y)` in the rotated lanes.
+    let turn = |x: &mut Lanes, y: &mut Lanes| {
+        for l in 0..LANES {
+            let (xl, yl) = (x[l], y[l]);
+            let (xn, yn) = (c[l] * xl - s[l] * yl, s[l] * xl + c[l] * yl);
+            x[l] = if ALL || rot[l] { xn } else { xl };
+            y[l] = if ALL || rot[l] { yn } else { yl };
+        }
+    };
+    for k in [p, q] {
+        let (mut kp, mut kq) = (a[k][p], a[k][q]);
+        turn(&mut kp, &mut kq);
+        (a[k][p], a[k][q]) = (kp, kq);
+    }
+    for k in 0..M {
+        let (mut pk, mut qk) = (a[p][k], a[q][k]);
+        turn(&mut pk, &mut qk);
+        (a[p][k], a[q][k]) = (pk, qk);
+    }
+    for l in 0..LANES {
+        if ALL || rot[l] {
+            a[p][q][l] = 0.0;
+            a[q][p][l] = 0.0;
+        }
+    }
+    for k in 0..M {
+        let (pk, qk) = (a[p][k], a[q][k]);
+        for l in 0..LANES {
+            if ALL || rot[l] {
+                a[k][p][l] = pk[l];
+                a[k][q][l] = qk[l];
+            }
+        }
+    }
+    for k in 0..M {
+        let (mut pk, mut qk) = (vt[p][k], vt[q][k]);
+        turn(&mut pk, &mut qk);
+        (vt[p][k], vt[q][k]) = (pk, qk);
+    }
+}
+
+/// Makes the symmetric leading `n x n` part of every block of `blocks` satisfy `h >= eps I`,
+/// group by group (see the module documentation; entries between different groups must be
+/// zero). Each block comes out as a convexification of its own would leave it, bit for bit;
+/// the blocks that need an eigen-decomposition are decomposed [`LANES`] at a time.
+pub fn convexify_blocks<B: Blocks + ?Sized>(
+    blocks: &mut B,
+    groups: &BlockGroups,
     eps: f64,
     fix: EigenFix,
-) -> bool {
-    let n = n.min(M);
-    if is_at_least(h, n, eps * 0.5) {
-        return false;
-    }
-    // Positive semidefinite up to `eps / 2` (typically a block without curvature in some
-    // directions): the shift `+ eps I` gives the same floor as the projection, without the
-    // eigen-decomposition.
-    if is_at_least(h, n, -eps * 0.5) {
-        for (i, row) in h.iter_mut().enumerate().take(n) {
-            row[i] += eps;
-        }
-        return true;
-    }
-    let mut vt = [[0.0; M]; M];
-    jacobi_rotations(h, n, &mut vt);
-    let mut lambda = [0.0; M];
-    for (i, l) in lambda.iter_mut().enumerate().take(n) {
-        let e = h[i][i];
-        *l = match fix {
-            EigenFix::Project => e.max(eps),
-            EigenFix::Mirror => e.abs().max(eps),
-        };
-    }
-    for i in 0..n {
-        for j in 0..=i {
-            let mut acc = 0.0;
-            for k in 0..n {
-                acc += vt[k][i] * lambda[k] * vt[k][j];
-            }
-            h[i][j] = acc;
-            h[j][i] = acc;
+) {
+    for g in 0..groups.len() {
+        let vars = groups.group(g);
+        match vars.len() {
+            1 => convexify_group::<1, B>(blocks, vars, eps, fix),
+            2 => convexify_group::<2, B>(blocks, vars, eps, fix),
+            3 => convexify_group::<3, B>(blocks, vars, eps, fix),
+            4 => convexify_group::<4, B>(blocks, vars, eps, fix),
+            5 => convexify_group::<5, B>(blocks, vars, eps, fix),
+            6 => convexify_group::<6, B>(blocks, vars, eps, fix),
+            7 => convexify_group::<7, B>(blocks, vars, eps, fix),
+            SIZED_MAX => convexify_group::<SIZED_MAX, B>(blocks, vars, eps, fix),
+            _ => convexify_group::<MAX_BLOCK, B>(blocks, vars, eps, fix),
         }
     }
-    true
-}
-
-/// Gathers the group `vars` of `h` into an `M x M` array, convexifies it and scatters it back.
-fn convexify_group<const M: usize>(h: &mut Block, vars: &[u8], eps: f64, fix: EigenFix) -> bool {
-    let n = vars.len().min(M);
-    let mut g = [[0.0; M]; M];
-    for (a, &va) in vars.iter().enumerate().take(n) {
-        for (b, &vb) in vars.iter().enumerate().take(n) {
-            g[a][b] = h[usize::from(va)][usize::from(vb)];
-        }
-    }
-    if !convexify_dense(&mut g, n, eps, fix) {
-        return false;
-    }
-    for (a, &va) in vars.iter().enumerate().take(n) {
-        for (b, &vb) in vars.iter().enumerate().take(n) {
-            h[usize::from(va)][usize::from(vb)] = g[a][b];
-        }
-    }
-    true
 }
 
 /// Makes the block `h`, whose variables fall into `groups`, satisfy `h >= eps I` group by
-/// group (see the module documentation). Entries between different groups must be zero.
-/// Returns `true` if some group was changed.
+/// group (see [`convexify_blocks`]). Returns `true` if some group was changed.
 pub fn convexify(h: &mut Block, groups: &BlockGroups, eps: f64, fix: EigenFix) -> bool {
-    let mut changed = false;
-    for g in 0..groups.len() {
-        let vars = groups.group(g);
-        changed |= match vars.len() {
-            1 => convexify_group::<1>(h, vars, eps, fix),
-            2 => convexify_group::<2>(h, vars, eps, fix),
-            3 => convexify_group::<3>(h, vars, eps, fix),
-            4 => convexify_group::<4>(h, vars, eps, fix),
-            5 => convexify_group::<5>(h, vars, eps, fix),
-            6 => convexify_group::<6>(h, vars, eps, fix),
-            7 => convexify_group::<7>(h, vars, eps, fix),
-            SIZED_MAX => convexify_group::<SIZED_MAX>(h, vars, eps, fix),
-            _ => convexify_group::<MAX_BLOCK>(h, vars, eps, fix),
-        };
+    let mut single = Single(h, false);
+    convexify_blocks(&mut single, groups, eps, fix);
+    single.1
+}
+
+/// The group `vars` (at most `M` variables) of `h`.
+fn gather<const M: usize>(h: &Block, vars: &[u8]) -> [[f64; M]; M] {
+    let mut g = [[0.0; M]; M];
+    for (row, &va) in g.iter_mut().zip(vars) {
+        for (e, &vb) in row.iter_mut().zip(vars) {
+            *e = h[usize::from(va)][usize::from(vb)];
+        }
     }
-    changed
+    g
+}
+
+/// Convexifies the group `vars` of every block: a group that passes the Cholesky test is
+/// kept, one that is semidefinite up to `eps / 2` shifted by `eps I` (the floor of the
+/// projection, without an eigen-decomposition), the others are queued and decomposed
+/// [`LANES`] at a time.
+fn convexify_group<const M: usize, B: Blocks + ?Sized>(
+    blocks: &mut B,
+    vars: &[u8],
+    eps: f64,
+    fix: EigenFix,
+) {
+    let n = vars.len().min(M);
+    let mut h: Block = [[0.0; MAX_BLOCK]; MAX_BLOCK];
+    let mut queue = [0_usize; LANES];
+    let mut queued = 0;
+    for k in 0..blocks.count() {
+        blocks.read(k, &mut h);
+        let g = gather::<M>(&h, vars);
+        if is_at_least(&g, n, eps * 0.5) {
+            continue;
+        }
+        if is_at_least(&g, n, -eps * 0.5) {
+            for &v in &vars[..n] {
+                let v = usize::from(v);
+                h[v][v] += eps;
+            }
+            blocks.write(k, &h);
+            continue;
+        }
+        queue[queued] = k;
+        queued += 1;
+        if queued == LANES {
+            project_spectra::<M, B>(blocks, vars, &queue, eps, fix);
+            queued = 0;
+        }
+    }
+    project_spectra::<M, B>(blocks, vars, &queue[..queued], eps, fix);
+}
+
+/// Decomposes the group `vars` of the blocks `ks` (at most [`LANES`]) together and rebuilds
+/// each with its eigenvalues projected or mirrored at `eps`.
+fn project_spectra<const M: usize, B: Blocks + ?Sized>(
+    blocks: &mut B,
+    vars: &[u8],
+    ks: &[usize],
+    eps: f64,
+    fix: EigenFix,
+) {
+    if ks.is_empty() {
+        return;
+    }
+    let n = vars.len().min(M);
+
+    let mut h: Block = [[0.0; MAX_BLOCK]; MAX_BLOCK];
+    let mut a = [[[0.0; LANES]; M]; M];
+    let mut live = [false; LANES];
+    for (l, &k) in ks.iter().enumerate() {
+        blocks.read(k, &mut h);
+        let g = gather::<M>(&h, vars);
+        for i in 0..n {
+            for j in 0..n {
+                a[i][j][l] = g[i][j];
+            }
+        }
+        live[l] = true;
+    }
+    let mut vt = [[[0.0; LANES]; M]; M];
+    jacobi_rotations(&mut a, &mut vt, live);
+    let mut lambda = [[0.0; LANES]; M];
+    for (i, li) in lambda.iter_mut().enumerate().take(n) {
+        for l in 0..LANES {
+            let e = a[i][i][l];
+            li[l] = match fix {
+                EigenFix::Project => e.max(eps),
+                EigenFix::Mirror => e.abs().max(eps),
+            };
+        }
+    }
+    for (l, &k) in ks.iter().enumerate() {
+        blocks.read(k, &mut h);
+        for i in 0..n {
+            let vi = usize::from(vars[i]);
+            for j in 0..=i {
+                let vj = usize::from(vars[j]);
+                let mut acc = 0.0;
+                for m in 0..n {
+                    acc += vt[m][i][l] * lambda[m][l] * vt[m][j][l];
+                }
+                h[vi][vj] = acc;
+                h[vj][vi] = acc;
+            }
+        }
+        blocks.write(k, &h);
+    }
 }
 
 #[cfg(test)]
@@ -484,6 +640,93 @@ mod tests {
                     "trial {trial}"
                 );
             }
+        }
+    }
+
+    /// Blocks of a test, with the blocks written.
+    struct TestBlocks {
+        blocks: [Block; 11],
+        written: [bool; 11],
+    }
+
+    impl Blocks for TestBlocks {
+        fn count(&self) -> usize {
+            self.blocks.len()
+        }
+        fn read(&self, k: usize, h: &mut Block) {
+            *h = self.blocks[k];
+        }
+        fn write(&mut self, k: usize, h: &Block) {
+            self.blocks[k] = *h;
+            self.written[k] = true;
+        }
+    }
+
+    #[test]
+    fn blocks_convexified_together_equal_each_convexified_alone_bit_for_bit() {
+        // The dock's pattern: (px, py, th, v, w) coupled, the slack on its own. Blocks of every
+        // kind, in batches that do not fill the last group of lanes (11 = 2 x 4 + 3).
+        let n = 6;
+        let (mut rows, mut cols) = ([0_u16; 16], [0_u16; 16]);
+        let mut nnz = 0;
+        for i in 0..5_u16 {
+            for j in 0..=i {
+                (rows[nnz], cols[nnz]) = (i, j);
+                nnz += 1;
+            }
+        }
+        (rows[nnz], cols[nnz]) = (5, 5);
+        let groups = BlockGroups::from_sparsity(n, &rows, &cols);
+        let mut state = 11;
+        for fix in [EigenFix::Project, EigenFix::Mirror] {
+            let mut blocks = [[[0.0; MAX_BLOCK]; MAX_BLOCK]; 11];
+            for (b, block) in blocks.iter_mut().enumerate() {
+                let mut h: Block = [[0.0; MAX_BLOCK]; MAX_BLOCK];
+                for (&i, &j) in rows.iter().zip(&cols) {
+                    let v = uniform(&mut state);
+                    h[usize::from(i)][usize::from(j)] = v;
+                    h[usize::from(j)][usize::from(i)] = v;
+                }
+                match b % 4 {
+                    // Strictly convex: kept.
+                    0 => (0..n).for_each(|i| h[i][i] += 10.0),
+                    // Rank one plus a convex slack: shifted.
+                    1 => {
+                        for i in 0..5 {
+                            for j in 0..5 {
+                                h[i][j] = 0.5 * (i + 1) as f64 * (j + 1) as f64;
+                            }
+                        }
+                        h[5][5] = 2.0;
+                    }
+                    // Indefinite, and a negative slack: both groups decomposed.
+                    2 => h[5][5] = -1.0,
+                    // Indefinite coupled group, convex slack.
+                    _ => h[5][5] = 1.0,
+                }
+                *block = h;
+            }
+            let mut together = TestBlocks {
+                written: [false; 11],
+                blocks,
+            };
+            convexify_blocks(&mut together, &groups, 1e-8, fix);
+            for (k, h) in blocks.iter().enumerate() {
+                let mut alone = *h;
+                let changed = convexify(&mut alone, &groups, 1e-8, fix);
+                assert_eq!(together.written[k], changed, "block {k} {fix:?}");
+                for i in 0..n {
+                    for j in 0..n {
+                        assert_eq!(
+                            together.blocks[k][i][j].to_bits(),
+                            alone[i][j].to_bits(),
+                            "block {k} {fix:?} ({i}, {j})"
+                        );
+                    }
+                }
+                assert!(smallest_eigenvalue(&alone, n) > 0.99e-8, "block {k}");
+            }
+            assert!(together.written.iter().filter(|&&w| w).count() >= 8);
         }
     }
 

@@ -110,12 +110,14 @@ pub fn gemv_add<const R: usize, const C: usize>(a: &Mat<R, C>, x: &[f64; C], y: 
 /// `y += A' x`.
 #[inline]
 pub fn gemv_t_add<const R: usize, const C: usize>(a: &Mat<R, C>, x: &[f64; R], y: &mut [f64; C]) {
+    let mut acc = *y;
     for i in 0..R {
         let xi = x[i];
         for j in 0..C {
-            y[j] += a[i][j] * xi;
+            acc[j] += a[i][j] * xi;
         }
     }
+    *y = acc;
 }
 
 /// `out = A B` with `A` of size `R x K` and `B` of size `K x C`.
@@ -144,14 +146,16 @@ pub fn gemm_tn_add<const K: usize, const R: usize, const C: usize>(
     b: &Mat<K, C>,
     out: &mut Mat<R, C>,
 ) {
+    let mut acc = *out;
     for l in 0..K {
         for i in 0..R {
             let ali = a[l][i];
             for j in 0..C {
-                out[i][j] += ali * b[l][j];
+                acc[i][j] += ali * b[l][j];
             }
         }
     }
+    *out = acc;
 }
 
 /// `out += A' diag(w) B` with `A` of size `K x R` and `B` of size `K x C`.
@@ -162,6 +166,7 @@ pub fn gemm_tdn_add<const K: usize, const R: usize, const C: usize>(
     b: &Mat<K, C>,
     out: &mut Mat<R, C>,
 ) {
+    let mut acc = *out;
     for l in 0..K {
         let wl = w[l];
         if wl == 0.0 {
@@ -170,10 +175,11 @@ pub fn gemm_tdn_add<const K: usize, const R: usize, const C: usize>(
         for i in 0..R {
             let ali = a[l][i] * wl;
             for j in 0..C {
-                out[i][j] += ali * b[l][j];
+                acc[i][j] += ali * b[l][j];
             }
         }
     }
+    *out = acc;
 }
 
 /// Lower triangle (`j <= i`) of `out += A' B`, for a product known to be symmetric; the
@@ -184,14 +190,16 @@ pub fn gemm_tn_add_lower<const K: usize, const R: usize>(
     b: &Mat<K, R>,
     out: &mut Mat<R, R>,
 ) {
+    let mut acc = *out;
     for l in 0..K {
         for i in 0..R {
             let ali = a[l][i];
             for j in 0..=i {
-                out[i][j] += ali * b[l][j];
+                acc[i][j] += ali * b[l][j];
             }
         }
     }
+    *out = acc;
 }
 
 /// Lower triangle (`j <= i`) of `out += A' diag(w) A`.
@@ -201,6 +209,7 @@ pub fn gemm_tda_add_lower<const K: usize, const R: usize>(
     w: &[f64; K],
     out: &mut Mat<R, R>,
 ) {
+    let mut acc = *out;
     for l in 0..K {
         let wl = w[l];
         if wl == 0.0 {
@@ -209,10 +218,11 @@ pub fn gemm_tda_add_lower<const K: usize, const R: usize>(
         for i in 0..R {
             let ali = a[l][i] * wl;
             for j in 0..=i {
-                out[i][j] += ali * a[l][j];
+                acc[i][j] += ali * a[l][j];
             }
         }
     }
+    *out = acc;
 }
 
 /// Copies the strict lower triangle of `a` onto its upper triangle.

@@ -257,8 +257,10 @@ pub(crate) fn solve<
             sw.du = du;
             sw.dpi = dpi;
         }
-        // Slack and multiplier steps of this stage.
-        let (tdx, tdu) = (sw.dx, sw.du);
+        // Slack and multiplier steps of this stage, from the whole step. Without refinement
+        // that is this sweep's, taken from the registers: a copy of the stored step would be
+        // read back in pairs straddling its last element, which stalls the sweep.
+        let (tdx, tdu) = if accumulate { (sw.dx, sw.du) } else { (dx, du) };
         let mut dv = [0.0; NG];
         gemv_add(&st.C, &tdx, &mut dv);
         gemv_add(&st.D, &tdu, &mut dv);

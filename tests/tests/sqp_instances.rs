@@ -10,7 +10,7 @@ use robot::instances::{Instance, Stage, load, reference_path};
 use runtime::OcpProblem;
 use runtime::qp::QpBackend;
 use runtime::reference::ClarabelQp;
-use runtime::sqp::{Convexification, Sqp, SqpIterate, SqpSettings, SqpStart, SqpStatus};
+use runtime::sqp::{Convexification, Sqp, SqpInfo, SqpIterate, SqpSettings, SqpStart, SqpStatus};
 
 const TOL: f64 = 1e-6;
 
@@ -306,26 +306,65 @@ fn sqp_on_the_clarabel_qp_path_reaches_the_same_kkt_points() {
     );
 }
 
-/// Dock runs of one setting: the objective of every instance, and SQP iterations, QP iterations
-/// and QPs solved again with convexified blocks, in all.
-fn dock_runs(settings: SqpSettings) -> (Vec<f64>, u32, u32, u32) {
+/// Runs of one setting on one stage's instances: the objective of every instance, and SQP
+/// iterations, QP iterations and QPs solved again with convexified blocks, in all.
+fn stage_runs(stage: Stage, settings: SqpSettings) -> (Vec<f64>, u32, u32, u32) {
     let set = load(&reference_path()).expect("reference instances");
+    let mut approach = Box::new(Sqp::<Approach, 40, 3, 2, 8, 0>::new(settings).unwrap());
     let mut dock = Box::new(Sqp::<Dock, 40, 3, 3, 9, 0>::new(settings).unwrap());
     let (mut sqp_iterations, mut qp_iterations, mut resolves) = (0, 0, 0);
+    let mut count = |info: &SqpInfo| {
+        sqp_iterations += info.iterations;
+        qp_iterations += info.qp_iterations;
+        resolves += info.qp_resolves;
+    };
     let objectives = set
         .instances
         .iter()
-        .filter(|i| i.stage == Stage::Dock)
+        .filter(|i| i.stage == stage)
         .map(|inst| {
-            let p = dock_parameters(inst.goal, &inst.obstacles, inst.target);
-            let o = check(&mut dock, inst, &p);
-            sqp_iterations += dock.info().iterations;
-            qp_iterations += dock.info().qp_iterations;
-            resolves += dock.info().qp_resolves;
+            let o = match stage {
+                Stage::Approach => {
+                    let p = approach_parameters(inst.goal, &inst.obstacles);
+                    let o = check(&mut approach, inst, &p);
+                    count(approach.info());
+                    o
+                }
+                Stage::Dock => {
+                    let p = dock_parameters(inst.goal, &inst.obstacles, inst.target);
+                    let o = check(&mut dock, inst, &p);
+                    count(dock.info());
+                    o
+                }
+            };
             o.objective
         })
         .collect();
     (objectives, sqp_iterations, qp_iterations, resolves)
+}
+
+/// The QPs solved again with convexified blocks, far from a solution, solved to `0.1 e`
+/// without a cap: fewer interior-point iterations, the same local minima. A step the line
+/// search refused is followed by an exact QP, which the closed loops of `sqp_closed_loop.rs`
+/// need at this looseness (without it approach-010 stood still in one period).
+#[test]
+fn looser_convexified_qps_take_fewer_iterations_at_the_same_points() {
+    let (objective_loose, sqp_loose, qp_loose, resolves_loose) =
+        stage_runs(Stage::Approach, SqpSettings::default());
+    let (objective_tight, sqp_tight, qp_tight, _) = stage_runs(
+        Stage::Approach,
+        SqpSettings::default().with_convexified_qp_tol_ratio(1.0),
+    );
+    assert!(resolves_loose > 100, "{resolves_loose} QPs solved again");
+    for (a, b) in objective_loose.iter().zip(&objective_tight) {
+        assert!(rel(*a, *b).abs() <= 1e-6, "{a} vs {b}");
+    }
+    // Measured: 1 269 against 1 550 interior-point iterations, 235 against 232 SQP ones (1 954
+    // and 234 with those QPs capped like the others, before the setting existed).
+    assert!(
+        10 * qp_loose <= 9 * qp_tight && sqp_loose <= sqp_tight + sqp_tight / 20,
+        "QP iterations {qp_loose} vs {qp_tight}, SQP iterations {sqp_loose} vs {sqp_tight}"
+    );
 }
 
 /// Keeping the exact Hessian blocks whenever the QP is convex without them gives the SQP its
@@ -334,10 +373,13 @@ fn dock_runs(settings: SqpSettings) -> (Vec<f64>, u32, u32, u32) {
 #[test]
 fn exact_blocks_and_inexact_early_qps_save_iterations_at_the_same_kkt_points() {
     let exact = SqpSettings::default().with_inexact_qp(0.0, 0.0);
-    let (objective_exact, sqp_exact, qp_exact, resolves_exact) = dock_runs(exact);
-    let (objective_always, sqp_always, _, resolves_always) =
-        dock_runs(exact.with_convexification(Convexification::Always));
-    let (objective_default, sqp_default, qp_default, _) = dock_runs(SqpSettings::default());
+    let (objective_exact, sqp_exact, qp_exact, resolves_exact) = stage_runs(Stage::Dock, exact);
+    let (objective_always, sqp_always, _, resolves_always) = stage_runs(
+        Stage::Dock,
+        exact.with_convexification(Convexification::Always),
+    );
+    let (objective_default, sqp_default, qp_default, _) =
+        stage_runs(Stage::Dock, SqpSettings::default());
     // Convexifying first never solves a QP twice; trying the exact blocks first sometimes
     // meets negative curvature and solves again, but not on most iterations.
     assert_eq!(resolves_always, 0);
@@ -420,5 +462,15 @@ fn non_finite_inputs_give_a_status() {
     for max in [-1e-2, f64::NAN, f64::INFINITY] {
         let settings = SqpSettings::default().with_rti_qp_tol_max(max);
         assert!(Sqp::<Dock, 40, 3, 3, 9, 0>::new(settings).is_err(), "{max}");
+    }
+    // The retry's loosening must keep the tolerance below the KKT error.
+    for (factor, ratio) in [(1e-2, 0.5), (1e-2, f64::NAN), (1e-2, 100.0), (0.2, 10.0)] {
+        let settings = SqpSettings::default()
+            .with_inexact_qp(factor, 1e-3)
+            .with_convexified_qp_tol_ratio(ratio);
+        assert!(
+            Sqp::<Dock, 40, 3, 3, 9, 0>::new(settings).is_err(),
+            "{factor} {ratio}"
+        );
     }
 }

@@ -240,6 +240,12 @@ enum QpUse {
     /// tolerance loosened to the same value (an active row's slack is `mu / lam`, an error of
     /// that size).
     RealTime,
+    /// A full solve's QP solved again with convexified blocks after the exact ones failed:
+    /// the exact Hessian is indefinite there, so the iterate is far from a solution where the
+    /// SQP would converge fast, and its step only has to be a good model step. Loosened with
+    /// [`SqpSettings::qp_tol_factor`] times [`SqpSettings::convexified_qp_tol_ratio`] and no
+    /// cap, the complementarity as in [`QpUse::FullSolve`].
+    ConvexifiedRetry,
 }
 
 /// Settings of [`Sqp`]. Build with [`SqpSettings::default`] and the `with_*` setters.
@@ -290,10 +296,21 @@ pub struct SqpSettings {
     /// tolerance in proportion; the stationarity tolerance, which the QP measures relative to
     /// the size of its gradient, divided by that size), so the early QPs stop sooner while the
     /// last ones, near the solution, are exact. `0` solves every QP to [`SqpSettings::qp`]'s
-    /// tolerances.
+    /// tolerances. After a step that the line search refused, the next QP is solved to those
+    /// tolerances too: the inexact solution would otherwise be found again from its own warm
+    /// start, and the solve would stand still.
     pub qp_tol_factor: f64,
     /// See [`SqpSettings::qp_tol_factor`]. Default `1e-3`.
     pub qp_tol_max: f64,
+    /// A full solve's QP that is solved again with convexified blocks, after the exact blocks
+    /// failed (see [`Convexification::WhenNeeded`]), is loosened with `qp_tol_factor *
+    /// convexified_qp_tol_ratio` and without the cap [`SqpSettings::qp_tol_max`]: the exact
+    /// Hessian is indefinite there, so the iterate is far from a solution. Default `10`
+    /// (`0.1 e`): 1 269 interior-point iterations over the 20 approach instances, against 1 954
+    /// with those QPs treated like the others (`0.01 e`, capped) and 1 550 with `1` (`0.01 e`,
+    /// no cap), at the same local minima (2026-12-22). `qp_tol_factor *
+    /// convexified_qp_tol_ratio` must stay below 1.
+    pub convexified_qp_tol_ratio: f64,
     /// The cap that replaces [`SqpSettings::qp_tol_max`] in the QP of a real-time iteration,
     /// whose step is taken in full and corrected at the next period's linearisation; there the
     /// complementarity tolerance is loosened to the same value, not in proportion. Default
@@ -348,6 +365,7 @@ impl SqpSettings {
                 .with_max_iter(100),
             qp_tol_factor: 1e-2,
             qp_tol_max: 1e-3,
+            convexified_qp_tol_ratio: 10.0,
             rti_qp_tol_max: 1e-4,
             reuse_qp_solution: true,
             qp_warm_start: WarmStart::PrimalDual,
@@ -398,6 +416,13 @@ impl SqpSettings {
     pub const fn with_inexact_qp(mut self, factor: f64, max: f64) -> Self {
         self.qp_tol_factor = factor;
         self.qp_tol_max = max;
+        self
+    }
+
+    /// Sets [`SqpSettings::convexified_qp_tol_ratio`].
+    #[must_use]
+    pub const fn with_convexified_qp_tol_ratio(mut self, ratio: f64) -> Self {
+        self.convexified_qp_tol_ratio = ratio;
         self
     }
 
@@ -470,7 +495,7 @@ impl SqpSettings {
     /// The first field out of range.
     pub fn validate(&self) -> Result<(), SqpError> {
         let positive = |v: f64| v.is_finite() && v > 0.0;
-        let checks: [(bool, &'static str, &'static str); 16] = [
+        let checks: [(bool, &'static str, &'static str); 17] = [
             (
                 self.nonmonotone_memory >= 1 && self.nonmonotone_memory <= NONMONOTONE_CAPACITY,
                 "nonmonotone_memory",
@@ -532,6 +557,12 @@ impl SqpSettings {
                 self.rti_qp_tol_max.is_finite() && self.rti_qp_tol_max >= 0.0,
                 "rti_qp_tol_max",
                 "finite and >= 0",
+            ),
+            (
+                self.convexified_qp_tol_ratio >= 1.0
+                    && self.qp_tol_factor * self.convexified_qp_tol_ratio < 1.0,
+                "convexified_qp_tol_ratio",
+                ">= 1, with qp_tol_factor * convexified_qp_tol_ratio < 1",
             ),
         ];
         for (ok, field, requirement) in checks {
@@ -1192,6 +1223,7 @@ impl<
             self.reset(x0);
         }
         let mut first_qp_warm = self.start_qp_from_last_solution();
+        let mut exact_qp_next = false;
         self.best = self.iterate;
         self.best_info = SqpInfo {
             objective: f64::NAN,
@@ -1254,9 +1286,17 @@ impl<
                 WarmStart::Cold
             };
             let exact_first = self.exact_blocks_first();
-            self.set_qp_settings(err, exact_first);
+            // After a refused step the QP is solved to the tightest tolerances: an inexact
+            // solution that the line search refused would otherwise be found again from its
+            // own warm start, and the solve would stand still.
+            let qp_err = if core::mem::take(&mut exact_qp_next) {
+                0.0
+            } else {
+                err
+            };
+            self.set_qp_settings(qp_err, exact_first);
             let qp_status = if exact_first {
-                self.solve_qp_exact_first(err, QpUse::FullSolve, qp_start)
+                self.solve_qp_exact_first(qp_err, QpUse::FullSolve, qp_start)
             } else {
                 self.convexify_qp();
                 self.solve_qp(qp_start)
@@ -1279,6 +1319,7 @@ impl<
                     break;
                 }
             }
+            let refused_before = self.info.line_search_failures;
             match self.step(p) {
                 Ok(()) => {}
                 Err(s) => {
@@ -1286,6 +1327,7 @@ impl<
                     break;
                 }
             }
+            exact_qp_next = self.info.line_search_failures > refused_before;
             last_duration = clock.now() - t_iter;
         }
         if status == SqpStatus::Converged {
@@ -1487,7 +1529,11 @@ impl<
         }
         self.info.qp_resolves += 1;
         self.convexify_qp();
-        self.set_qp_settings_for(err, false, used);
+        let retry = match used {
+            QpUse::FullSolve | QpUse::ConvexifiedRetry => QpUse::ConvexifiedRetry,
+            QpUse::RealTime => QpUse::RealTime,
+        };
+        self.set_qp_settings_for(err, false, retry);
         self.solve_qp(start)
     }
 
@@ -1811,11 +1857,15 @@ impl<
     /// regularised Newton step.
     fn set_qp_settings_for(&mut self, err: f64, exact_blocks: bool, used: QpUse) {
         let base = self.settings.qp;
-        let cap = match used {
-            QpUse::FullSolve => self.settings.qp_tol_max,
-            QpUse::RealTime => self.settings.rti_qp_tol_max,
+        let (factor, cap) = match used {
+            QpUse::FullSolve => (self.settings.qp_tol_factor, self.settings.qp_tol_max),
+            QpUse::ConvexifiedRetry => (
+                self.settings.qp_tol_factor * self.settings.convexified_qp_tol_ratio,
+                f64::INFINITY,
+            ),
+            QpUse::RealTime => (self.settings.qp_tol_factor, self.settings.rti_qp_tol_max),
         };
-        let loose = (self.settings.qp_tol_factor * err).min(cap);
+        let loose = (factor * err).min(cap);
         // The QP's stationarity tolerance is relative to the size of its gradient (among other
         // terms); the KKT error `err` is absolute. Divided by that size, the loosened tolerance
         // stays below `err`, so a QP is never solved by the zero step while the iterate is not.
@@ -1831,7 +1881,7 @@ impl<
             q.tol_eq = base.tol_eq.max(loose);
             q.tol_ineq = base.tol_ineq.max(loose);
             q.tol_comp = base.tol_comp.max(match used {
-                QpUse::FullSolve => loose * base.tol_comp / base.tol_stat,
+                QpUse::FullSolve | QpUse::ConvexifiedRetry => loose * base.tol_comp / base.tol_stat,
                 QpUse::RealTime => loose,
             });
         }

@@ -1850,11 +1850,11 @@ impl<
     }
 
     /// The QP settings for an iterate with KKT error `err`: those of [`SqpSettings::qp`], with
-    /// the tolerances loosened to `min(qp_tol_factor * err, cap)`, the cap that of `used` (see
-    /// [`QpUse`], which also says how far the complementarity tolerance follows). A QP with the
-    /// exact blocks (`exact_blocks`) gets no regularisation beyond the first retry: a pivot that
-    /// needs more means negative curvature, which the convexification handles better than a
-    /// regularised Newton step.
+    /// the tolerances loosened to `min(factor * err, cap)`, the factor and the cap those of
+    /// `used` (see [`QpUse`], which also says how far the complementarity tolerance follows).
+    /// A QP with the exact blocks (`exact_blocks`) gets no regularisation beyond the first
+    /// retry: a pivot that needs more means negative curvature, which the convexification
+    /// handles better than a regularised Newton step.
     fn set_qp_settings_for(&mut self, err: f64, exact_blocks: bool, used: QpUse) {
         let base = self.settings.qp;
         let (factor, cap) = match used {

@@ -227,11 +227,11 @@ pub fn jacobi_eigen<const M: usize>(a: &mut [[f64; M]; M], n: usize, v: &mut [[f
 
 /// Cyclic Jacobi rotations of the symmetric `live` lanes of `a` (each must be exactly
 /// symmetric, and stays so): on return their diagonals hold the eigenvalues and the rows of
-/// `vt` the eigenvectors. A smaller matrix padded with zeros to `M` is rotated exactly as it
-/// would be on its own: the padding's entries are zero, so its rotations are skipped and its
-/// sums add nothing. The loops run over the compile-time `M`, which the compiler unrolls. Each lane sees exactly the operations of
-/// a decomposition of its own, in the same order, and stops when its own off-diagonal part has
-/// converged: a lane's result does not depend on the others.
+/// `vt` the eigenvectors. Each lane sees exactly the operations of a decomposition of its own,
+/// in the same order, and stops when its own off-diagonal part has converged: a lane's result
+/// does not depend on the others. A smaller matrix padded with zeros to `M` is rotated exactly
+/// as it would be on its own (the padding's rotations are skipped and its sums add nothing),
+/// so the loops run over the compile-time `M`, which the compiler unrolls.
 ///
 /// The eigenvectors are rotated on whole rows, like the rows of `a`; the columns of `a` are
 /// rotated in rows `p` and `q` only and copied elsewhere from its rows, which for the symmetric
@@ -363,8 +363,8 @@ fn rotate<const M: usize, const ALL: bool>(
     }
 }
 
-/// Makes the symmetric leading `n x n` part of every block of `blocks` satisfy `h >= eps I`,
-/// group by group (see the module documentation; entries between different groups must be
+/// Makes every block of `blocks` (its symmetric leading part) satisfy `h >= eps I`, group by
+/// group (see the module documentation; entries between different groups must be
 /// zero). Each block comes out as a convexification of its own would leave it, bit for bit;
 /// the blocks that need an eigen-decomposition are decomposed [`LANES`] at a time.
 pub fn convexify_blocks<B: Blocks + ?Sized>(

@@ -54,15 +54,19 @@ pub(crate) fn factor<
         let st = &qp.stages[k];
         let sw = &mut work.stages[k];
         sw.p_next = p_next;
-        let mut pb: Mat<NX, NU> = zeros();
-        gemm_nn(&p_next, &st.B, &mut pb);
-        // Rk = R + B' P B + D' W D + diag(w_u), then + reg (1 + |Rk_ii|) on the diagonal.
+        // The inequality terms first: they do not depend on `P`, so they are not on the
+        // recursion's chain from one stage to the next and overlap with it.
+        // Rk = R + D' W D + diag(w_u) + B' P B, then + reg (1 + |Rk_ii|) on the diagonal.
         // Only the lower triangle is formed: the factorisation reads nothing else.
         let mut rk = st.R;
-        gemm_tn_add_lower(&st.B, &pb, &mut rk);
         gemm_tda_add_lower(&st.D, &sw.g.w, &mut rk);
         for i in 0..NU {
             rk[i][i] += sw.ub.w[i];
+        }
+        let mut pb: Mat<NX, NU> = zeros();
+        gemm_nn(&p_next, &st.B, &mut pb);
+        gemm_tn_add_lower(&st.B, &pb, &mut rk);
+        for i in 0..NU {
             rk[i][i] += reg * (1.0 + rk[i][i].abs());
         }
         ldlt(&mut rk, &mut sw.inv_diag, PIVOT_MIN)?;
@@ -70,12 +74,18 @@ pub(crate) fn factor<
         if k == 0 {
             break;
         }
+        // Sk = S + D' W C + B' P A
+        let mut sk = st.S;
+        gemm_tdn_add(&st.D, &sw.g.w, &st.C, &mut sk);
+        // P_k = Q + C' W C + diag(w_x) + A' P A + Sk' K: lower triangle, then mirrored.
+        let mut p = st.Q;
+        gemm_tda_add_lower(&st.C, &sw.g.w, &mut p);
+        for i in 0..NX {
+            p[i][i] += sw.xb.w[i];
+        }
         let mut pa: Mat<NX, NX> = zeros();
         gemm_nn(&p_next, &st.A, &mut pa);
-        // Sk = S + B' P A + D' W C
-        let mut sk = st.S;
         gemm_tn_add(&st.B, &pa, &mut sk);
-        gemm_tdn_add(&st.D, &sw.g.w, &st.C, &mut sk);
         // K = -Rk^{-1} Sk, column by column.
         for j in 0..NX {
             let mut col = [0.0; NU];
@@ -87,14 +97,7 @@ pub(crate) fn factor<
                 sw.k[i][j] = -col[i];
             }
         }
-        // P_k = Q + A' P A + C' W C + diag(w_x) + Sk' K
-        // Lower triangle of the symmetric sum, then mirrored.
-        let mut p = st.Q;
         gemm_tn_add_lower(&st.A, &pa, &mut p);
-        gemm_tda_add_lower(&st.C, &sw.g.w, &mut p);
-        for i in 0..NX {
-            p[i][i] += sw.xb.w[i];
-        }
         gemm_tn_add_lower(&sk, &sw.k, &mut p);
         mirror_lower(&mut p);
         p_next = p;

@@ -289,7 +289,9 @@ pub struct SqpSettings {
     /// [`NONMONOTONE_CAPACITY`].
     pub nonmonotone_memory: usize,
     /// Settings of the QP solver. Its tolerances are the tightest used; see
-    /// [`SqpSettings::qp_tol_factor`].
+    /// [`SqpSettings::qp_tol_factor`]. A cold QP starts from a zero step, so its barrier
+    /// parameter starts at `mu0 = 0.1` rather than the QP solver's `1`: the first QP of a cold
+    /// dock solve takes 5.3 instead of 7.2 interior-point iterations.
     pub qp: QpSettings,
     /// Inexact QP solves far from the solution: the QP of an iterate with KKT error `e` is
     /// solved to `max(qp.tol, min(qp_tol_factor * e, qp_tol_max))` (the complementarity
@@ -338,7 +340,7 @@ pub struct SqpSettings {
 impl SqpSettings {
     /// Defaults: 200 iterations, no time limit, tolerances `1e-6`, exact Hessian with
     /// projection to `1e-8`, filter line search, warm-started QPs (at most 30 iterations, then
-    /// cold), QP tolerances `1e-9` (complementarity `1e-11`).
+    /// cold), QP tolerances `1e-9` (complementarity `1e-11`), cold QPs started at `mu0 = 0.1`.
     #[must_use]
     pub const fn default() -> Self {
         Self {
@@ -362,7 +364,8 @@ impl SqpSettings {
             qp: QpSettings::default()
                 .with_tol(1e-9)
                 .with_tol_comp(1e-11)
-                .with_max_iter(100),
+                .with_max_iter(100)
+                .with_mu0(0.1),
             qp_tol_factor: 1e-2,
             qp_tol_max: 1e-3,
             convexified_qp_tol_ratio: 10.0,

@@ -9,15 +9,15 @@
 //! `phi(z + alpha d) <= phi(z) + eta alpha D` (Armijo). The penalty `rho` only grows within a
 //! solve: `rho >= penalty_factor * |lambda_QP|_inf + penalty_offset` makes `D < 0` for a convex QP.
 //!
-//! The filter ([`Filter`]) judges the same two terms, violation `theta` and objective `f`,
-//! without a penalty (Waechter & Biegler 2006, section 2.3, with IPOPT's constants). A trial
-//! point is acceptable when no filter entry `(theta_j, f_j)` dominates it (`theta < theta_j` or
-//! `f < f_j`) and `theta <= theta_max`. It must also improve on the current iterate: where the
-//! step is a descent direction of `f` that dominates the violation (`grad f' d < 0` and
-//! `alpha (-grad f' d)^s_f > delta theta^s_theta`) and the iterate is nearly feasible
-//! (`theta <= theta_min`), by Armijo on `f` alone; otherwise by `theta' <= (1 - g_theta) theta`
-//! or `f' <= f - g_f theta`. Iterates accepted by the second rule enter the filter, with the
-//! margins `((1 - g_theta) theta, f - g_f theta)`.
+//! The filter (`Filter`, internal to this module) judges the same two terms, violation `theta` and
+//! objective `f`, without a penalty (Waechter & Biegler 2006, section 2.3, with IPOPT's constants).
+//! A trial point is acceptable when no filter entry `(theta_j, f_j)` dominates it
+//! (`theta < theta_j` or `f < f_j`) and `theta <= theta_max`. It must also improve on the current
+//! iterate: where the step is a descent direction of `f` that dominates the violation
+//! (`grad f' d < 0` and `alpha (-grad f' d)^s_f > delta theta^s_theta`) and the iterate is nearly
+//! feasible (`theta <= theta_min`), by Armijo on `f` alone; otherwise by
+//! `theta' <= (1 - g_theta) theta` or `f' <= f - g_f theta`. Iterates accepted by the second rule
+//! enter the filter, with the margins `((1 - g_theta) theta, f - g_f theta)`.
 
 use crate::OcpProblem;
 
@@ -103,8 +103,9 @@ pub(crate) fn merit_terms<
     }
 }
 
-/// Number of entries a [`Filter`] keeps; when it is full, the entry with the largest
-/// violation (the least restrictive at small violations) gives way.
+/// Number of entries the filter of [`super::Globalization::FilterLineSearch`] keeps; when it is
+/// full, the entry with the largest violation (the least restrictive at small violations) gives
+/// way.
 pub const FILTER_CAPACITY: usize = 32;
 
 /// Margin on the violation of filter entries and of the sufficient decrease.

@@ -367,6 +367,30 @@ fn looser_convexified_qps_take_fewer_iterations_at_the_same_points() {
     );
 }
 
+/// The SQP starts its cold QPs (the first of every cold solve) at the barrier parameter
+/// `mu0 = 0.1` instead of the QP solver's default `1`: fewer interior-point iterations on the
+/// dock, where the first QP is the largest share, at the same points and SQP iterations.
+#[test]
+fn cold_qps_started_at_a_smaller_barrier_take_fewer_iterations_at_the_same_points() {
+    let default = SqpSettings::default();
+    assert!(
+        (default.qp.mu0 - 0.1).abs() < 1e-15,
+        "mu0 {}",
+        default.qp.mu0
+    );
+    let (objective_small, sqp_small, qp_small, _) = stage_runs(Stage::Dock, default);
+    let (objective_one, sqp_one, qp_one, _) =
+        stage_runs(Stage::Dock, default.with_qp(default.qp.with_mu0(1.0)));
+    for (a, b) in objective_small.iter().zip(&objective_one) {
+        assert!(rel(*a, *b).abs() <= 1e-5, "{a} vs {b}");
+    }
+    // Measured: 275 against 315 interior-point iterations, 110 SQP iterations for both.
+    assert!(
+        10 * qp_small <= 9 * qp_one && sqp_small <= sqp_one + sqp_one / 20,
+        "QP iterations {qp_small} vs {qp_one}, SQP iterations {sqp_small} vs {sqp_one}"
+    );
+}
+
 /// Keeping the exact Hessian blocks whenever the QP is convex without them gives the SQP its
 /// fast local convergence back: fewer iterations than convexifying every block, same KKT
 /// points. Solving the early QPs inexactly saves interior-point iterations, not SQP ones.

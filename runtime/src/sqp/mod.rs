@@ -289,9 +289,9 @@ pub struct SqpSettings {
     /// [`NONMONOTONE_CAPACITY`].
     pub nonmonotone_memory: usize,
     /// Settings of the QP solver. Its tolerances are the tightest used; see
-    /// [`SqpSettings::qp_tol_factor`]. A cold QP starts from a zero step, so its barrier
-    /// parameter starts at `mu0 = 0.1` rather than the QP solver's `1`: the first QP of a cold
-    /// dock solve takes 5.3 instead of 7.2 interior-point iterations.
+    /// [`SqpSettings::qp_tol_factor`]. Cold QPs start at the barrier parameter `mu0 = 0.1`
+    /// rather than the QP solver's default `1`: the first QP of a cold dock solve then takes 5.3
+    /// instead of 7.2 interior-point iterations.
     pub qp: QpSettings,
     /// Inexact QP solves far from the solution: the QP of an iterate with KKT error `e` is
     /// solved to `max(qp.tol, min(qp_tol_factor * e, qp_tol_max))` (the complementarity

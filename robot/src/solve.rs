@@ -5,7 +5,7 @@ use std::time::Instant;
 
 use generated::{approach_parameters, dock_parameters};
 use runtime::OcpProblem;
-use runtime::sqp::{Sqp, SqpError, SqpSettings, SqpStart, SqpStatus};
+use runtime::sqp::{NoClock, Sqp, SqpError, SqpIterationRecord, SqpSettings, SqpStart, SqpStatus};
 use serde::Serialize;
 
 use crate::instances::{Instance, InstanceSet, Stage};
@@ -17,6 +17,55 @@ pub enum Horizon {
     N40,
     /// N = 20 (references under `n20`).
     N20,
+}
+
+/// One SQP iteration of an instance's logged solve (`trolley solve --trace`): the residuals and
+/// objective where its QP was built, the QP's work and the step.
+#[derive(Clone, Debug, Serialize, PartialEq)]
+pub struct IterationRow {
+    /// Iteration number, from 1.
+    pub iteration: u32,
+    /// Largest KKT residual.
+    pub kkt: f64,
+    /// Stationarity residual.
+    pub stationarity: f64,
+    /// Dynamics defect.
+    pub dynamics: f64,
+    /// Bound and constraint violation.
+    pub inequality: f64,
+    /// Complementarity residual.
+    pub complementarity: f64,
+    /// Objective.
+    pub objective: f64,
+    /// Interior-point iterations of the iteration's QP solves.
+    pub qp_iterations: u32,
+    /// Whether the QP was solved again with convexified blocks.
+    pub qp_resolved: bool,
+    /// Stage blocks the convexification changed.
+    pub convexified_blocks: u32,
+    /// Step length taken.
+    pub step: f64,
+    /// Whether the line search found no acceptable step length.
+    pub line_search_failed: bool,
+}
+
+impl From<&SqpIterationRecord> for IterationRow {
+    fn from(r: &SqpIterationRecord) -> Self {
+        Self {
+            iteration: r.iteration,
+            kkt: r.residuals.max(),
+            stationarity: r.residuals.stat,
+            dynamics: r.residuals.eq,
+            inequality: r.residuals.ineq,
+            complementarity: r.residuals.comp,
+            objective: r.objective,
+            qp_iterations: r.qp_iterations,
+            qp_resolved: r.qp_resolved,
+            convexified_blocks: r.convexified_blocks,
+            step: r.step,
+            line_search_failed: r.line_search_failed,
+        }
+    }
 }
 
 /// The outcome of one instance.
@@ -48,6 +97,9 @@ pub struct SolveRecord {
     pub best_known_objective: Option<f64>,
     /// The optimal stage inputs (controls, then slacks).
     pub u: Vec<Vec<f64>>,
+    /// Every SQP iteration of one more, untimed cold solve (empty unless asked for).
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub iteration_log: Vec<IterationRow>,
 }
 
 /// One solver per generated problem, built once and re-used for every instance.
@@ -65,6 +117,7 @@ fn solve_one<P: OcpProblem, const N: usize, const NU: usize, const NG: usize>(
     stage: &'static str,
     reference: Option<crate::instances::Reference>,
     repeats: usize,
+    trace: bool,
 ) -> SolveRecord {
     // Every repetition is a full cold start; the fastest is kept (a loaded machine only adds time).
     let mut best = f64::INFINITY;
@@ -73,6 +126,17 @@ fn solve_one<P: OcpProblem, const N: usize, const NU: usize, const NG: usize>(
         let start = Instant::now();
         status = sqp.solve(&inst.x0, p, SqpStart::Cold);
         best = best.min(start.elapsed().as_secs_f64());
+    }
+    let mut iteration_log = Vec::new();
+    if trace {
+        // The same cold solve again (the same iterates), logged; its status is the record's.
+        status = sqp.solve_observed(
+            &inst.x0,
+            p,
+            SqpStart::Cold,
+            &mut NoClock,
+            &mut |r: &SqpIterationRecord| iteration_log.push(IterationRow::from(r)),
+        );
     }
     let info = *sqp.info();
     let u = sqp.iterate().u.iter().map(|u| u.to_vec()).collect();
@@ -90,6 +154,7 @@ fn solve_one<P: OcpProblem, const N: usize, const NU: usize, const NG: usize>(
         ipopt_objective: reference.map(|r| r.ipopt_objective),
         best_known_objective: reference.map(|r| r.best_known_objective),
         u,
+        iteration_log,
     }
 }
 
@@ -105,12 +170,14 @@ pub fn workspace_sizes() -> [usize; 4] {
 }
 
 /// Solves every instance of `set` with the problems of `horizon` and `settings`, timing the
-/// fastest of `repeats` cold solves of each.
+/// fastest of `repeats` cold solves of each; with `trace`, each record also logs every SQP
+/// iteration of one more cold solve.
 pub fn solve_instances(
     set: &InstanceSet,
     horizon: Horizon,
     settings: SqpSettings,
     repeats: usize,
+    trace: bool,
 ) -> Result<Vec<SolveRecord>, SqpError> {
     let mut solvers = Solvers {
         approach: Box::new(Sqp::new(settings)?),
@@ -136,10 +203,17 @@ pub fn solve_instances(
                     "approach",
                     reference,
                     repeats,
+                    trace,
                 ),
-                (Stage::Dock, Horizon::N40) => {
-                    solve_one(&mut solvers.dock, inst, &pd, "dock", reference, repeats)
-                }
+                (Stage::Dock, Horizon::N40) => solve_one(
+                    &mut solvers.dock,
+                    inst,
+                    &pd,
+                    "dock",
+                    reference,
+                    repeats,
+                    trace,
+                ),
                 (Stage::Approach, Horizon::N20) => solve_one(
                     &mut solvers.approach_n20,
                     inst,
@@ -147,10 +221,17 @@ pub fn solve_instances(
                     "approach",
                     reference,
                     repeats,
+                    trace,
                 ),
-                (Stage::Dock, Horizon::N20) => {
-                    solve_one(&mut solvers.dock_n20, inst, &pd, "dock", reference, repeats)
-                }
+                (Stage::Dock, Horizon::N20) => solve_one(
+                    &mut solvers.dock_n20,
+                    inst,
+                    &pd,
+                    "dock",
+                    reference,
+                    repeats,
+                    trace,
+                ),
             }
         })
         .collect();

@@ -13,11 +13,32 @@ fn first_two() -> InstanceSet {
     set
 }
 
+/// `trolley solve --trace`: each record logs every SQP iteration of its solve, and the log adds
+/// up to the record's counts; without it the records carry no log.
+#[test]
+fn traced_records_log_every_sqp_iteration() {
+    let set = first_two();
+    let plain = solve_instances(&set, Horizon::N40, SqpSettings::default(), 1, false).unwrap();
+    let traced = solve_instances(&set, Horizon::N40, SqpSettings::default(), 1, true).unwrap();
+    for (a, b) in plain.iter().zip(&traced) {
+        assert!(a.iteration_log.is_empty());
+        assert_eq!(
+            (a.iterations, a.qp_iterations),
+            (b.iterations, b.qp_iterations)
+        );
+        assert_eq!(a.u, b.u, "{}", a.name);
+        assert_eq!(b.iteration_log.len(), b.iterations as usize, "{}", b.name);
+        let qp: u32 = b.iteration_log.iter().map(|r| r.qp_iterations).sum();
+        assert_eq!(qp, b.qp_iterations, "{}", b.name);
+        assert!(b.iteration_log.iter().all(|r| r.kkt > 1e-6 && r.step > 0.0));
+    }
+}
+
 #[test]
 fn first_approach_and_dock_instances_converge() {
     let set = first_two();
     for horizon in [Horizon::N40, Horizon::N20] {
-        let records = solve_instances(&set, horizon, SqpSettings::default(), 1).unwrap();
+        let records = solve_instances(&set, horizon, SqpSettings::default(), 1, false).unwrap();
         assert_eq!(records.len(), 2);
         for r in &records {
             assert_eq!(r.status, "Converged", "{}", r.name);

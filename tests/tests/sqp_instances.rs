@@ -10,7 +10,10 @@ use robot::instances::{Instance, Stage, load, reference_path};
 use runtime::OcpProblem;
 use runtime::qp::QpBackend;
 use runtime::reference::ClarabelQp;
-use runtime::sqp::{Convexification, Sqp, SqpInfo, SqpIterate, SqpSettings, SqpStart, SqpStatus};
+use runtime::sqp::{
+    Convexification, NoClock, Sqp, SqpInfo, SqpIterate, SqpIterationRecord, SqpSettings, SqpStart,
+    SqpStatus,
+};
 
 const TOL: f64 = 1e-6;
 
@@ -365,6 +368,69 @@ fn looser_convexified_qps_take_fewer_iterations_at_the_same_points() {
         10 * qp_loose <= 9 * qp_tight && sqp_loose <= sqp_tight + sqp_tight / 20,
         "QP iterations {qp_loose} vs {qp_tight}, SQP iterations {sqp_loose} vs {sqp_tight}"
     );
+}
+
+/// The iteration log of `Sqp::solve_observed`: one record per iteration, numbered from 1, whose
+/// QP work adds up to the solve's, with the residuals where each QP was built (falling to the
+/// tolerance only after the last), and the same solve as without an observer.
+#[test]
+fn the_iteration_log_accounts_for_every_iteration_of_the_same_solve() {
+    let set = load(&reference_path()).expect("reference instances");
+    let mut sqp = Box::new(Sqp::<Approach, 40, 3, 2, 8, 0>::new(SqpSettings::default()).unwrap());
+    for inst in set
+        .instances
+        .iter()
+        .filter(|i| i.stage == Stage::Approach)
+        .take(3)
+    {
+        let p = approach_parameters(inst.goal, &inst.obstacles);
+        assert_eq!(
+            sqp.solve(&inst.x0, &p, SqpStart::Cold),
+            SqpStatus::Converged
+        );
+        let (plain, plain_u) = (*sqp.info(), sqp.iterate().u);
+        let mut log: Vec<SqpIterationRecord> = Vec::new();
+        let status = sqp.solve_observed(
+            &inst.x0,
+            &p,
+            SqpStart::Cold,
+            &mut NoClock,
+            &mut |r: &SqpIterationRecord| log.push(*r),
+        );
+        assert_eq!(status, SqpStatus::Converged);
+        let info = *sqp.info();
+        assert_eq!(sqp.iterate().u, plain_u, "{}: another solution", inst.name);
+        assert_eq!(info.qp_iterations, plain.qp_iterations);
+        assert_eq!(log.len(), info.iterations as usize, "{}", inst.name);
+        for (i, r) in log.iter().enumerate() {
+            assert_eq!(r.iteration as usize, i + 1);
+            assert!(
+                r.step > 0.0 && r.step <= 1.0,
+                "{}: step {}",
+                inst.name,
+                r.step
+            );
+            // Under `WhenNeeded` blocks are convexified only for a QP solved again.
+            assert!(
+                r.qp_resolved || r.convexified_blocks == 0,
+                "{}: {r:?}",
+                inst.name
+            );
+            // Every QP was built where the solve had not yet converged.
+            assert!(r.residuals.max() > 1e-6, "{}: {r:?}", inst.name);
+        }
+        let qp: u32 = log.iter().map(|r| r.qp_iterations).sum();
+        let resolved = log.iter().filter(|r| r.qp_resolved).count();
+        assert_eq!(qp, info.qp_iterations, "{}", inst.name);
+        assert_eq!(resolved, info.qp_resolves as usize, "{}", inst.name);
+        // The first QP is built at the cold start, whose objective the log reports.
+        assert!(
+            log[0].objective > info.objective,
+            "{}: {:?}",
+            inst.name,
+            log[0]
+        );
+    }
 }
 
 /// The SQP starts its cold QPs (the first of every cold solve) at the barrier parameter

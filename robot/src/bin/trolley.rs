@@ -185,6 +185,11 @@ enum Command {
         /// Start every QP cold instead of from the previous QP's solution.
         #[arg(long)]
         qp_cold: bool,
+        /// Log every SQP iteration of one more (untimed) cold solve per instance: the KKT
+        /// residuals and objective where its QP was built, the QP's interior-point iterations,
+        /// the convexified blocks and the step (printed, and in the `--json` records).
+        #[arg(long)]
+        trace: bool,
     },
     /// Drive a route through a scenario's world with noisy odometry and the simulated laser,
     /// build the occupancy grid with scan matching and write it in the ROS map_server format
@@ -386,6 +391,7 @@ fn run(command: Command) -> Result<(), String> {
             globalization,
             convexify,
             qp_cold,
+            trace,
         } => {
             let set = robot::instances::load(&instances).map_err(|e| e.to_string())?;
             let horizon = if n20 { Horizon::N20 } else { Horizon::N40 };
@@ -425,9 +431,12 @@ fn run(command: Command) -> Result<(), String> {
             if qp_cold {
                 settings = settings.with_qp_warm_start(WarmStart::Cold);
             }
-            let records = solve_instances(&set, horizon, settings, repeats)
+            let records = solve_instances(&set, horizon, settings, repeats, trace)
                 .map_err(|e| format!("solver setup: {e:?}"))?;
             print_solve(&records);
+            if trace {
+                print_iteration_logs(&records);
+            }
             if let Some(path) = json {
                 let text = serde_json::to_string_pretty(&records).map_err(|e| e.to_string())?;
                 fs::write(&path, text).map_err(|e| format!("{}: {e}", path.display()))?;
@@ -444,6 +453,47 @@ fn run(command: Command) -> Result<(), String> {
                 fs::write(&path, text).map_err(|e| format!("{}: {e}", path.display()))?;
             }
             Ok(())
+        }
+    }
+}
+
+fn print_iteration_logs(records: &[SolveRecord]) {
+    for r in records {
+        say!("{}: {} SQP iterations", r.name, r.iteration_log.len());
+        say!(
+            "{:>4} {:>9} {:>9} {:>9} {:>9} {:>9} {:>15} {:>6} {:>6} {:>6} {:>8}",
+            "it",
+            "kkt",
+            "stat",
+            "eq",
+            "ineq",
+            "comp",
+            "objective",
+            "qp_it",
+            "resolv",
+            "blocks",
+            "step"
+        );
+        for row in &r.iteration_log {
+            say!(
+                "{:>4} {:>9.1e} {:>9.1e} {:>9.1e} {:>9.1e} {:>9.1e} {:>15.6} {:>6} {:>6} {:>6} {:>8.2e}{}",
+                row.iteration,
+                row.kkt,
+                row.stationarity,
+                row.dynamics,
+                row.inequality,
+                row.complementarity,
+                row.objective,
+                row.qp_iterations,
+                if row.qp_resolved { "yes" } else { "no" },
+                row.convexified_blocks,
+                row.step,
+                if row.line_search_failed {
+                    "  (line search failed)"
+                } else {
+                    ""
+                }
+            );
         }
     }
 }

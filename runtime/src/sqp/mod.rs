@@ -676,6 +676,50 @@ impl Clock for NoClock {
     }
 }
 
+/// One iteration of a full solve, as [`Sqp::solve_observed`] reports it after the step: where
+/// the QP was built, what solving it took and how far the step went.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct SqpIterationRecord {
+    /// Iteration number, from 1 ([`SqpInfo::iterations`] after the last one).
+    pub iteration: u32,
+    /// KKT residuals at the iterate the QP was built at.
+    pub residuals: KktResiduals,
+    /// Objective at that iterate.
+    pub objective: f64,
+    /// Interior-point iterations of this iteration's QP solves (a failed attempt with the exact
+    /// blocks and a cold retry of a warm start included).
+    pub qp_iterations: u32,
+    /// Whether the QP was solved again with convexified blocks after the exact ones failed.
+    pub qp_resolved: bool,
+    /// Stage blocks the convexification changed (0 when the exact blocks were used).
+    pub convexified_blocks: u32,
+    /// Step length taken.
+    pub step: f64,
+    /// Whether the line search found no acceptable step length.
+    pub line_search_failed: bool,
+}
+
+/// Receives one [`SqpIterationRecord`] per iteration of [`Sqp::solve_observed`]; any
+/// `FnMut(&SqpIterationRecord)` is one.
+pub trait SqpObserver {
+    /// Called after the step of each iteration.
+    fn iteration(&mut self, record: &SqpIterationRecord);
+}
+
+impl<F: FnMut(&SqpIterationRecord)> SqpObserver for F {
+    fn iteration(&mut self, record: &SqpIterationRecord) {
+        self(record);
+    }
+}
+
+/// An observer that ignores every iteration.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct NoObserver;
+
+impl SqpObserver for NoObserver {
+    fn iteration(&mut self, _: &SqpIterationRecord) {}
+}
+
 /// The primal-dual NLP iterate (signs as in the [module documentation](self)).
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct SqpIterate<
@@ -1199,6 +1243,19 @@ impl<
         start: SqpStart,
         clock: &mut C,
     ) -> SqpStatus {
+        self.solve_observed(x0, p, start, clock, &mut NoObserver)
+    }
+
+    /// [`Sqp::solve_with_clock`], reporting every iteration to `observer` after its step (an
+    /// iteration log; the same iterates as without it).
+    pub fn solve_observed<C: Clock, O: SqpObserver>(
+        &mut self,
+        x0: &[f64; NX],
+        p: &[f64],
+        start: SqpStart,
+        clock: &mut C,
+        observer: &mut O,
+    ) -> SqpStatus {
         let t0 = clock.now();
         self.prepared = false;
         self.current_merit = None;
@@ -1288,6 +1345,9 @@ impl<
             } else {
                 WarmStart::Cold
             };
+            let (residuals_at, objective_at) = (self.residuals, self.objective);
+            let (qp_iterations_before, resolves_before) =
+                (self.info.qp_iterations, self.info.qp_resolves);
             let exact_first = self.exact_blocks_first();
             // After a refused step the QP is solved to the tightest tolerances: an inexact
             // solution that the line search refused would otherwise be found again from its
@@ -1331,6 +1391,16 @@ impl<
                 }
             }
             exact_qp_next = self.info.line_search_failures > refused_before;
+            observer.iteration(&SqpIterationRecord {
+                iteration: iter,
+                residuals: residuals_at,
+                objective: objective_at,
+                qp_iterations: self.info.qp_iterations - qp_iterations_before,
+                qp_resolved: self.info.qp_resolves > resolves_before,
+                convexified_blocks: self.regularized,
+                step: self.info.last_step,
+                line_search_failed: exact_qp_next,
+            });
             last_duration = clock.now() - t_iter;
         }
         if status == SqpStatus::Converged {

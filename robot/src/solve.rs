@@ -110,15 +110,34 @@ struct Solvers {
     dock_n20: Box<generated::dock_n20::Solver>,
 }
 
+/// How each instance is solved: the fastest of `repeats` timed cold solves, and with `trace` one
+/// more, logged.
+#[derive(Clone, Copy)]
+struct Runs {
+    horizon: Horizon,
+    repeats: usize,
+    trace: bool,
+}
+
 fn solve_one<P: OcpProblem, const N: usize, const NU: usize, const NG: usize>(
     sqp: &mut Sqp<P, N, 3, NU, NG, 0>,
     inst: &Instance,
     p: &[f64],
-    stage: &'static str,
-    reference: Option<crate::instances::Reference>,
-    repeats: usize,
-    trace: bool,
+    runs: Runs,
 ) -> SolveRecord {
+    let Runs {
+        horizon,
+        repeats,
+        trace,
+    } = runs;
+    let stage = match inst.stage {
+        Stage::Approach => "approach",
+        Stage::Dock => "dock",
+    };
+    let reference = match horizon {
+        Horizon::N40 => inst.reference,
+        Horizon::N20 => inst.n20,
+    };
     // Every repetition is a full cold start; the fastest is kept (a loaded machine only adds time).
     let mut best = f64::INFINITY;
     let mut status = SqpStatus::Unsolved;
@@ -185,53 +204,26 @@ pub fn solve_instances(
         approach_n20: Box::new(Sqp::new(settings)?),
         dock_n20: Box::new(Sqp::new(settings)?),
     };
+    let runs = Runs {
+        horizon,
+        repeats,
+        trace,
+    };
     let records = set
         .instances
         .iter()
         .map(|inst| {
-            let reference = match horizon {
-                Horizon::N40 => inst.reference,
-                Horizon::N20 => inst.n20,
-            };
             let pa = approach_parameters(inst.goal, &inst.obstacles);
             let pd = dock_parameters(inst.goal, &inst.obstacles, inst.target);
             match (inst.stage, horizon) {
-                (Stage::Approach, Horizon::N40) => solve_one(
-                    &mut solvers.approach,
-                    inst,
-                    &pa,
-                    "approach",
-                    reference,
-                    repeats,
-                    trace,
-                ),
-                (Stage::Dock, Horizon::N40) => solve_one(
-                    &mut solvers.dock,
-                    inst,
-                    &pd,
-                    "dock",
-                    reference,
-                    repeats,
-                    trace,
-                ),
-                (Stage::Approach, Horizon::N20) => solve_one(
-                    &mut solvers.approach_n20,
-                    inst,
-                    &pa,
-                    "approach",
-                    reference,
-                    repeats,
-                    trace,
-                ),
-                (Stage::Dock, Horizon::N20) => solve_one(
-                    &mut solvers.dock_n20,
-                    inst,
-                    &pd,
-                    "dock",
-                    reference,
-                    repeats,
-                    trace,
-                ),
+                (Stage::Approach, Horizon::N40) => {
+                    solve_one(&mut solvers.approach, inst, &pa, runs)
+                }
+                (Stage::Dock, Horizon::N40) => solve_one(&mut solvers.dock, inst, &pd, runs),
+                (Stage::Approach, Horizon::N20) => {
+                    solve_one(&mut solvers.approach_n20, inst, &pa, runs)
+                }
+                (Stage::Dock, Horizon::N20) => solve_one(&mut solvers.dock_n20, inst, &pd, runs),
             }
         })
         .collect();

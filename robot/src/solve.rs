@@ -37,6 +37,8 @@ pub struct IterationRow {
     pub complementarity: f64,
     /// Objective.
     pub objective: f64,
+    /// How the QP ended (`Solved`, or why it failed and ended the solve).
+    pub qp_status: String,
     /// Interior-point iterations of the iteration's QP solves.
     pub qp_iterations: u32,
     /// Whether the QP was solved again with convexified blocks.
@@ -59,6 +61,7 @@ impl From<&SqpIterationRecord> for IterationRow {
             inequality: r.residuals.ineq,
             complementarity: r.residuals.comp,
             objective: r.objective,
+            qp_status: format!("{:?}", r.qp_status),
             qp_iterations: r.qp_iterations,
             qp_resolved: r.qp_resolved,
             convexified_blocks: r.convexified_blocks,

@@ -30,7 +30,11 @@ fn traced_records_log_every_sqp_iteration() {
         assert_eq!(b.iteration_log.len(), b.iterations as usize, "{}", b.name);
         let qp: u32 = b.iteration_log.iter().map(|r| r.qp_iterations).sum();
         assert_eq!(qp, b.qp_iterations, "{}", b.name);
-        assert!(b.iteration_log.iter().all(|r| r.kkt > 1e-6 && r.step > 0.0));
+        assert!(
+            b.iteration_log
+                .iter()
+                .all(|r| r.kkt > 1e-6 && r.step > 0.0 && r.qp_status == "Solved")
+        );
     }
 }
 

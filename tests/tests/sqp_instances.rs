@@ -8,7 +8,7 @@
 use generated::{Approach, Dock, approach_parameters, dock_parameters};
 use robot::instances::{Instance, Stage, load, reference_path};
 use runtime::OcpProblem;
-use runtime::qp::QpBackend;
+use runtime::qp::{QpBackend, QpStatus};
 use runtime::reference::ClarabelQp;
 use runtime::sqp::{
     Convexification, NoClock, Sqp, SqpInfo, SqpIterate, SqpIterationRecord, SqpSettings, SqpStart,
@@ -372,7 +372,8 @@ fn looser_convexified_qps_take_fewer_iterations_at_the_same_points() {
 
 /// The iteration log of `Sqp::solve_observed`: one record per iteration, numbered from 1, whose
 /// QP work adds up to the solve's, with the residuals where each QP was built (falling to the
-/// tolerance only after the last), and the same solve as without an observer.
+/// tolerance only after the last), and the same solve as without an observer; a failed QP's
+/// iteration is logged too, as the last.
 #[test]
 fn the_iteration_log_accounts_for_every_iteration_of_the_same_solve() {
     let set = load(&reference_path()).expect("reference instances");
@@ -430,7 +431,30 @@ fn the_iteration_log_accounts_for_every_iteration_of_the_same_solve() {
             inst.name,
             log[0]
         );
+        assert!(log.iter().all(|r| r.qp_status == QpStatus::Solved));
     }
+    // A QP that fails ends the solve; its iteration is the log's last record, with no step.
+    let starved = SqpSettings::default().with_qp(SqpSettings::default().qp.with_max_iter(1));
+    let mut sqp = Box::new(Sqp::<Approach, 40, 3, 2, 8, 0>::new(starved).unwrap());
+    let inst = set
+        .instances
+        .iter()
+        .find(|i| i.stage == Stage::Approach)
+        .unwrap();
+    let p = approach_parameters(inst.goal, &inst.obstacles);
+    let mut log: Vec<SqpIterationRecord> = Vec::new();
+    let status = sqp.solve_observed(
+        &inst.x0,
+        &p,
+        SqpStart::Cold,
+        &mut NoClock,
+        &mut |r: &SqpIterationRecord| log.push(*r),
+    );
+    assert_eq!(status, SqpStatus::QpFailure);
+    assert_eq!(log.len(), sqp.info().iterations as usize);
+    let last = log.last().expect("the failed iteration is logged");
+    assert_eq!(last.qp_status, QpStatus::MaxIterations);
+    assert_eq!(last.step, 0.0);
 }
 
 /// The SQP starts its cold QPs (the first of every cold solve) at the barrier parameter

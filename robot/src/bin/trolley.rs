@@ -494,6 +494,9 @@ fn print_iteration_logs(records: &[SolveRecord]) {
                     ""
                 }
             );
+            if row.qp_status != "Solved" {
+                say!("     the QP ended {}: the solve stops here", row.qp_status);
+            }
         }
     }
 }

@@ -680,12 +680,15 @@ impl Clock for NoClock {
 /// the QP was built, what solving it took and how far the step went.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct SqpIterationRecord {
-    /// Iteration number, from 1 ([`SqpInfo::iterations`] after the last one).
+    /// Iteration number, from 1 ([`SqpInfo::iterations`] for the last one).
     pub iteration: u32,
     /// KKT residuals at the iterate the QP was built at.
     pub residuals: KktResiduals,
     /// Objective at that iterate.
     pub objective: f64,
+    /// How the iteration's QP ended (after a retry, if there was one). An iteration whose QP
+    /// or step failed ends the solve; its record is the last, with step length 0.
+    pub qp_status: QpStatus,
     /// Interior-point iterations of this iteration's QP solves (a failed attempt with the exact
     /// blocks and a cold retry of a warm start included).
     pub qp_iterations: u32,
@@ -1367,40 +1370,38 @@ impl<
             self.qp_solution_valid = qp_status.is_solved();
             iter += 1;
             self.info.iterations = iter;
-            match qp_status {
-                QpStatus::Solved => {}
-                QpStatus::PrimalInfeasible => {
-                    status = SqpStatus::Infeasible;
-                    break;
-                }
-                QpStatus::NonFiniteData => {
-                    status = SqpStatus::NonFinite;
-                    break;
-                }
-                _ => {
-                    status = SqpStatus::QpFailure;
-                    break;
-                }
-            }
+            let qp_failure = match qp_status {
+                QpStatus::Solved => None,
+                QpStatus::PrimalInfeasible => Some(SqpStatus::Infeasible),
+                QpStatus::NonFiniteData => Some(SqpStatus::NonFinite),
+                _ => Some(SqpStatus::QpFailure),
+            };
+            // The step, unless the QP failed; a failed QP or step ends the solve.
             let refused_before = self.info.line_search_failures;
-            match self.step(p) {
-                Ok(()) => {}
-                Err(s) => {
-                    status = s;
-                    break;
-                }
-            }
+            let stop = match qp_failure {
+                Some(s) => Some(s),
+                None => self.step(p).err(),
+            };
             exact_qp_next = self.info.line_search_failures > refused_before;
             observer.iteration(&SqpIterationRecord {
                 iteration: iter,
                 residuals: residuals_at,
                 objective: objective_at,
+                qp_status,
                 qp_iterations: self.info.qp_iterations - qp_iterations_before,
                 qp_resolved: self.info.qp_resolves > resolves_before,
                 convexified_blocks: self.regularized,
-                step: self.info.last_step,
+                step: if stop.is_some() {
+                    0.0
+                } else {
+                    self.info.last_step
+                },
                 line_search_failed: exact_qp_next,
             });
+            if let Some(s) = stop {
+                status = s;
+                break;
+            }
             last_duration = clock.now() - t_iter;
         }
         if status == SqpStatus::Converged {

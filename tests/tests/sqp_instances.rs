@@ -370,6 +370,23 @@ fn looser_convexified_qps_take_fewer_iterations_at_the_same_points() {
     );
 }
 
+/// A cold solve of `inst` with its iteration log.
+fn logged_cold_solve(
+    sqp: &mut Sqp<Approach, 40, 3, 2, 8, 0>,
+    inst: &Instance,
+    p: &[f64],
+) -> (SqpStatus, Vec<SqpIterationRecord>) {
+    let mut log = Vec::new();
+    let status = sqp.solve_observed(
+        &inst.x0,
+        p,
+        SqpStart::Cold,
+        &mut NoClock,
+        &mut |r: &SqpIterationRecord| log.push(*r),
+    );
+    (status, log)
+}
+
 /// The iteration log of `Sqp::solve_observed`: one record per iteration, numbered from 1, whose
 /// QP work adds up to the solve's, with the residuals where each QP was built (falling to the
 /// tolerance only after the last), and the same solve as without an observer; a failed QP's
@@ -390,14 +407,7 @@ fn the_iteration_log_accounts_for_every_iteration_of_the_same_solve() {
             SqpStatus::Converged
         );
         let (plain, plain_u) = (*sqp.info(), sqp.iterate().u);
-        let mut log: Vec<SqpIterationRecord> = Vec::new();
-        let status = sqp.solve_observed(
-            &inst.x0,
-            &p,
-            SqpStart::Cold,
-            &mut NoClock,
-            &mut |r: &SqpIterationRecord| log.push(*r),
-        );
+        let (status, log) = logged_cold_solve(&mut sqp, inst, &p);
         assert_eq!(status, SqpStatus::Converged);
         let info = *sqp.info();
         assert_eq!(sqp.iterate().u, plain_u, "{}: another solution", inst.name);
@@ -442,14 +452,7 @@ fn the_iteration_log_accounts_for_every_iteration_of_the_same_solve() {
         .find(|i| i.stage == Stage::Approach)
         .unwrap();
     let p = approach_parameters(inst.goal, &inst.obstacles);
-    let mut log: Vec<SqpIterationRecord> = Vec::new();
-    let status = sqp.solve_observed(
-        &inst.x0,
-        &p,
-        SqpStart::Cold,
-        &mut NoClock,
-        &mut |r: &SqpIterationRecord| log.push(*r),
-    );
+    let (status, log) = logged_cold_solve(&mut sqp, inst, &p);
     assert_eq!(status, SqpStatus::QpFailure);
     assert_eq!(log.len(), sqp.info().iterations as usize);
     let last = log.last().expect("the failed iteration is logged");

@@ -43,9 +43,9 @@ pub struct IterationRow {
     pub qp_iterations: u32,
     /// Whether the QP was solved again with convexified blocks.
     pub qp_resolved: bool,
-    /// Stage blocks the convexification changed.
+    /// Hessian blocks (stages and terminal) the convexification changed.
     pub convexified_blocks: u32,
-    /// Step length taken.
+    /// Step length taken (0 when the QP or the step failed).
     pub step: f64,
     /// Whether the line search found no acceptable step length.
     pub line_search_failed: bool,

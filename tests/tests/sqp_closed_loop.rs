@@ -238,8 +238,9 @@ fn real_time_feedback_needs_a_preparation_with_the_current_settings() {
 }
 
 /// `SqpSettings::rti_qp_tol_max` loosens only the real-time iterations' QPs: at `1e-2` they
-/// take fewer interior-point iterations (measured: 2756 -> 2328 over the 10 x 80 steps since a
-/// real-time QP's complementarity tolerance is loosened with its residuals, 2026-12-22;
+/// take fewer interior-point iterations (measured: 2823 -> 2384 over the 10 x 80 steps since the
+/// cold QPs start at `mu0 = 0.1`, 2756 -> 2328 before, since a real-time QP's complementarity
+/// tolerance is loosened with its residuals, 2026-12-22;
 /// 4540 -> 3507 when the dock's loops needed two iterations per period at the default cap),
 /// every period still a real-time step outside the obstacles (`closed_loop` checks both).
 #[test]

@@ -362,8 +362,9 @@ fn looser_convexified_qps_take_fewer_iterations_at_the_same_points() {
     for (a, b) in objective_loose.iter().zip(&objective_tight) {
         assert!(rel(*a, *b).abs() <= 1e-6, "{a} vs {b}");
     }
-    // Measured: 1 269 against 1 550 interior-point iterations, 235 against 232 SQP ones (1 954
-    // and 234 with those QPs capped like the others, before the setting existed).
+    // Measured: 1 255 against 1 533 interior-point iterations, 235 against 234 SQP ones (1 269
+    // against 1 550 before the cold QPs started at `mu0 = 0.1`; 1 954 and 234 with those QPs
+    // capped like the others, before the setting existed).
     assert!(
         10 * qp_loose <= 9 * qp_tight && sqp_loose <= sqp_tight + sqp_tight / 20,
         "QP iterations {qp_loose} vs {qp_tight}, SQP iterations {sqp_loose} vs {sqp_tight}"

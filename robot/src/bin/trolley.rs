@@ -496,6 +496,8 @@ fn print_iteration_logs(records: &[SolveRecord]) {
             );
             if row.qp_status != "Solved" {
                 say!("     the QP ended {}: the solve stops here", row.qp_status);
+            } else if row.step == 0.0 {
+                say!("     the step failed: the solve stops here");
             }
         }
     }

@@ -291,7 +291,7 @@ pub struct SqpSettings {
     /// Settings of the QP solver. Its tolerances are the tightest used; see
     /// [`SqpSettings::qp_tol_factor`]. Cold QPs start at the barrier parameter `mu0 = 0.1`
     /// rather than the QP solver's default `1`: the first QP of a cold dock solve then takes 5.3
-    /// instead of 7.2 interior-point iterations.
+    /// instead of 7.2 interior-point iterations (mean over the 20 reference dock instances).
     pub qp: QpSettings,
     /// Inexact QP solves far from the solution: the QP of an iterate with KKT error `e` is
     /// solved to `max(qp.tol, min(qp_tol_factor * e, qp_tol_max))` (the complementarity
@@ -308,9 +308,10 @@ pub struct SqpSettings {
     /// failed (see [`Convexification::WhenNeeded`]), is loosened with `qp_tol_factor *
     /// convexified_qp_tol_ratio` and without the cap [`SqpSettings::qp_tol_max`]: the exact
     /// Hessian is indefinite there, so the iterate is far from a solution. Default `10`
-    /// (`0.1 e`): 1 269 interior-point iterations over the 20 approach instances, against 1 954
-    /// with those QPs treated like the others (`0.01 e`, capped) and 1 550 with `1` (`0.01 e`,
-    /// no cap), at the same local minima (2026-12-22). `qp_tol_factor *
+    /// (`0.1 e`): 1 255 interior-point iterations over the 20 approach instances, against 1 533
+    /// with `1` (`0.01 e`, no cap), at the same local minima; 1 269 against 1 550, and 1 954
+    /// with those QPs treated like the others (`0.01 e`, capped), before the cold QPs started at
+    /// `mu0 = 0.1` (2026-12-22). `qp_tol_factor *
     /// convexified_qp_tol_ratio` must stay below 1.
     pub convexified_qp_tol_ratio: f64,
     /// The cap that replaces [`SqpSettings::qp_tol_max`] in the QP of a real-time iteration,
@@ -676,8 +677,8 @@ impl Clock for NoClock {
     }
 }
 
-/// One iteration of a full solve, as [`Sqp::solve_observed`] reports it after the step: where
-/// the QP was built, what solving it took and how far the step went.
+/// One iteration of a full solve, as [`Sqp::solve_observed`] reports it after the iteration's
+/// QP and step: where the QP was built, what solving it took and how far the step went.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct SqpIterationRecord {
     /// Iteration number, from 1 ([`SqpInfo::iterations`] for the last one).
@@ -694,9 +695,10 @@ pub struct SqpIterationRecord {
     pub qp_iterations: u32,
     /// Whether the QP was solved again with convexified blocks after the exact ones failed.
     pub qp_resolved: bool,
-    /// Stage blocks the convexification changed (0 when the exact blocks were used).
+    /// Hessian blocks (stages and terminal) the convexification changed (0 when the exact
+    /// blocks were used).
     pub convexified_blocks: u32,
-    /// Step length taken.
+    /// Step length taken (0 when the QP or the step failed).
     pub step: f64,
     /// Whether the line search found no acceptable step length.
     pub line_search_failed: bool,
@@ -705,7 +707,8 @@ pub struct SqpIterationRecord {
 /// Receives one [`SqpIterationRecord`] per iteration of [`Sqp::solve_observed`]; any
 /// `FnMut(&SqpIterationRecord)` is one.
 pub trait SqpObserver {
-    /// Called after the step of each iteration.
+    /// Called after each iteration's QP and step; the observer's time counts toward
+    /// [`SqpSettings::max_time`].
     fn iteration(&mut self, record: &SqpIterationRecord);
 }
 
@@ -1249,8 +1252,9 @@ impl<
         self.solve_observed(x0, p, start, clock, &mut NoObserver)
     }
 
-    /// [`Sqp::solve_with_clock`], reporting every iteration to `observer` after its step (an
-    /// iteration log; the same iterates as without it).
+    /// [`Sqp::solve_with_clock`], reporting every iteration to `observer` after its QP and step
+    /// (an iteration log; the same iterates as without it, unless the observer's own time
+    /// makes a finite [`SqpSettings::max_time`] run out sooner).
     pub fn solve_observed<C: Clock, O: SqpObserver>(
         &mut self,
         x0: &[f64; NX],
@@ -1383,6 +1387,9 @@ impl<
                 None => self.step(p).err(),
             };
             exact_qp_next = self.info.line_search_failures > refused_before;
+            // The observer's own time is not the iteration's: it stays out of the duration
+            // that predicts whether the next iteration fits in `max_time`.
+            last_duration = clock.now() - t_iter;
             observer.iteration(&SqpIterationRecord {
                 iteration: iter,
                 residuals: residuals_at,
@@ -1402,7 +1409,6 @@ impl<
                 status = s;
                 break;
             }
-            last_duration = clock.now() - t_iter;
         }
         if status == SqpStatus::Converged {
             self.info.objective = self.objective;

@@ -20,7 +20,7 @@ use runtime::sqp::{Sqp, SqpSettings, SqpStart, SqpStatus};
 use serde::{Deserialize, Serialize};
 
 use crate::eval::step;
-use crate::ours::{parameters, stage_name};
+use crate::ours::parameters;
 use crate::{CompareError, Solver};
 
 /// One period of one solver's closed loop on one instance.
@@ -200,7 +200,7 @@ fn run_instance<P: OcpProblem, const N: usize, const NU: usize, const NG: usize>
         out.push(LoopStep {
             solver,
             name: inst.name.clone(),
-            stage: stage_name(inst.stage).to_owned(),
+            stage: inst.stage.name().to_owned(),
             t: u32::try_from(t).unwrap_or(u32::MAX),
             status: format!("{status:?}"),
             success,

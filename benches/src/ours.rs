@@ -25,14 +25,6 @@ pub struct OursOutput {
     pub warm_x0: Vec<[f64; 3]>,
 }
 
-/// The stage name used in records.
-pub const fn stage_name(stage: Stage) -> &'static str {
-    match stage {
-        Stage::Approach => "approach",
-        Stage::Dock => "dock",
-    }
-}
-
 /// The generated problem's parameter vector of an instance (`x0` is passed separately).
 pub fn parameters(inst: &Instance) -> Vec<f64> {
     match inst.stage {
@@ -76,7 +68,7 @@ where
     Record {
         solver,
         name: inst.name.clone(),
-        stage: stage_name(inst.stage).to_owned(),
+        stage: inst.stage.name().to_owned(),
         mode,
         status: format!("{:?}", info.status),
         success: info.status.is_converged(),

@@ -64,7 +64,7 @@ pub fn write_peer_instances(
         .map(|(inst, w)| {
             serde_json::json!({
                 "name": inst.name,
-                "stage": crate::ours::stage_name(inst.stage),
+                "stage": inst.stage.name(),
                 "x0": inst.x0,
                 "goal": inst.goal,
                 "obstacles": inst.obstacles,
@@ -335,7 +335,7 @@ pub fn run_open(
         let p = crate::ours::parameters(inst);
         let mut line = format!(
             "{} {} 1 {} {:e} {:e} {:e} {}",
-            crate::ours::stage_name(inst.stage),
+            inst.stage.name(),
             inst.name,
             settings.periods,
             w[0],

@@ -20,6 +20,17 @@ pub enum Stage {
     Dock,
 }
 
+impl Stage {
+    /// The name used in instance files and records: `approach` or `dock`.
+    #[must_use]
+    pub const fn name(self) -> &'static str {
+        match self {
+            Stage::Approach => "approach",
+            Stage::Dock => "dock",
+        }
+    }
+}
+
 /// Reference objectives reached by other solvers.
 #[derive(Clone, Copy, Debug, PartialEq, Deserialize)]
 pub struct Reference {

@@ -133,10 +133,7 @@ fn solve_one<P: OcpProblem, const N: usize, const NU: usize, const NG: usize>(
         repeats,
         trace,
     } = runs;
-    let stage = match inst.stage {
-        Stage::Approach => "approach",
-        Stage::Dock => "dock",
-    };
+    let stage = inst.stage.name();
     let reference = match horizon {
         Horizon::N40 => inst.reference,
         Horizon::N20 => inst.n20,

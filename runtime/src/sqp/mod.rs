@@ -167,6 +167,16 @@ impl SqpStatus {
     pub const fn is_converged(self) -> bool {
         matches!(self, SqpStatus::Converged)
     }
+
+    /// The status a solve ends with when its QP ended `qp` (not solved): infeasible, non-finite
+    /// data, or a QP failure.
+    const fn of_failed_qp(qp: QpStatus) -> Self {
+        match qp {
+            QpStatus::PrimalInfeasible => SqpStatus::Infeasible,
+            QpStatus::NonFiniteData => SqpStatus::NonFinite,
+            _ => SqpStatus::QpFailure,
+        }
+    }
 }
 
 /// Infinity norms of the KKT residuals of the NLP (see [`kkt`]).
@@ -1374,17 +1384,12 @@ impl<
             self.qp_solution_valid = qp_status.is_solved();
             iter += 1;
             self.info.iterations = iter;
-            let qp_failure = match qp_status {
-                QpStatus::Solved => None,
-                QpStatus::PrimalInfeasible => Some(SqpStatus::Infeasible),
-                QpStatus::NonFiniteData => Some(SqpStatus::NonFinite),
-                _ => Some(SqpStatus::QpFailure),
-            };
             // The step, unless the QP failed; a failed QP or step ends the solve.
             let refused_before = self.info.line_search_failures;
-            let stop = match qp_failure {
-                Some(s) => Some(s),
-                None => self.step(p).err(),
+            let stop = if qp_status.is_solved() {
+                self.step(p).err()
+            } else {
+                Some(SqpStatus::of_failed_qp(qp_status))
             };
             exact_qp_next = self.info.line_search_failures > refused_before;
             // The observer's own time is not the iteration's: it stays out of the duration
@@ -1515,11 +1520,8 @@ impl<
         self.info.regularized_blocks = self.regularized;
         self.qp_solution_valid = qp_status.is_solved();
         self.info.iterations = 1;
-        match qp_status {
-            QpStatus::Solved | QpStatus::MaxIterations => {}
-            QpStatus::PrimalInfeasible => return SqpStatus::Infeasible,
-            QpStatus::NonFiniteData => return SqpStatus::NonFinite,
-            _ => return SqpStatus::QpFailure,
+        if !matches!(qp_status, QpStatus::Solved | QpStatus::MaxIterations) {
+            return SqpStatus::of_failed_qp(qp_status);
         }
         let d = self.qp_solver.iterate();
         let it = &mut self.iterate;

@@ -270,7 +270,7 @@ pub fn cholesky<const M: usize>(
         if d <= pivot_min * (1.0 + ajj.abs()) {
             return Err(CholeskyError::NotPositiveDefinite(d));
         }
-        let ljj = libm::sqrt(d);
+        let ljj = crate::math::sqrt(d);
         let inv = 1.0 / ljj;
         a[j][j] = ljj;
         inv_diag[j] = inv;

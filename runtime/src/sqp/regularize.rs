@@ -151,7 +151,7 @@ fn is_at_least<const M: usize>(h: &[[f64; M]; M], n: usize, eps: f64) -> bool {
         if !d.is_finite() || d <= 0.0 {
             return false;
         }
-        let ljj = libm::sqrt(d);
+        let ljj = crate::math::sqrt(d);
         l[j][j] = ljj;
         let inv = 1.0 / ljj;
         for i in (j + 1)..n {
@@ -286,7 +286,7 @@ fn jacobi_rotations<const M: usize>(
                     rot[l] = active[l] && (apq.abs() > 1e-300 || apq.is_nan());
                     theta[l] = (a[q][q][l] - a[p][p][l]) / (2.0 * apq);
                 }
-                let root = theta.map(|th| libm::sqrt(th * th + 1.0));
+                let root = theta.map(|th| crate::math::sqrt(th * th + 1.0));
                 let mut t = [0.0; LANES];
                 for l in 0..LANES {
                     // `1 / (theta + root)` for `theta >= 0`, else `-1 / (-theta + root)`: the
@@ -294,7 +294,7 @@ fn jacobi_rotations<const M: usize>(
                     let sign = if theta[l] >= 0.0 { 1.0 } else { -1.0 };
                     t[l] = sign / (theta[l].abs() + root[l]);
                 }
-                let norm = t.map(|t| libm::sqrt(t * t + 1.0));
+                let norm = t.map(|t| crate::math::sqrt(t * t + 1.0));
                 for l in 0..LANES {
                     c[l] = 1.0 / norm[l];
                     s[l] = t[l] * c[l];

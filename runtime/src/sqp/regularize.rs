@@ -203,28 +203,6 @@ impl Blocks for Single<'_> {
     }
 }
 
-/// Eigen-decomposition of the symmetric leading `n x n` part of `a` by cyclic Jacobi rotations:
-/// on return the diagonal of `a` holds the eigenvalues and the columns of `v` the eigenvectors.
-pub fn jacobi_eigen<const M: usize>(a: &mut [[f64; M]; M], n: usize, v: &mut [[f64; M]; M]) {
-    let n = n.min(M);
-    let mut lanes = [[[0.0; LANES]; M]; M];
-    for i in 0..n {
-        for j in 0..n {
-            lanes[i][j][0] = a[i][j];
-        }
-    }
-    let mut vt = [[[0.0; LANES]; M]; M];
-    let mut live = [false; LANES];
-    live[0] = true;
-    jacobi_rotations(&mut lanes, &mut vt, live);
-    for i in 0..n {
-        for j in 0..n {
-            a[i][j] = lanes[i][j][0];
-            v[i][j] = vt[j][i][0];
-        }
-    }
-}
-
 /// Cyclic Jacobi rotations of the symmetric `live` lanes of `a` (each must be exactly
 /// symmetric, and stays so): on return their diagonals hold the eigenvalues and the rows of
 /// `vt` the eigenvectors. Each lane sees exactly the operations of a decomposition of its own,
@@ -515,6 +493,29 @@ mod tests {
             }
         }
         b
+    }
+
+    /// Eigen-decomposition of the symmetric leading `n x n` part of `a` in one lane of
+    /// [`jacobi_rotations`]: on return the diagonal of `a` holds the eigenvalues and the columns
+    /// of `v` the eigenvectors.
+    fn jacobi_eigen<const M: usize>(a: &mut [[f64; M]; M], n: usize, v: &mut [[f64; M]; M]) {
+        let n = n.min(M);
+        let mut lanes = [[[0.0; LANES]; M]; M];
+        for i in 0..n {
+            for j in 0..n {
+                lanes[i][j][0] = a[i][j];
+            }
+        }
+        let mut vt = [[[0.0; LANES]; M]; M];
+        let mut live = [false; LANES];
+        live[0] = true;
+        jacobi_rotations(&mut lanes, &mut vt, live);
+        for i in 0..n {
+            for j in 0..n {
+                a[i][j] = lanes[i][j][0];
+                v[i][j] = vt[j][i][0];
+            }
+        }
     }
 
     /// Deterministic pseudo-random numbers in `[-1, 1)`.

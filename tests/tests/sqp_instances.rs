@@ -11,8 +11,8 @@ use runtime::OcpProblem;
 use runtime::qp::{QpBackend, QpStatus};
 use runtime::reference::ClarabelQp;
 use runtime::sqp::{
-    Convexification, NoClock, Sqp, SqpInfo, SqpIterate, SqpIterationRecord, SqpSettings, SqpStart,
-    SqpStatus,
+    Convexification, Globalization, NoClock, Sqp, SqpInfo, SqpIterate, SqpIterationRecord,
+    SqpSettings, SqpStart, SqpStatus,
 };
 
 const TOL: f64 = 1e-6;
@@ -391,7 +391,7 @@ fn logged_cold_solve(
 /// The iteration log of `Sqp::solve_observed`: one record per iteration, numbered from 1, whose
 /// QP work adds up to the solve's, with the residuals where each QP was built (falling to the
 /// tolerance only after the last), and the same solve as without an observer; a failed QP's
-/// iteration is logged too, as the last.
+/// iteration is logged too, as the last, and a step the line search refused is flagged.
 #[test]
 fn the_iteration_log_accounts_for_every_iteration_of_the_same_solve() {
     let set = load(&reference_path()).expect("reference instances");
@@ -459,6 +459,39 @@ fn the_iteration_log_accounts_for_every_iteration_of_the_same_solve() {
     let last = log.last().expect("the failed iteration is logged");
     assert_eq!(last.qp_status, QpStatus::MaxIterations);
     assert_eq!(last.step, 0.0);
+    // A step the line search refuses is logged as such. With only the full step to try (a merit
+    // line search with `min_step = 1`), a refused step is taken anyway and counted.
+    let full_only = SqpSettings {
+        globalization: Globalization::MeritLineSearch,
+        min_step: 1.0,
+        ..SqpSettings::default()
+    };
+    let mut sqp = Box::new(Sqp::<Approach, 40, 3, 2, 8, 0>::new(full_only).unwrap());
+    let mut refused = 0;
+    for inst in set
+        .instances
+        .iter()
+        .filter(|i| i.stage == Stage::Approach)
+        .take(3)
+    {
+        let p = approach_parameters(inst.goal, &inst.obstacles);
+        let (_, log) = logged_cold_solve(&mut sqp, inst, &p);
+        let flagged = log.iter().filter(|r| r.line_search_failed).count();
+        assert_eq!(
+            flagged,
+            sqp.info().line_search_failures as usize,
+            "{}",
+            inst.name
+        );
+        assert!(
+            log.iter()
+                .all(|r| r.step == 1.0 || r.qp_status != QpStatus::Solved),
+            "{}: a step shorter than the only one tried",
+            inst.name
+        );
+        refused += flagged;
+    }
+    assert!(refused > 0, "no refused step to log");
 }
 
 /// The SQP starts its cold QPs (the first of every cold solve) at the barrier parameter

@@ -560,6 +560,55 @@ fn exact_blocks_and_inexact_early_qps_save_iterations_at_the_same_kkt_points() {
     );
 }
 
+/// A problem without a feasible point is reported as such, after the first QP and without a
+/// step: at the centre of an obstacle of radius 10 m, the decay CBF asks the first step to
+/// leave `0.55 r` behind (`h(x_1) >= (1 - 0.3) h(x_0)` with `h = d^2 - r^2`), and the robot covers
+/// 0.1 m per step. Its linearisation has no feasible point either (`grad h = 0` there), so the
+/// QP solver's certificate ends the solve. The solver stays usable afterwards.
+#[test]
+fn a_start_that_no_input_can_save_is_reported_infeasible() {
+    let set = load(&reference_path()).expect("reference instances");
+    let mut approach =
+        Box::new(Sqp::<Approach, 40, 3, 2, 8, 0>::new(SqpSettings::default()).unwrap());
+    let mut dock = Box::new(Sqp::<Dock, 40, 3, 3, 9, 0>::new(SqpSettings::default()).unwrap());
+    for inst in set.instances.iter().take(4) {
+        let mut trapped = inst.obstacles;
+        trapped[0] = [inst.x0[0], inst.x0[1], 10.0];
+        let mut log = Vec::new();
+        let mut record = |r: &SqpIterationRecord| log.push(*r);
+        let (status, iterations) = match inst.stage {
+            Stage::Approach => {
+                let p = approach_parameters(inst.goal, &trapped);
+                let status = approach.solve_observed(
+                    &inst.x0,
+                    &p,
+                    SqpStart::Cold,
+                    &mut NoClock,
+                    &mut record,
+                );
+                (status, approach.info().iterations)
+            }
+            Stage::Dock => {
+                let p = dock_parameters(inst.goal, &trapped, inst.target);
+                let status =
+                    dock.solve_observed(&inst.x0, &p, SqpStart::Cold, &mut NoClock, &mut record);
+                (status, dock.info().iterations)
+            }
+        };
+        assert_eq!(status, SqpStatus::Infeasible, "{}", inst.name);
+        assert_eq!(iterations, 1, "{}", inst.name);
+        let last = log.last().expect("the infeasible QP is logged");
+        assert_eq!(last.qp_status, QpStatus::PrimalInfeasible, "{}", inst.name);
+        assert_eq!(last.step, 0.0, "{}", inst.name);
+    }
+    let inst = &set.instances[0];
+    let p = approach_parameters(inst.goal, &inst.obstacles);
+    assert_eq!(
+        approach.solve(&inst.x0, &p, SqpStart::Cold),
+        SqpStatus::Converged
+    );
+}
+
 #[test]
 fn non_finite_inputs_give_a_status() {
     let set = load(&reference_path()).expect("reference instances");

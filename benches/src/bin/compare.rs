@@ -88,7 +88,16 @@ fn machine() -> String {
         })
         .unwrap_or_else(|| "unknown CPU".to_owned());
     let cores = std::thread::available_parallelism().map_or(0, |n| n.get());
-    format!("{cpu}, {cores} cores available, {}", std::env::consts::ARCH)
+    // The instruction set this binary, our solver with it, was compiled for.
+    let built_for = if cfg!(target_feature = "avx2") {
+        "built for AVX2"
+    } else {
+        "built for the baseline instruction set"
+    };
+    format!(
+        "{cpu}, {cores} cores available, {}, {built_for}",
+        std::env::consts::ARCH
+    )
 }
 
 /// The items of the first round, each time (`time_us`) replaced by the median over all rounds of

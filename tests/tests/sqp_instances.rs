@@ -6,7 +6,7 @@
 #![allow(clippy::needless_range_loop)]
 
 use generated::{Approach, Dock, approach_parameters, dock_parameters};
-use robot::instances::{Instance, Stage, load, reference_path};
+use robot::instances::{Instance, InstanceSet, Stage, load, reference_path};
 use runtime::OcpProblem;
 use runtime::qp::{QpBackend, QpStatus};
 use runtime::reference::ClarabelQp;
@@ -372,6 +372,18 @@ fn looser_convexified_qps_take_fewer_iterations_at_the_same_points() {
 }
 
 /// A cold solve of `inst` with its iteration log.
+/// The first `count` approach instances of `set`, each with its parameter vector.
+fn first_approach_instances(
+    set: &InstanceSet,
+    count: usize,
+) -> impl Iterator<Item = (&Instance, [f64; generated::approach::NP])> {
+    set.instances
+        .iter()
+        .filter(|i| i.stage == Stage::Approach)
+        .take(count)
+        .map(|i| (i, approach_parameters(i.goal, &i.obstacles)))
+}
+
 fn logged_cold_solve(
     sqp: &mut Sqp<Approach, 40, 3, 2, 8, 0>,
     inst: &Instance,
@@ -396,13 +408,7 @@ fn logged_cold_solve(
 fn the_iteration_log_accounts_for_every_iteration_of_the_same_solve() {
     let set = load(&reference_path()).expect("reference instances");
     let mut sqp = Box::new(Sqp::<Approach, 40, 3, 2, 8, 0>::new(SqpSettings::default()).unwrap());
-    for inst in set
-        .instances
-        .iter()
-        .filter(|i| i.stage == Stage::Approach)
-        .take(3)
-    {
-        let p = approach_parameters(inst.goal, &inst.obstacles);
+    for (inst, p) in first_approach_instances(&set, 3) {
         assert_eq!(
             sqp.solve(&inst.x0, &p, SqpStart::Cold),
             SqpStatus::Converged
@@ -468,13 +474,7 @@ fn the_iteration_log_accounts_for_every_iteration_of_the_same_solve() {
     };
     let mut sqp = Box::new(Sqp::<Approach, 40, 3, 2, 8, 0>::new(full_only).unwrap());
     let mut refused = 0;
-    for inst in set
-        .instances
-        .iter()
-        .filter(|i| i.stage == Stage::Approach)
-        .take(3)
-    {
-        let p = approach_parameters(inst.goal, &inst.obstacles);
+    for (inst, p) in first_approach_instances(&set, 3) {
         let (_, log) = logged_cold_solve(&mut sqp, inst, &p);
         let flagged = log.iter().filter(|r| r.line_search_failed).count();
         assert_eq!(

@@ -18,7 +18,7 @@ description = "Generated optimal-control problem \"{problem}\" (no_std)"
 publish = false
 
 [dependencies]
-libm = \{ version = "0.2", default-features = false }
+libm = \{ version = "0.2", default-features = false, features = ["arch"] }
 {{ if runtime_path }}runtime = \{ path = "{runtime_path}", default-features = false }
 {{ endif }}
 [workspace]
@@ -27,11 +27,12 @@ libm = \{ version = "0.2", default-features = false }
 const LIB_RS: &str = r#"//! Generated optimal-control problem "{problem}": kernels with exact derivatives,
 //! sizes, bounds and sparsity tables. `#![no_std]`, no heap.
 #![no_std]
-#![deny(unsafe_code)]
+{{ if runtime_path }}#![forbid(unsafe_code)]
+{{ else }}#![deny(unsafe_code)]
 
-/// Elementary functions used by the kernels.
+/// Elementary functions used by the kernels: the solver runtime's, copied.
 pub mod math;
-
+{{ endif }}
 /// The problem "{problem}".
 #[allow(clippy::excessive_precision, clippy::approx_constant, clippy::too_many_lines, unused_parens)]
 pub mod {module} \{
@@ -39,8 +40,8 @@ pub mod {module} \{
 }
 "#;
 
-/// The runtime's elementary functions, copied as they are: the kernels call the same functions
-/// in an exported crate as in the workspace.
+/// The runtime's elementary functions, copied as they are into a crate without the runtime: its
+/// kernels call the same functions as in the workspace.
 const MATH_RS: &str = include_str!("../../runtime/src/math.rs");
 
 const README_MD: &str = r#"# {crate_name}
@@ -50,9 +51,11 @@ Do not edit: regenerate from the problem definition instead.
 
 - `src/{module}.rs`: sizes (`NX = {nx}`, `NU = {nu}`, `NP = {np}`, `N = {n}`, `NG = {ng}`), bounds,
   sparsity tables and one function per kernel on fixed-size arrays.
-- `src/math.rs`: the elementary functions the kernels call, on `libm` (the solver runtime's own).
+{{ if runtime_path }}- `#![no_std]`, no heap, no `unsafe`; depends on `libm` and on the solver runtime, whose
+  elementary functions the kernels call.{{ else }}- `src/math.rs`: the elementary functions the kernels call, on `libm` (the solver runtime's,
+  copied).
 - `#![no_std]`, no heap, no `unsafe` but the SSE2 square root of `math::sqrt` on x86-64; depends on
-  `libm` only{{ if runtime_path }} and on the solver runtime{{ endif }}.
+  `libm` only.{{ endif }}
 
 Build: `cargo build --release`.
 "#;
@@ -145,7 +148,16 @@ pub fn export(
     )?;
     write_if_changed(&dir.join("README.md"), &render(&tt, "README.md", &context)?)?;
     write_if_changed(&src.join("lib.rs"), &render(&tt, "lib.rs", &context)?)?;
-    write_if_changed(&src.join("math.rs"), MATH_RS)?;
+    // With the runtime its math is used; a copy left by an export without it is removed.
+    let math = src.join("math.rs");
+    if runtime_path.is_none() {
+        write_if_changed(&math, MATH_RS)?;
+    } else if math.exists() {
+        std::fs::remove_file(&math).map_err(|source| CodegenError::Io {
+            path: math.display().to_string(),
+            source,
+        })?;
+    }
     write_if_changed(&src.join(format!("{module}.rs")), &source)?;
     Ok(())
 }

@@ -38,6 +38,12 @@ fn exported_crate_builds_on_libm_alone() {
         manifest.contains("libm") && !manifest.contains("ocp-dsl") && !manifest.contains("codegen")
     );
     assert!(!manifest.contains("runtime"));
+    // The kernels call the runtime's elementary functions, copied.
+    let runtime_math = Path::new(env!("CARGO_MANIFEST_DIR")).join("../runtime/src/math.rs");
+    assert_eq!(
+        std::fs::read_to_string(dir.join("src/math.rs")).unwrap(),
+        std::fs::read_to_string(runtime_math).unwrap()
+    );
     assert!(
         std::fs::read_to_string(dir.join("README.md"))
             .unwrap()
@@ -54,5 +60,9 @@ fn exported_crate_with_runtime_implements_the_solver_boundary() {
     codegen::export::export(&dock(), &dir, "dock-ocp-rt", Some(runtime)).unwrap();
     let lib = std::fs::read_to_string(dir.join("src/dock_n20.rs")).unwrap();
     assert!(lib.contains("impl runtime::OcpProblem for DockN20"));
+    // With the runtime, its math is used and the crate itself has no `unsafe` at all.
+    assert!(!dir.join("src/math.rs").exists());
+    let root = std::fs::read_to_string(dir.join("src/lib.rs")).unwrap();
+    assert!(root.contains("#![forbid(unsafe_code)]") && !root.contains("mod math"));
     build(&dir);
 }

@@ -2,8 +2,8 @@
 //!
 //! `#![no_std]`, allocation-free and panic-free; its one `unsafe` block is the SSE2 square root
 //! of [`math::sqrt`] on x86-64. It defines the boundary that generated code implements
-//! ([`OcpProblem`]) and the math functions generated code calls ([`math`], on `libm`), so that
-//! generated code depends on this crate alone.
+//! ([`OcpProblem`]) and the math functions generated code calls ([`math`], on `libm` and `core`),
+//! so that generated code depends on this crate alone.
 #![no_std]
 #![deny(unsafe_code)]
 

@@ -1,8 +1,8 @@
-//! Elementary functions for generated code, routed through `libm` so they work without `std`.
+//! Elementary functions for generated code, on `libm` and `core` so they work without `std`.
 //!
-//! Generated kernels call `runtime::math::sin(..)` and friends; nothing else in them needs a
-//! dependency. `ocpc export` copies this file into the crates it writes, so it uses nothing but
-//! `core` and `libm`.
+//! Generated kernels call `math::sin(..)` and friends (`runtime::math`, or `crate::math` in a
+//! crate that `ocpc export` writes without the runtime: it copies this file), and nothing else
+//! that needs a dependency.
 
 pub use libm::{atan2, cos, exp, log, pow, sin, tan, tanh};
 
@@ -15,24 +15,25 @@ pub fn sin_cos(x: f64) -> (f64, f64) {
 
 /// Square root, correctly rounded as IEEE 754 requires (so equal to `libm::sqrt` bit for bit).
 ///
-/// On x86-64 it is the SSE2 intrinsic, which the compiler encodes like the code around it.
-/// `libm::sqrt` is an inline-assembly `sqrtsd` there: a legacy-SSE instruction, which in code
-/// built for AVX (`-C target-cpu=x86-64-v3` or `native`) waits on the upper halves of the vector
-/// registers and made such builds of the solver 1.6x-1.9x slower instead of faster.
+/// With SSE2 on x86-64 it is the SSE2 intrinsic, which the compiler encodes like the code
+/// around it. `libm::sqrt` is an inline-assembly `sqrtsd` there, a legacy-SSE instruction that
+/// the compiler cannot re-encode: amid the VEX-encoded code of an AVX build
+/// (`-C target-cpu=x86-64-v3` or `native`) it made the solver 1.3x-1.9x slower instead of faster
+/// (the mixed encodings cost a state transition or a dependency on the registers' upper halves).
 #[inline]
 #[must_use]
 pub fn sqrt(x: f64) -> f64 {
-    #[cfg(target_arch = "x86_64")]
+    #[cfg(all(target_arch = "x86_64", target_feature = "sse2"))]
     {
         use core::arch::x86_64::{_mm_cvtsd_f64, _mm_set_sd, _mm_sqrt_pd};
-        // SAFETY: the intrinsics need SSE2, which every x86-64 target has; they take and return
-        // values only.
+        // SAFETY: the intrinsics need SSE2, which this branch is compiled for; they take and
+        // return values only.
         #[allow(unsafe_code)]
         unsafe {
             _mm_cvtsd_f64(_mm_sqrt_pd(_mm_set_sd(x)))
         }
     }
-    #[cfg(not(target_arch = "x86_64"))]
+    #[cfg(not(all(target_arch = "x86_64", target_feature = "sse2")))]
     {
         libm::sqrt(x)
     }

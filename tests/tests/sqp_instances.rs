@@ -371,7 +371,6 @@ fn looser_convexified_qps_take_fewer_iterations_at_the_same_points() {
     );
 }
 
-/// A cold solve of `inst` with its iteration log.
 /// The first `count` approach instances of `set`, each with its parameter vector.
 fn first_approach_instances(
     set: &InstanceSet,
@@ -384,6 +383,7 @@ fn first_approach_instances(
         .map(|i| (i, approach_parameters(i.goal, &i.obstacles)))
 }
 
+/// A cold solve of `inst` with its iteration log.
 fn logged_cold_solve(
     sqp: &mut Sqp<Approach, 40, 3, 2, 8, 0>,
     inst: &Instance,
@@ -563,8 +563,9 @@ fn exact_blocks_and_inexact_early_qps_save_iterations_at_the_same_kkt_points() {
 /// A problem without a feasible point is reported as such, after the first QP and without a
 /// step: at the centre of an obstacle of radius 10 m, the decay CBF asks the first step to
 /// leave `0.55 r` behind (`h(x_1) >= (1 - 0.3) h(x_0)` with `h = d^2 - r^2`), and the robot covers
-/// 0.1 m per step. Its linearisation has no feasible point either (`grad h = 0` there), so the
-/// QP solver's certificate ends the solve. The solver stays usable afterwards.
+/// at most 0.1 m per step (0.04 m docking). Its linearisation has no feasible point either
+/// (`grad h = 0` there), so the QP solver's certificate ends the solve. Both solvers stay usable
+/// afterwards.
 #[test]
 fn a_start_that_no_input_can_save_is_reported_infeasible() {
     let set = load(&reference_path()).expect("reference instances");
@@ -601,12 +602,21 @@ fn a_start_that_no_input_can_save_is_reported_infeasible() {
         assert_eq!(last.qp_status, QpStatus::PrimalInfeasible, "{}", inst.name);
         assert_eq!(last.step, 0.0, "{}", inst.name);
     }
-    let inst = &set.instances[0];
-    let p = approach_parameters(inst.goal, &inst.obstacles);
-    assert_eq!(
-        approach.solve(&inst.x0, &p, SqpStart::Cold),
-        SqpStatus::Converged
-    );
+    for inst in set.instances.iter().take(2) {
+        let status = match inst.stage {
+            Stage::Approach => approach.solve(
+                &inst.x0,
+                &approach_parameters(inst.goal, &inst.obstacles),
+                SqpStart::Cold,
+            ),
+            Stage::Dock => dock.solve(
+                &inst.x0,
+                &dock_parameters(inst.goal, &inst.obstacles, inst.target),
+                SqpStart::Cold,
+            ),
+        };
+        assert_eq!(status, SqpStatus::Converged, "{}", inst.name);
+    }
 }
 
 #[test]

@@ -91,6 +91,8 @@ fn machine() -> String {
     // The instruction set this binary, our solver with it, was compiled for.
     let built_for = if cfg!(target_feature = "avx2") {
         "built for AVX2"
+    } else if cfg!(target_feature = "avx") {
+        "built for AVX"
     } else {
         "built for the baseline instruction set"
     };

@@ -57,6 +57,13 @@ fn exported_crate_with_runtime_implements_the_solver_boundary() {
     let dir = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("export-runtime");
     let runtime = Path::new(env!("CARGO_MANIFEST_DIR")).join("../runtime");
     let runtime = runtime.to_str().unwrap();
+    // A copy of the math left by an export without the runtime goes.
+    std::fs::create_dir_all(dir.join("src")).unwrap();
+    std::fs::write(
+        dir.join("src/math.rs"),
+        "// left by an export without the runtime\n",
+    )
+    .unwrap();
     codegen::export::export(&dock(), &dir, "dock-ocp-rt", Some(runtime)).unwrap();
     let lib = std::fs::read_to_string(dir.join("src/dock_n20.rs")).unwrap();
     assert!(lib.contains("impl runtime::OcpProblem for DockN20"));

@@ -1,6 +1,8 @@
 //! The comparison harness on two reference instances, so that it cannot rot: this project's
-//! solver always, CasADi + IPOPT when `casadi` is importable (skipped with a message otherwise),
-//! OpEn only when `COMPARE_TEST_OPEN=1` (it generates and builds a crate, minutes on CI).
+//! solver always, CasADi + IPOPT when `casadi` is importable and OpEn when `opengen` is too
+//! (skipped with a message otherwise; on CI both are required). OpEn generates its solvers and
+//! builds them with cargo into the test's work directory: about 40 s the first time, which
+//! needs crates.io, and seconds once built.
 
 use std::path::PathBuf;
 use std::process::Command;
@@ -19,14 +21,13 @@ fn compare_runs_on_two_instances() {
     let json = work.join("compare.json");
     let svg = work.join("compare.svg");
     let with_ipopt = importable("casadi");
-    // CI installs the Python peers (.ci/run), so there a missing CasADi is a failure, not a skip.
+    // OpEn's problem definition is built with CasADi too.
+    let with_open = with_ipopt && importable("opengen");
+    // CI installs the Python peers (.ci/run), so there a missing peer is a failure, not a skip.
     assert!(
-        with_ipopt || std::env::var_os("CI").is_none(),
-        "CI=true but python3 cannot import casadi: run benches/python/install.sh"
+        with_open || std::env::var_os("CI").is_none(),
+        "CI=true but python3 cannot import casadi and opengen: run benches/python/install.sh"
     );
-    let with_open = std::env::var("COMPARE_TEST_OPEN").is_ok_and(|v| v == "1")
-        && importable("opengen")
-        && with_ipopt;
     let mut skip = Vec::new();
     if !with_ipopt {
         eprintln!(
@@ -35,7 +36,7 @@ fn compare_runs_on_two_instances() {
         skip.push("ipopt");
     }
     if !with_open {
-        eprintln!("SKIPPED: OpEn (set COMPARE_TEST_OPEN=1 with opengen installed to include it)");
+        eprintln!("SKIPPED: OpEn (python3 cannot import opengen; run benches/python/install.sh)");
         skip.push("open");
     }
     let mut cmd = Command::new(env!("CARGO_BIN_EXE_compare"));

@@ -36,7 +36,9 @@ fn compare_runs_on_two_instances() {
         skip.push("ipopt");
     }
     if !with_open {
-        eprintln!("SKIPPED: OpEn (python3 cannot import opengen; run benches/python/install.sh)");
+        eprintln!(
+            "SKIPPED: OpEn (python3 cannot import casadi and opengen; run benches/python/install.sh)"
+        );
         skip.push("open");
     }
     let mut cmd = Command::new(env!("CARGO_BIN_EXE_compare"));
